@@ -11,12 +11,12 @@ setup(
     packages=find_packages(include=["torchtraj", "torchtraj.*", "envs", "envs.*"]),
     package_data={
         "torchtraj": [
-            "robots/panda/*.urdf",
-            "robots/panda/*.srdf",
-            "robots/panda/*.md",
-            "robots/panda/meshes/collision/*",
+            "kinematics/robots/panda/*.urdf",
+            "kinematics/robots/panda/*.srdf",
+            "kinematics/robots/panda/*.md",
+            "kinematics/robots/panda/meshes/collision/*",
             "data/mbm_panda/*",
-            "geometry/fits/*.npz",
+            "collision/fits/*.npz",
         ],
     },
     install_requires=[

@@ -29,10 +29,10 @@ import time
 import torch
 
 import torchtraj
-from torchtraj.adjoint import AdjointSettings, GradientStatus
-from torchtraj.qp import QPSettings
-from torchtraj.robots import panda
-from torchtraj.sco import SCOSettings
+from torchtraj._backward.adjoint import AdjointSettings, GradientStatus
+from torchtraj.kinematics.robots import panda
+from torchtraj.optim.qp import QPSettings
+from torchtraj.optim.sco import SCOSettings
 
 START = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 GOAL = [1.2, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
@@ -58,7 +58,7 @@ def install_compact_fk_prototype() -> None:
     The library computes them at every waypoint of the (sub-stepped) trajectory, and the backward
     pass differentiates that twice per Hessian-vector product. Gradients are unchanged (same
     values at the referenced configurations)."""
-    from torchtraj.geometry import spheres
+    from torchtraj.collision import spheres
 
     original = spheres.SphereCollisionModel.distance
 

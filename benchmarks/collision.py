@@ -4,7 +4,7 @@ Workload: 64 trajectories x 24 waypoints of the Panda, each in its own MotionBen
 scene (about 9 problems from each of the 7 families), the straight line from start to goal
 (the usual SCO initialization, so many pairs are near or in contact); rows for every pair
 within ``d_max = d_safe + d_check`` (default 0.05 m), self-collision included. Each backend
-found (``spheres``; ``fcl`` when ``torchtraj.geometry.fcl_backend`` imports) is timed
+found (``spheres``; ``fcl`` when ``torchtraj.collision.fcl_backend`` imports) is timed
 discrete and continuous (swept segments t -> t + 1), median over repeats, interleaved.
 The spheres backend is also split into its kinematics share.
 
@@ -25,9 +25,9 @@ import time
 
 import torch
 
+from torchtraj.collision import make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
-from torchtraj.geometry import make_collision_model
-from torchtraj.robots import panda
+from torchtraj.kinematics.robots import panda
 
 
 def _problems(count: int, dtype):

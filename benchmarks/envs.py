@@ -30,14 +30,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # run as a script, this file's folder comes first on sys.path and its name would hide the `envs` package
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != HERE]
 
+import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import gymnasium  # noqa: E402
-
 import envs  # noqa: E402  (registers the ids)
 from torchtraj.data.mbm import load_mbm_problems  # noqa: E402
-from torchtraj.robots import panda  # noqa: E402
+from torchtraj.kinematics.robots import panda  # noqa: E402
 
 REACH, PENDULUM = envs.ENV_IDS
 

@@ -7,7 +7,7 @@ each moving link (12 links), for a batch of B configurations on the CPU.
 - pytorch-kinematics: `chain.forward_kinematics(q)` (all frames) plus, per link,
   `SerialChain(link).jacobian(q, locations=point)` (its API gives one end frame per chain).
 
-Both outputs are compared (float64: chains parsed in float64, see `torchtraj.urdf.pk_chain_float64`).
+Both outputs are compared (float64: chains parsed in float64, see `torchtraj.kinematics.urdf.pk_chain_float64`).
 
 Usage: python benchmarks/kinematics.py [--repeats 20] [--json benchmarks/results/kinematics.json]
 """
@@ -21,8 +21,8 @@ import time
 
 import torch
 
-from torchtraj.robots import PANDA_URDF, panda
-from torchtraj.urdf import pk_chain_float64
+from torchtraj.kinematics.robots import PANDA_URDF, panda
+from torchtraj.kinematics.urdf import pk_chain_float64
 
 
 def _time_pair(fa, fb, repeats: int):

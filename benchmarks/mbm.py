@@ -31,8 +31,8 @@ from tqdm import tqdm
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # for `benchmarks.baselines`
 
 import torchtraj  # noqa: E402
+from torchtraj.collision.validate import StateValidator, validate  # noqa: E402
 from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems  # noqa: E402
-from torchtraj.validate import StateValidator, validate  # noqa: E402
 
 
 def _path_length(traj: np.ndarray) -> float:

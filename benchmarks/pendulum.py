@@ -21,8 +21,15 @@ import time
 import torch
 from tqdm import tqdm
 
-from torchtraj.control import (ILQR, FirstOrderSettings, ILQRSettings, Pendulum, QuadraticCost, conjugate_gradient,
-                               steepest_descent)
+from torchtraj.control import (
+    ILQR,
+    FirstOrderSettings,
+    ILQRSettings,
+    Pendulum,
+    QuadraticCost,
+    conjugate_gradient,
+    steepest_descent,
+)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

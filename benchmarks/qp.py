@@ -17,7 +17,7 @@ slacks filled in).
 
 Side by side in the interleaved A/B: Clarabel called directly (``backend="clarabel"``) and
 through qpsolvers, and OSQP through qpsolvers, on the same QPs. Also measured: the cost of one element access of proxsuite's ``dense.VectorQP`` (a full QP
-copy), which is why `torchtraj.qp` uses ``BatchQP``; and OSQP / Clarabel via qpsolvers on the
+copy), which is why `torchtraj.optim.qp` uses ``BatchQP``; and OSQP / Clarabel via qpsolvers on the
 same cold QPs (one at a time), if installed.
 
 Usage: python benchmarks/qp.py [--batches 1 16 64] [--repeats 3] [--json benchmarks/results/qp.json]
@@ -32,8 +32,8 @@ import time
 
 import numpy as np
 
-from torchtraj.qp.compare import settings_options
-from torchtraj.qp import BatchQPSolver, QPProblem, QPSettings, QPStatus, available_solvers, solve_qpsolvers
+from torchtraj.optim.qp import BatchQPSolver, QPProblem, QPSettings, QPStatus, available_solvers, solve_qpsolvers
+from torchtraj.optim.qp.qpsolvers_backend import settings_options
 
 T, NJ = 24, 7
 PANDA_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])

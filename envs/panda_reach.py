@@ -76,21 +76,20 @@ planner call.
 """
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import torch
-import gymnasium as gym
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from torchtraj import Planner, make_collision_model
-from torchtraj.data.mbm import load_mbm_problems
-from torchtraj.robots import panda
-
-from ._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
-from ._render import draw_reach, new_figure
-from .reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
+from envs._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
+from envs._render import draw_reach, new_figure
+from envs.reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
+from torchtraj import Planner, World, make_collision_model
+from torchtraj.data import load_mbm_problems
+from torchtraj import robots
 
 __all__ = ["PandaReachEnv", "PandaReachVectorEnv"]
 
@@ -100,7 +99,7 @@ def _build(families, problems, robot, collision, n_steps, n_exec, max_delta, d_s
     """(config, robot, problems, collision model, planner) shared by the single and the vector env."""
     config = ReachConfig(n_steps=n_steps, n_exec=n_exec, max_delta=max_delta, warm_start=warm_start,
                          max_obstacles=max_obstacles)
-    robot = panda().to(torch.float64) if robot is None else robot
+    robot = robots.panda().to(torch.float64) if robot is None else robot
     if problems is None:
         problems = load_mbm_problems(families, joint_names=robot.joint_names, dtype=torch.float64)
     if len(problems) == 0:
@@ -217,7 +216,6 @@ class PandaReachVectorEnv(VectorEnv):
         run = np.flatnonzero(~self._autoreset)
         if len(run):
             if self._stacked is None:
-                from torchtraj import World
 
                 self._stacked = World.stack(self._worlds)
             idx = torch.as_tensor(run)

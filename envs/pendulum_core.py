@@ -16,9 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from envs._checks import Timing
 from torchtraj.control import ILQR, FunctionCost, ILQRSettings, Pendulum, SolverStatus
-
-from ._checks import Timing
 
 __all__ = ["PendulumConfig", "PendulumState", "mpc_step", "sample_start", "observe", "weights",
            "ILQR_ERROR"]

@@ -53,17 +53,18 @@ mpc_iters=10, warm_start=True, k=6.0, max_torque=2.0)`;
 """
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import torch
-import gymnasium as gym
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
-from ._render import draw_pendulum, new_figure
-from .pendulum_core import PendulumConfig, PendulumState, mpc_step, observe, sample_start, status_name
+from envs._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
+from envs._render import draw_pendulum, new_figure
+from envs.pendulum_core import PendulumConfig, PendulumState, mpc_step, observe, sample_start, status_name
+from torchtraj.control import Pendulum, rollout
 
 __all__ = ["PendulumMPCEnv", "PendulumMPCVectorEnv"]
 
@@ -74,7 +75,6 @@ def _spaces(config: PendulumConfig):
 
 
 def _render(fig, state: PendulumState, config: PendulumConfig, title: str) -> np.ndarray:
-    from torchtraj.control import Pendulum, rollout
 
     plan = None
     if bool(state.has_plan[0]):

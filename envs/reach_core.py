@@ -17,10 +17,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from envs._checks import Timing
 from torchtraj import Planner, Status, World, validate_states
-from torchtraj.data.mbm import MBMProblem
-
-from ._checks import Timing
+from torchtraj.data import MBMProblem
 
 __all__ = ["ReachConfig", "ReachState", "sample_scene", "encode_obstacles", "observe", "reach_step",
            "warm_start", "valid_target", "obs_bounds", "PLANNER_ERROR", "OBSTACLE_FEATURES"]

@@ -23,9 +23,9 @@ import torch
 from torch import nn
 
 import torchtraj
-from torchtraj.adjoint import GradientStatus
-from torchtraj.qp import QPSettings
-from torchtraj.sco import SCOSettings
+from torchtraj._backward.adjoint import GradientStatus
+from torchtraj.optim.qp import QPSettings
+from torchtraj.optim.sco import SCOSettings
 
 START = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 GOAL = [1.2, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]

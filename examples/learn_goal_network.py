@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 import torchtraj
-from torchtraj.adjoint import GradientStatus
+from torchtraj._backward.adjoint import GradientStatus
 
 START = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 NOMINAL_GOAL = [1.2, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]

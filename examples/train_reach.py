@@ -22,10 +22,9 @@ import json
 import os
 import time
 
+import gymnasium
 import numpy as np
 import torch
-
-import gymnasium
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -115,7 +114,7 @@ def main(argv=None, shared=None):
 
     import envs  # noqa: F401  (registers the ids; "envs:torchtraj/..." would too)
     from torchtraj.data.mbm import load_mbm_problems
-    from torchtraj.robots import panda
+    from torchtraj.kinematics.robots import panda
 
     torch.manual_seed(args.seed)
     shared = dict(shared or {})

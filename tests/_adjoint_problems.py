@@ -19,11 +19,11 @@ import torch
 from torch import nn
 
 import torchtraj
-from torchtraj.geometry.collision import make_collision_model
-from torchtraj.qp import QPSettings
-from torchtraj.robots import panda
-from torchtraj.sco import SCOSettings
-from torchtraj.terms import Collision, UserTerm
+from torchtraj.collision.base import make_collision_model
+from torchtraj.kinematics.robots import panda
+from torchtraj.optim.qp import QPSettings
+from torchtraj.optim.sco import SCOSettings
+from torchtraj.optim.terms import Collision, UserTerm
 
 START = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 GOAL = [1.2, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import yaml
 
-from torchtraj.robots import panda
+from torchtraj.kinematics.robots import panda
 
 ARCHIVE = os.path.join(os.path.dirname(__file__), "..", "torchtraj", "data", "mbm_panda", "problems_dev.tar.bz2")
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]

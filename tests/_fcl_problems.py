@@ -16,7 +16,7 @@ import textwrap
 import torch
 
 from torchtraj import Robot
-from torchtraj.world import World
+from torchtraj.collision.world import World
 
 _SLIDER = """\
 <robot name="slider">

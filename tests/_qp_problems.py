@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchtraj.qp import QPProblem
+from torchtraj.optim.qp import QPProblem
 
 
 def random_qp(n: int, me: int, mi: int, seed: int, box: float = 0.3, one_sided: bool = True) -> QPProblem:

@@ -11,7 +11,7 @@ import textwrap
 import torch
 
 from torchtraj import Robot
-from torchtraj.robots import PANDA_URDF, panda
+from torchtraj.kinematics.robots import PANDA_URDF, panda
 
 # A tree robot with a prismatic root joint and two revolute branches, primitives and a mesh.
 TREE_URDF = textwrap.dedent(

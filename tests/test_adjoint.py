@@ -1,17 +1,17 @@
-"""Gradients through the planner (torchtraj.adjoint): finite differences of re-solves, unroll,
+"""Gradients through the planner (torchtraj._backward.adjoint): finite differences of re-solves, unroll,
 the two KKT solvers, torch.autograd.gradcheck, the degenerate-case policy, batch isolation."""
 from __future__ import annotations
 
 import pytest
 import torch
-
 from _adjoint_problems import loss_weights, make_inputs, make_planner, tight_settings, with_obstacle
-from torchtraj.active_set import classify_rows
-from torchtraj.adjoint import AdjointSettings, GradientStatus, differentiable_traj
-from torchtraj.gradcheck import check_gradients
-from torchtraj.kkt import band_from_dense, dense_from_band, solve_banded, solve_dense
-from torchtraj.problem import PoseTarget, Problem
-from torchtraj.terms import Rows, Term
+
+from torchtraj._backward.active_set import classify_rows
+from torchtraj._backward.adjoint import AdjointSettings, GradientStatus, differentiable_traj
+from torchtraj._backward.gradcheck import check_gradients
+from torchtraj._backward.kkt import band_from_dense, dense_from_band, solve_banded, solve_dense
+from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.terms import Rows, Term
 
 T = 8
 RTOL = 1e-4

@@ -15,10 +15,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # repo root: benchmarks/
 
+from _baselines_problems import FclChecker, mbm_problem, panda64  # noqa: E402
+
 from benchmarks.baselines import BaselineResult, path_length  # noqa: E402
 from benchmarks.baselines.ompl_rrtconnect import densify  # noqa: E402
-
-from _baselines_problems import FclChecker, mbm_problem, panda64  # noqa: E402
 
 
 # ---------------------------------------------------------------------------- helpers (no extra)
@@ -272,7 +272,7 @@ def test_tesseract_bad_input(tesseract_planner, kwargs, match):
 
 def test_scene_primitives_of_a_world_match_the_scene():
     from benchmarks.baselines.tesseract_trajopt import scene_primitives
-    from torchtraj.world import World
+    from torchtraj.collision.world import World
 
     scene, _, _ = mbm_problem("table_pick", 1)
     from_scene = scene_primitives(scene)

@@ -4,10 +4,29 @@ import math
 import pytest
 import torch
 
-from torchtraj.control import (ILQR, BSplineControl, CartPole, ChebyshevControl, Cost, DifferentiableILQR,
-                               DoubleIntegrator, Dynamics, FirstOrderSettings, FunctionCost, FunctionDynamics,
-                               ILQRSettings, KinematicIntegrator, Pendulum, QuadraticCost, SolverStatus, box_qp,
-                               conjugate_gradient, costate_gradient, lqr_solve, rollout, steepest_descent)
+from torchtraj.control import (
+    ILQR,
+    BSplineControl,
+    CartPole,
+    ChebyshevControl,
+    Cost,
+    DifferentiableILQR,
+    DoubleIntegrator,
+    Dynamics,
+    FirstOrderSettings,
+    FunctionDynamics,
+    ILQRSettings,
+    KinematicIntegrator,
+    Pendulum,
+    QuadraticCost,
+    SolverStatus,
+    box_qp,
+    conjugate_gradient,
+    costate_gradient,
+    lqr_solve,
+    rollout,
+    steepest_descent,
+)
 
 F64 = torch.float64
 

@@ -6,16 +6,15 @@ import subprocess
 import sys
 import warnings
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
-
-import gymnasium
 from gymnasium.utils.env_checker import check_env, data_equivalence
 
 import envs
 from torchtraj.data.mbm import load_mbm_problems
-from torchtraj.robots import panda
+from torchtraj.kinematics.robots import panda
 
 REACH, PENDULUM = envs.ENV_IDS
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -8,10 +8,11 @@ import torch
 fcl = pytest.importorskip("fcl")
 
 from _fcl_problems import arm, one_obstacle, pair, slider  # noqa: E402
-from torchtraj.geometry import make_collision_model  # noqa: E402
-from torchtraj.geometry.fcl_backend import FCLCollisionModel, FCLRows  # noqa: E402
-from torchtraj.geometry.fcl_objects import convex, obb_overlap, signed_distance  # noqa: E402
-from torchtraj.world import World  # noqa: E402
+
+from torchtraj.collision import make_collision_model  # noqa: E402
+from torchtraj.collision.fcl_backend import FCLCollisionModel, FCLRows  # noqa: E402
+from torchtraj.collision.fcl_objects import convex, obb_overlap, signed_distance  # noqa: E402
+from torchtraj.collision.world import World  # noqa: E402
 
 
 def _traj(*qs) -> torch.Tensor:
@@ -167,7 +168,7 @@ def test_obb_overlap_is_conservative():
 
 def test_panda_rows_in_an_mbm_scene():
     from torchtraj.data.mbm import load_mbm_problems
-    from torchtraj.robots import panda
+    from torchtraj.kinematics.robots import panda
 
     robot = panda().to(torch.float64)
     prob = load_mbm_problems("box", joint_names=robot.joint_names, dtype=torch.float64)[0]

@@ -1,10 +1,9 @@
 """Planner: known answers, goals, batch isolation, determinism, dtypes, bad input."""
 import pytest
 import torch
+from problems import free_space_problem, make_robot, sphere_obstacle_problem
 
 from torchtraj import Planner, PoseTarget, Status, UserTerm, World
-
-from problems import free_space_problem, make_robot, sphere_obstacle_problem
 
 
 def _planner(robot, **kw):

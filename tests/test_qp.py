@@ -1,12 +1,19 @@
-"""Tests of torchtraj.qp: proxsuite batch solver, warm starts, statuses, qpsolvers path."""
+"""Tests of torchtraj.optim.qp: proxsuite batch solver, warm starts, statuses, qpsolvers path."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _qp_problems import infeasible_qp, perturbed, random_qp, with_extra_row
-from torchtraj.qp import (BatchQPSolver, QPProblem, QPSettings, QPStatus, available_solvers,
-                          kkt_residual, solve_qpsolvers)
+
+from torchtraj.optim.qp import (
+    BatchQPSolver,
+    QPProblem,
+    QPSettings,
+    QPStatus,
+    available_solvers,
+    kkt_residual,
+    solve_qpsolvers,
+)
 
 BACKENDS = ["dense", "sparse"]
 try:

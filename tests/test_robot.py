@@ -4,13 +4,11 @@ import os
 
 import pytest
 import torch
+from problems import make_robot, random_q, write_tree_robot
 
 from torchtraj import Robot
-from torchtraj.robots import PANDA_URDF
-
-from torchtraj.urdf import pk_chain_float64
-
-from problems import make_robot, random_q, write_tree_robot
+from torchtraj.kinematics.robots import PANDA_URDF
+from torchtraj.kinematics.urdf import pk_chain_float64
 
 ROBOTS = ["panda", "tree"]
 

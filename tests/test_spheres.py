@@ -7,13 +7,22 @@ import numpy as np
 import pytest
 import torch
 
+from torchtraj.collision import CollisionRows, make_collision_model
+from torchtraj.collision.shapes import (
+    closest_point_triangle,
+    hull_planes,
+    sd_box,
+    sd_capsule,
+    sd_convex,
+    sd_cylinder,
+    sd_primitive,
+    sd_segment,
+    sd_sphere,
+)
+from torchtraj.collision.sphere_fit import fit_hull_spheres, fit_link_spheres
+from torchtraj.collision.world import ObstacleKind, World
 from torchtraj.data import load_mbm_problems, stack_problems
-from torchtraj.geometry import CollisionRows, make_collision_model
-from torchtraj.geometry.shapes import (closest_point_triangle, hull_planes, sd_box, sd_capsule, sd_convex,
-                                       sd_cylinder, sd_primitive, sd_segment, sd_sphere)
-from torchtraj.geometry.sphere_fit import fit_hull_spheres, fit_link_spheres
-from torchtraj.robots import panda
-from torchtraj.world import ObstacleKind, World
+from torchtraj.kinematics.robots import panda
 
 F64 = torch.float64
 

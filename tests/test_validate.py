@@ -8,11 +8,12 @@ import torch
 pytest.importorskip("fcl")
 
 from _fcl_problems import one_obstacle, pair, slider  # noqa: E402
+
+from torchtraj.collision.fcl_backend import FCLCollisionModel  # noqa: E402
+from torchtraj.collision.validate import StateValidator, _substeps, validate, validate_states  # noqa: E402
+from torchtraj.collision.world import World  # noqa: E402
 from torchtraj.data.mbm import load_mbm_problems, stack_problems  # noqa: E402
-from torchtraj.geometry.fcl_backend import FCLCollisionModel  # noqa: E402
-from torchtraj.robots import panda  # noqa: E402
-from torchtraj.validate import StateValidator, _substeps, validate, validate_states  # noqa: E402
-from torchtraj.world import World  # noqa: E402
+from torchtraj.kinematics.robots import panda  # noqa: E402
 
 
 def _traj(*qs) -> torch.Tensor:
@@ -184,6 +185,6 @@ def test_single_state_fast_path_agrees_with_the_batch_path():
     single = torch.tensor([sv.is_valid(x) for x in q])
     assert torch.equal(batch, single) and batch.any() and (~batch).any()
     assert sv.is_valid(prob.start.tolist()) and bool(sv(prob.start))
-    from torchtraj.geometry.fcl_objects import _numpy_fk
+    from torchtraj.collision.fcl_objects import _numpy_fk
 
     assert np.allclose(_numpy_fk(robot)(q[0].numpy()), robot.link_poses(q[0]).numpy(), atol=1e-12)

@@ -8,8 +8,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torchtraj.data import load_mbm_problems, mbm_families, parse_planning_scene, stack_problems
-from torchtraj.world import ObstacleKind, World, quaternion_to_matrix
+from torchtraj.collision.world import ObstacleKind, World, quaternion_to_matrix
+from torchtraj.collision import parse_planning_scene
+from torchtraj.data import load_mbm_problems, mbm_families, stack_problems
 
 F64 = torch.float64
 

@@ -1,33 +1,40 @@
 """torchtraj: differentiable, batched trajectory optimization for PyTorch.
 
-Dependencies flow one way: robot, world, geometry -> terms -> qp, sco -> planner.
+The stages, each importing only those above it in this list:
+kinematics -> collision -> optim -> _backward -> planner; control and data stand beside them.
 """
 # robot models
-from . import robots
-from .robot import Robot
-
-# worlds, collision, validation
-from .world import ObstacleKind, World
-from .geometry.collision import CollisionModel, CollisionRows, make_collision_model
-from .validate import StateValidator, ValidationResult, validate, validate_states
-
-# problems and terms
-from .problem import PoseTarget, Problem
-from .terms import Collision, JointAcceleration, JointGoalCost, JointVelocity, PoseGoal, Rows, Term, UserTerm
-
 # dynamics-based optimal control (independent of the planner)
-from . import control
-
-# solvers
-from .sco import SCOResult, SCOSettings, SCOSolver, Status
-from .planner import Planner, PlanResult
+# bundled data
+from torchtraj import control, data
 
 # gradients
-from .adjoint import AdjointSettings, GradientStatus
-from .gradcheck import GradCheckResult, check_gradients
+from torchtraj._backward.adjoint import AdjointSettings, GradientStatus
+from torchtraj._backward.gradcheck import GradCheckResult, check_gradients
+from torchtraj.collision.base import CollisionModel, CollisionRows, make_collision_model
+from torchtraj.collision.validate import StateValidator, ValidationResult, validate, validate_states
 
-# bundled data
-from . import data
+# worlds, collision, validation
+from torchtraj.collision.world import ObstacleKind, World
+from torchtraj.kinematics import robots
+from torchtraj.kinematics.robot import Robot
+
+# problems and terms
+from torchtraj.optim.problem import PoseTarget, Problem
+
+# solvers
+from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
+from torchtraj.optim.terms import (
+    Collision,
+    JointAcceleration,
+    JointGoalCost,
+    JointVelocity,
+    PoseGoal,
+    Rows,
+    Term,
+    UserTerm,
+)
+from torchtraj.planner import Planner, PlanResult
 
 __all__ = [
     # robot models

@@ -14,14 +14,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from .adjoint import AdjointSettings, differentiable_traj
-from .geometry.collision import CollisionModel, make_collision_model
-from .problem import PoseTarget, Problem
-from .robot import Robot
-from .sco import SCOResult, SCOSettings, SCOSolver, Status
-from .terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
-from .validate import validate, validate_states
-from .world import World
+from torchtraj._backward.adjoint import AdjointSettings, differentiable_traj
+from torchtraj.collision.base import CollisionModel, make_collision_model
+from torchtraj.collision.validate import validate, validate_states
+from torchtraj.collision.world import World, quaternion_to_matrix
+from torchtraj.kinematics.robot import Robot
+from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
+from torchtraj.optim.terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
+from torchtraj.optim.terms.goals import _rotation_log
 
 __all__ = ["Planner", "PlanResult", "Status", "BACKWARD_MODES"]
 
@@ -42,7 +43,7 @@ class PlanResult:
         valid_start, valid_goal: (B,) bool.
         start_index: (B,) which initial trajectory was kept (multi-start).
         history: per problem, merit after each accepted step.
-        gradient: (B,) long `torchtraj.adjoint.GradientStatus` per problem (OK, WEAKLY_ACTIVE,
+        gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem (OK, WEAKLY_ACTIVE,
             DEGENERATE, NOT_CONVERGED, INVALID, QP_FAILED, NONFINITE; the last four get a zero
             gradient), or None when no input requires grad. DEGENERATE and NONFINITE are
             written into this tensor by `loss.backward()`: read it after the backward pass.
@@ -307,8 +308,6 @@ class Planner(nn.Module):
 
     @staticmethod
     def _at_pose(robot: Robot, q: Tensor, target: PoseTarget, pos_tol: float = 5e-3, rot_tol: float = 0.05) -> Tensor:
-        from .terms.goals import _rotation_log
-        from .world import quaternion_to_matrix
 
         T = robot.link_poses(q)[:, robot.link_index(target.link)]
         ok = (T[:, :3, 3] - target.position).norm(dim=-1) <= pos_tol

@@ -65,11 +65,11 @@ def path_length(path) -> float:
 
 def __getattr__(name):  # lazy: importing the package needs neither ompl nor tesseract
     if name in ("plan_rrtconnect", "link_point_lipschitz"):
-        from . import ompl_rrtconnect
+        from benchmarks.baselines import ompl_rrtconnect
 
         return getattr(ompl_rrtconnect, name)
     if name in ("plan_tesseract_trajopt", "TesseractTrajOpt", "scene_primitives"):
-        from . import tesseract_trajopt
+        from benchmarks.baselines import tesseract_trajopt
 
         return getattr(tesseract_trajopt, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -36,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import BaselineResult, path_length
+from benchmarks.baselines import BaselineResult, path_length
 
 __all__ = ["plan_rrtconnect", "link_point_lipschitz", "densify"]
 

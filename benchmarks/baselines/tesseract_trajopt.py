@@ -238,16 +238,26 @@ class _Session:
 
     def plan(self, primitives, start, goal, n_steps: int, profile: dict) -> dict:
         from tesseract_robotics.tesseract_command_language import (
-            CompositeInstruction, InstructionPoly_as_MoveInstructionPoly, JointWaypoint,
-            JointWaypointPoly_wrap_JointWaypoint, MoveInstruction, MoveInstructionPoly_wrap_MoveInstruction,
-            MoveInstructionType_FREESPACE, ProfileDictionary, WaypointPoly_as_StateWaypointPoly)
+            CompositeInstruction,
+            InstructionPoly_as_MoveInstructionPoly,
+            JointWaypoint,
+            JointWaypointPoly_wrap_JointWaypoint,
+            MoveInstruction,
+            MoveInstructionPoly_wrap_MoveInstruction,
+            MoveInstructionType_FREESPACE,
+            ProfileDictionary,
+            WaypointPoly_as_StateWaypointPoly,
+        )
         from tesseract_robotics.tesseract_common import Isometry3d, ManipulatorInfo, Quaterniond, Translation3d
         from tesseract_robotics.tesseract_environment import AddLinkCommand
         from tesseract_robotics.tesseract_geometry import Box, Cylinder, Sphere
         from tesseract_robotics.tesseract_motion_planners import PlannerRequest
         from tesseract_robotics.tesseract_motion_planners_simple import generateInterpolatedProgram
         from tesseract_robotics.tesseract_motion_planners_trajopt import (
-            TrajOptDefaultCompositeProfile, TrajOptDefaultPlanProfile, TrajOptMotionPlanner)
+            TrajOptDefaultCompositeProfile,
+            TrajOptDefaultPlanProfile,
+            TrajOptMotionPlanner,
+        )
         from tesseract_robotics.tesseract_scene_graph import Collision, Joint, JointType_FIXED, Link
 
         t0 = time.perf_counter()
@@ -478,7 +488,7 @@ class TesseractTrajOpt:
             iterate, for inspection; success False), status "converged", "failed",
             "timeout" or "error"; `info`: Tesseract's message, setup and solve seconds.
         """
-        from . import BaselineResult, path_length
+        from benchmarks.baselines import BaselineResult, path_length
 
         prims = scene_primitives(scene_mapping)
         q0 = _config(start, "start")

@@ -3,22 +3,30 @@
 Batch first everywhere: ``x0 (B, n)``, ``U (B, T, m)``, ``X (B, T+1, n)``.
 """
 # dynamics and costs
-from .costs import Cost, FunctionCost, QuadraticCost
-from .dynamics import (INTEGRATORS, CartPole, ContinuousDynamics, Dynamics, DoubleIntegrator, FunctionDynamics,
-                       KinematicIntegrator, Pendulum)
-
-# gradients and control parametrizations
-from .pmp import CostateGradient, costate_gradient, costates, rollout
-from .param import BSplineControl, ChebyshevControl, ControlParametrization, PiecewiseConstantControl
-
-# solvers
-from .lqr import LQRGains, LQRSolution, lqr_backward, lqr_costates, lqr_rollout, lqr_solve
-from .boxqp import box_qp
-from .first_order import FirstOrderResult, FirstOrderSettings, conjugate_gradient, steepest_descent
-from .ilqr import ILQR, ILQRResult, ILQRSettings, SolverStatus
+from torchtraj.control.boxqp import box_qp
+from torchtraj.control.costs import Cost, FunctionCost, QuadraticCost
 
 # differentiable solutions
-from .diff_ilqr import DifferentiableILQR, ILQRFunction
+from torchtraj.control.diff_ilqr import DifferentiableILQR, ILQRFunction
+from torchtraj.control.dynamics import (
+                       INTEGRATORS,
+                       CartPole,
+                       ContinuousDynamics,
+                       DoubleIntegrator,
+                       Dynamics,
+                       FunctionDynamics,
+                       KinematicIntegrator,
+                       Pendulum,
+)
+from torchtraj.control.first_order import FirstOrderResult, FirstOrderSettings, conjugate_gradient, steepest_descent
+from torchtraj.control.ilqr import ILQR, ILQRResult, ILQRSettings, SolverStatus
+
+# solvers
+from torchtraj.control.lqr import LQRGains, LQRSolution, lqr_backward, lqr_costates, lqr_rollout, lqr_solve
+from torchtraj.control.param import BSplineControl, ChebyshevControl, ControlParametrization, PiecewiseConstantControl
+
+# gradients and control parametrizations
+from torchtraj.control.pmp import CostateGradient, costate_gradient, costates, rollout
 
 __all__ = [
     # dynamics and costs

@@ -12,7 +12,7 @@ from typing import Callable
 
 from torch import Tensor, nn
 
-from ._derivatives import grad_tensors, running_derivatives, terminal_derivatives
+from torchtraj.control._derivatives import grad_tensors, running_derivatives, terminal_derivatives
 
 __all__ = ["Cost", "FunctionCost", "QuadraticCost"]
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ._derivatives import lagrangian_hessian
-from .costs import Cost
-from .dynamics import Dynamics
-from .ilqr import ILQR, ILQRResult, ILQRSettings
-from .lqr import lqr_solve
+from torchtraj.control._derivatives import lagrangian_hessian
+from torchtraj.control.costs import Cost
+from torchtraj.control.dynamics import Dynamics
+from torchtraj.control.ilqr import ILQR, ILQRResult, ILQRSettings
+from torchtraj.control.lqr import lqr_solve
 
 __all__ = ["DifferentiableILQR", "ILQRFunction"]
 

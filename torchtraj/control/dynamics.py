@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
-from ._derivatives import dynamics_jacobians, grad_tensors
+from torchtraj.control._derivatives import dynamics_jacobians, grad_tensors
 
 __all__ = [
     "Dynamics", "ContinuousDynamics", "FunctionDynamics", "Pendulum", "CartPole",

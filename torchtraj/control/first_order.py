@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import check_controls, check_x0
-from .costs import Cost
-from .dynamics import Dynamics
-from .ilqr import SolverStatus, update_status
-from .param import ControlParametrization
-from .pmp import costate_gradient, rollout
+from torchtraj.control._checks import check_controls, check_x0
+from torchtraj.control.costs import Cost
+from torchtraj.control.dynamics import Dynamics
+from torchtraj.control.ilqr import SolverStatus, update_status
+from torchtraj.control.param import ControlParametrization
+from torchtraj.control.pmp import costate_gradient, rollout
 
 __all__ = ["FirstOrderSettings", "FirstOrderResult", "steepest_descent", "conjugate_gradient"]
 

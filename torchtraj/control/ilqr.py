@@ -20,12 +20,12 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
-from ._checks import check_controls, check_horizon, check_x0
-from ._derivatives import lagrangian_hessian
-from .costs import Cost
-from .dynamics import Dynamics
-from .lqr import lqr_backward
-from .pmp import costates, rollout
+from torchtraj.control._checks import check_controls, check_horizon, check_x0
+from torchtraj.control._derivatives import lagrangian_hessian
+from torchtraj.control.costs import Cost
+from torchtraj.control.dynamics import Dynamics
+from torchtraj.control.lqr import lqr_backward
+from torchtraj.control.pmp import costates, rollout
 
 __all__ = ["ILQR", "ILQRSettings", "ILQRResult", "SolverStatus", "broadcast_bounds"]
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .boxqp import box_qp, cholesky_or_flag
+from torchtraj.control.boxqp import box_qp, cholesky_or_flag
 
 __all__ = ["LQRGains", "LQRSolution", "lqr_backward", "lqr_rollout", "lqr_costates", "lqr_solve"]
 

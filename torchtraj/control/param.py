@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_horizon
+from torchtraj.control._checks import check_horizon
 
 __all__ = ["ControlParametrization", "PiecewiseConstantControl", "BSplineControl", "ChebyshevControl"]
 

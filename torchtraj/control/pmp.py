@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import check_controls, check_x0
-from .costs import Cost
-from .dynamics import Dynamics
+from torchtraj.control._checks import check_controls, check_x0
+from torchtraj.control.costs import Cost
+from torchtraj.control.dynamics import Dynamics
 
 __all__ = ["CostateGradient", "rollout", "costate_gradient", "costates"]
 

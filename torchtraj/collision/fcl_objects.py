@@ -1,0 +1,323 @@
+"""python-fcl objects of a robot and a world, and a batched broadphase (AABBs, OBB tests).
+
+Shared by the ``"fcl"`` collision backend and the exact validator. Robot shapes are
+``fcl.Convex`` hulls (a ``BVHModel`` gives wrong penetration depths); world slots are fcl
+primitives or ``fcl.Convex`` meshes. Distances use ``enable_signed_distance=True``.
+
+Notation: S robot shapes, B worlds, K slots, N candidate pairs, V vertices.
+"""
+from __future__ import annotations
+
+import fcl
+import numpy as np
+import torch
+
+from torchtraj.collision.world import ObstacleKind, World
+
+__all__ = ["convex", "RobotHulls", "ObstacleObjects", "obstacle_aabbs", "obstacle_obbs", "obb_overlap",
+           "signed_distance"]
+
+_DIST_REQ = dict(enable_nearest_points=True, enable_signed_distance=True)
+
+
+def convex(vertices: np.ndarray, faces: np.ndarray | None = None) -> fcl.Convex:
+    """An ``fcl.Convex`` of ``vertices (V, 3)``; ``faces (F, 3)`` of their hull, or None.
+
+    fcl's GJK/EPA use only the support function (a scan over the vertices), so without faces
+    a placeholder triangle is passed (checked against true hull faces in the tests).
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    if faces is None or len(faces) == 0:
+        return fcl.Convex(v, 1, np.array([3, 0, 1, 2]))
+    f = np.asarray(faces, dtype=np.int64)
+    return fcl.Convex(v, len(f), np.hstack([np.full((len(f), 1), 3), f]).ravel())
+
+
+class RobotHulls:
+    """The robot's collision shapes as fcl convex hulls, one reusable fcl object per shape.
+
+    Attributes:
+        link: ``(S,)`` link index of each shape.
+        vertices: S arrays ``(V, 3)`` of hull vertices in the link frame.
+        center, half: ``(S, 3)`` local AABB of each shape's vertices.
+        objects: S ``fcl.CollisionObject`` (poses set before each query).
+    """
+
+    def __init__(self, robot) -> None:
+        self.link, self.vertices, self.objects, self.geometries, lo, hi = [], [], [], [], [], []
+        for li in robot.collision_links:
+            for shape in robot.collision_shapes[li]:
+                v = np.asarray(shape.vertices, dtype=np.float64)  # (V, 3)
+                self.link.append(li)
+                self.vertices.append(v)
+                self.geometries.append(convex(v, shape.faces))
+                self.objects.append(fcl.CollisionObject(self.geometries[-1], fcl.Transform()))
+                lo.append(v.min(0))
+                hi.append(v.max(0))
+        self.link = np.asarray(self.link, dtype=np.int64)
+        lo, hi = np.asarray(lo).reshape(-1, 3), np.asarray(hi).reshape(-1, 3)
+        self.center, self.half = (lo + hi) / 2, (hi - lo) / 2  # (S, 3)
+        self.shapes_of = {}
+        for s, li in enumerate(self.link.tolist()):
+            self.shapes_of.setdefault(li, []).append(s)
+
+    def aabbs(self, shape_poses: np.ndarray, shapes=None):
+        """World AABBs ``lo, hi (..., S, 3)`` (a cover) of the shapes (all, or the indices
+        ``shapes (S,)``) at their link poses ``(..., S, 4, 4)``."""
+        c, R, h = self.obbs(shape_poses, shapes)
+        e = (np.abs(R) @ h[..., None])[..., 0]  # (..., S, 3)
+        return c - e, c + e
+
+    def obbs(self, shape_poses: np.ndarray, shapes=None):
+        """Oriented boxes ``center (..., S, 3)``, ``rot (..., S, 3, 3)``, ``half (..., S, 3)``."""
+        shapes = slice(None) if shapes is None else shapes
+        R, p = shape_poses[..., :3, :3], shape_poses[..., :3, 3]
+        c = (R @ self.center[shapes][..., None])[..., 0] + p  # (..., S, 3)
+        return c, R, np.broadcast_to(self.half[shapes], p.shape)
+
+    def place(self, s: int, pose: np.ndarray) -> fcl.CollisionObject:
+        """Shape s's fcl object moved to the link pose ``(4, 4)``."""
+        obj = self.objects[s]
+        obj.setRotation(pose[:3, :3])
+        obj.setTranslation(pose[:3, 3])
+        return obj
+
+
+def _world_arrays(world: World):
+    with torch.no_grad():
+        R = world.rotations().detach().to("cpu", torch.float64).numpy()  # (B, K, 3, 3)
+        p = world.position.detach().to("cpu", torch.float64).numpy()  # (B, K, 3)
+        s = world.size.detach().to("cpu", torch.float64).numpy()  # (B, K, 3)
+    return world.kind.cpu().numpy(), s, p, R, world.mask.cpu().numpy()
+
+
+def obstacle_aabbs(world: World):
+    """World AABBs ``lo, hi (B, K, 3)`` of all slots (padding: empty boxes, +inf/-inf)."""
+    kind, s, p, R, mask = _world_arrays(world)
+    a = np.abs(R[..., :, 2])  # (B, K, 3) |axis| components
+    r = s[..., 0:1]
+    ext = np.where((kind == ObstacleKind.BOX)[..., None], np.einsum("...ij,...j->...i", np.abs(R), s), r)
+    cyl = s[..., 1:2] * a + r * np.sqrt(np.clip(1 - a * a, 0, 1))
+    ext = np.where((kind == ObstacleKind.CYLINDER)[..., None], cyl, ext)
+    ext = np.where((kind == ObstacleKind.CAPSULE)[..., None], s[..., 1:2] * a + r, ext)
+    lo, hi = p - ext, p + ext
+    for b, k in zip(*np.nonzero(mask & (kind == ObstacleKind.MESH))):
+        v = np.asarray(world.mesh_vertices[b][k], dtype=np.float64) * s[b, k] @ R[b, k].T + p[b, k]
+        lo[b, k], hi[b, k] = v.min(0), v.max(0)
+    lo[~mask], hi[~mask] = np.inf, -np.inf
+    return lo, hi
+
+
+class ObstacleObjects:
+    """fcl objects of a world's slots, made on first use and shared by identical slots."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.kind, self.size, self.pos, self.rot, self.mask = _world_arrays(world)
+        self._cache = {}
+
+    def __call__(self, b: int, k: int) -> fcl.CollisionObject:
+        kd, s, p, R = int(self.kind[b, k]), self.size[b, k], self.pos[b, k], self.rot[b, k]
+        key = (kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))
+        obj = self._cache.get(key)
+        if obj is None:
+            if kd == ObstacleKind.BOX:
+                geom = fcl.Box(*(2 * s))
+            elif kd == ObstacleKind.SPHERE:
+                geom = fcl.Sphere(s[0])
+            elif kd == ObstacleKind.CYLINDER:
+                geom = fcl.Cylinder(s[0], 2 * s[1])
+            elif kd == ObstacleKind.CAPSULE:
+                geom = fcl.Capsule(s[0], 2 * s[1])
+            else:
+                from scipy.spatial import ConvexHull
+
+                v = np.asarray(self.world.mesh_vertices[b][k], dtype=np.float64) * s  # (V, 3)
+                geom = convex(v, ConvexHull(v).simplices)
+            obj = fcl.CollisionObject(geom, fcl.Transform(R, p))
+            self._cache[key] = (obj, geom)
+        return obj[0] if isinstance(obj, tuple) else obj
+
+    def geometry(self, b: int, k: int):
+        """The fcl geometry of slot (b, k) (the identity fcl contacts report)."""
+        self(b, k)
+        kd, s, p, R = int(self.kind[b, k]), self.size[b, k], self.pos[b, k], self.rot[b, k]
+        return self._cache[(kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))][1]
+
+
+def signed_distance(obj_a, obj_b):
+    """``(sd, p_a, p_b, n)``: fcl signed distance, world witness points, and the unit normal
+    along which moving body a increases sd."""
+    res = fcl.DistanceResult()
+    sd = fcl.distance(obj_a, obj_b, fcl.DistanceRequest(**_DIST_REQ), res)
+    pa, pb = np.asarray(res.nearest_points[0]), np.asarray(res.nearest_points[1])
+    d = pa - pb
+    nd = float(np.linalg.norm(d))
+    if nd > 1e-9:
+        n = d / nd if sd >= 0 else -d / nd
+    else:  # touching or degenerate witness points: use the contact normal (points from a to b)
+        cres = fcl.CollisionResult()
+        fcl.collide(obj_a, obj_b, fcl.CollisionRequest(enable_contact=True), cres)
+        if cres.contacts:
+            n = -np.asarray(cres.contacts[0].normal, dtype=np.float64)
+        else:
+            n = obj_a.getTranslation() - obj_b.getTranslation()
+        n = n / max(float(np.linalg.norm(n)), 1e-12)
+    return float(sd), pa, pb, n
+
+
+
+
+def obstacle_obbs(world: World):
+    """Oriented boxes holding each slot: ``center (B, K, 3)``, ``rot (B, K, 3, 3)``, ``half (B, K, 3)``."""
+    kind, s, p, R, mask = _world_arrays(world)
+    r = s[..., 0]
+    half = s.copy()
+    half[kind == ObstacleKind.SPHERE] = np.repeat(r[..., None], 3, -1)[kind == ObstacleKind.SPHERE]
+    for kd, extra in ((ObstacleKind.CYLINDER, 0.0), (ObstacleKind.CAPSULE, 1.0)):
+        sel = kind == kd
+        half[sel] = np.stack([r, r, s[..., 1] + extra * r], -1)[sel]
+    center = p.copy()
+    for b, k in zip(*np.nonzero(mask & (kind == ObstacleKind.MESH))):
+        v = np.asarray(world.mesh_vertices[b][k], dtype=np.float64) * s[b, k]  # (V, 3)
+        lo, hi = v.min(0), v.max(0)
+        center[b, k] = p[b, k] + R[b, k] @ ((lo + hi) / 2)
+        half[b, k] = (hi - lo) / 2
+    return center, R, half
+
+
+def obb_overlap(ca, Ra, ea, cb, Rb, eb, margin: float = 0.0) -> np.ndarray:
+    """``(N,)`` bool: oriented boxes A and B (centers ``(N, 3)``, rotations ``(N, 3, 3)``, half
+    extents ``(N, 3)``) come closer than ``margin`` (a conservative test: the 15 separating axes
+    of Gottschalk et al. with A inflated by ``margin``)."""
+    ea = ea + margin
+    Rm = np.einsum("nji,njk->nik", Ra, Rb)  # (N, 3, 3) B's axes in A's frame
+    A = np.abs(Rm) + 1e-9
+    t = np.einsum("nji,nj->ni", Ra, cb - ca)  # (N, 3) B's center in A's frame
+    sep = (np.abs(t) > ea + np.einsum("nij,nj->ni", A, eb)).any(-1)
+    sep |= (np.abs(np.einsum("ni,nij->nj", t, Rm)) > np.einsum("ni,nij->nj", ea, A) + eb).any(-1)
+    for i in range(3):
+        i1, i2 = (i + 1) % 3, (i + 2) % 3
+        for j in range(3):
+            j1, j2 = (j + 1) % 3, (j + 2) % 3
+            lhs = np.abs(t[:, i2] * Rm[:, i1, j] - t[:, i1] * Rm[:, i2, j])
+            rhs = (ea[:, i1] * A[:, i2, j] + ea[:, i2] * A[:, i1, j]
+                   + eb[:, j1] * A[:, i, j2] + eb[:, j2] * A[:, i, j1])
+            sep |= lhs > rhs
+    return ~sep
+
+
+class SingleStateChecker:
+    """Fast collision test of one configuration: numpy FK and fcl's broadphase managers.
+
+    The world's objects sit in one ``DynamicAABBTreeCollisionManager``, the robot's shapes in
+    another; a query moves the robot shapes, updates their tree and runs fcl's manager-vs-manager
+    collide (C++ broadphase; Python sees only the pairs whose AABBs overlap; a colliding pair
+    counts only if it is in ``pair_ok``). Self pairs are tested explicitly (AABB test, then fcl),
+    so the SRDF's disabled pairs, often in contact, never reach the narrowphase.
+
+    Args:
+        robot: a `torchtraj.robot.Robot`.
+        hulls: its `RobotHulls` (objects are moved by this checker).
+        obstacles: `ObstacleObjects` of a world; ``b`` picks the world.
+        self_pairs: ``(P, 2)`` shape index pairs to check for self-collision.
+        pair_ok: ``(S, K)`` bool, robot shape vs slot pairs to check.
+    """
+
+    def __init__(self, robot, hulls: RobotHulls, obstacles: ObstacleObjects, b: int, self_pairs, pair_ok) -> None:
+        self.robot, self.hulls = robot, hulls
+        self.world_mgr = fcl.DynamicAABBTreeCollisionManager()
+        slots = np.nonzero(obstacles.mask[b])[0].tolist()
+        objs = [obstacles(b, k) for k in slots]
+        # contacts name their bodies by fcl geometry: map geometries back to shapes and slots
+        self._ids = {id(obstacles.geometry(b, k)): ("slot", k) for k in slots}
+        self._ids.update({id(g): ("shape", s) for s, g in enumerate(hulls.geometries)})
+        self.world_mgr.registerObjects(objs)
+        self.world_mgr.setup()
+        self.robot_mgr = fcl.DynamicAABBTreeCollisionManager()
+        self.robot_mgr.registerObjects(hulls.objects)
+        self.robot_mgr.setup()
+        S, K = pair_ok.shape
+        self.ok_pairs = {frozenset((("shape", s), ("slot", k))) for s in range(S) for k in range(K) if pair_ok[s, k]}
+        self.ok_pairs |= {frozenset((("shape", int(a)), ("shape", int(c))))
+                          for a, c in np.asarray(self_pairs).reshape(-1, 2)}
+        self.check_self = len(self_pairs) > 0
+        sp = np.asarray(self_pairs, dtype=np.int64).reshape(-1, 2)
+        self._self_a, self._self_b = sp[:, 0], sp[:, 1]
+        self._second = RobotHulls(robot) if self.check_self else None
+        self._req = fcl.CollisionRequest()
+        self._fk = _numpy_fk(robot)
+
+    def _callback(self, o1, o2, data):
+        if fcl.collide(o1, o2, self._req) == 0:
+            return False
+        res = fcl.CollisionResult()  # a collision: name the bodies through the contact
+        fcl.collide(o1, o2, fcl.CollisionRequest(enable_contact=True), res)
+        c = res.contacts[0] if res.contacts else None
+        pair = frozenset((self._ids.get(id(c.o1)), self._ids.get(id(c.o2)))) if c is not None else None
+        if pair in self.ok_pairs:
+            data["hit"] = tuple(pair)
+            return True
+        return False
+
+    def __call__(self, q: np.ndarray):
+        """None if configuration ``q (n,)`` is collision-free, else the colliding pair of ids."""
+        poses = self._fk(q)  # (L, 4, 4)
+        H = self.hulls
+        for s, li in enumerate(H.link.tolist()):
+            H.place(s, poses[li])
+        if self.check_self:  # explicit pairs: an AABB test first, disabled pairs never reach fcl
+            lo, hi = H.aabbs(poses[H.link])  # (S, 3)
+            a, b = self._self_a, self._self_b
+            for i in np.nonzero(((lo[a] <= hi[b]) & (lo[b] <= hi[a])).all(-1))[0].tolist():
+                if fcl.collide(H.objects[a[i]], self._second.place(b[i], poses[H.link[b[i]]]), self._req) > 0:
+                    return (("shape", int(a[i])), ("shape", int(b[i])))
+        self.robot_mgr.update()
+        data = {"hit": None}
+        self.robot_mgr.collide(self.world_mgr, data, self._callback)
+        return data["hit"]
+
+
+def _numpy_fk(robot):
+    """``q (n,) -> (L, 4, 4)`` link poses in numpy float64, the same tree as `Robot.link_poses`
+    (reads the robot's frame buffers; falls back to `Robot.link_poses` if they are absent)."""
+    need = ("_offset", "_axis", "_hold", "_kind", "_qidx", "_parent", "_perm")
+    if not all(hasattr(robot, a) for a in need):
+        def slow(q):
+            with torch.no_grad():
+                qt = torch.as_tensor(q, dtype=robot.dtype, device=robot.device)
+                return robot.link_poses(qt).to("cpu", torch.float64).numpy()
+        return slow
+    off = robot._offset.detach().cpu().double().numpy()  # (L, 4, 4)
+    axis = robot._axis.detach().cpu().double().numpy()  # (L, 3)
+    hold = robot._hold.detach().cpu().double().numpy()
+    kind, qidx = robot._kind.cpu().numpy(), robot._qidx.cpu().numpy()
+    parent, perm = list(robot._parent), robot._perm.cpu().numpy()
+    K = np.zeros((len(off), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    KK = K @ K
+
+    rev = [i for i in range(len(off)) if kind[i] == 1]
+    offR, offp = off[:, :3, :3], off[:, :3, 3]
+
+    def fk(q):
+        q = np.asarray(q, dtype=np.float64)
+        th = np.where(qidx >= 0, q[np.maximum(qidx, 0)], hold)  # (L,)
+        c, s = np.cos(th), np.sin(th)
+        Rm = np.broadcast_to(np.eye(3), K.shape).copy()  # (L, 3, 3) joint motions
+        Rm[rev] += s[rev, None, None] * K[rev] + (1 - c[rev])[:, None, None] * KK[rev]
+        tm = (th * (kind == 2))[:, None] * axis  # (L, 3)
+        R_loc = offR @ Rm  # (L, 3, 3)
+        p_loc = (offR @ tm[..., None])[..., 0] + offp  # (L, 3)
+        R_w, p_w = [None] * len(off), [None] * len(off)
+        for i, par in enumerate(parent):
+            if par < 0:
+                R_w[i], p_w[i] = R_loc[i], p_loc[i]
+            else:
+                R_w[i], p_w[i] = R_w[par] @ R_loc[i], R_w[par] @ p_loc[i] + p_w[par]
+        out = np.zeros((len(off), 4, 4))
+        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = np.stack(R_w), np.stack(p_w), 1.0
+        return out[perm]
+
+    return fk

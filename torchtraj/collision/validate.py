@@ -1,0 +1,408 @@
+"""The exact validator: the one judge of "collision-free" in torchtraj.
+
+`validate` checks a batch of trajectories against the robot's collision meshes (their convex
+hulls, with python-fcl), independently of any optimizer's collision model:
+
+- joint limits at every waypoint (straight segments between waypoints inside the limit box
+  stay inside it);
+- collisions at the waypoints and at interpolated configurations between them, spaced so that
+  no point of any link moves more than ``resolution`` (default 5 mm) between two checks;
+- self-collision of the robot's `self_collision_pairs` (the SRDF's allowed pairs are excluded),
+  and an optional allowed-collision set (pairs of link or obstacle names, e.g. a scene's ACM).
+
+The spacing bound. Along a segment ``q(s) = q_t + s dq``, a point p of a link moves at speed
+``|sum_j dq_j z_j x (p - o_j)| <= sum_j |dq_j| r_j(s)`` with ``r_j`` the largest distance of a
+link point to joint j's axis (1 for a prismatic joint). With ``r_j <= |J_o,j| + rho_l`` (link
+origin's lever plus the link's vertex radius), evaluated at the segment's ends, and the lever
+growing at most by twice the displacement ``D(s)`` as points move, Gronwall gives
+``D(1) <= A (exp(2 L) - 1) / (2 L)`` with ``A = sum_j |dq_j| r_j`` and ``L = sum_j |dq_j|``, and
+``N = ceil((A + 2 L D(1)) / resolution)`` sub-steps keep every step below ``resolution``.
+Segments are first cut into pieces of at most 0.1 rad of total joint motion ``L``, so that the
+factor ``(exp(2 L) - 1) / (2 L)`` stays below 1.11 and the levers are those of nearby poses.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import fcl
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchtraj.collision.fcl_objects import (
+    ObstacleObjects,
+    RobotHulls,
+    SingleStateChecker,
+    obb_overlap,
+    obstacle_aabbs,
+    obstacle_obbs,
+)
+from torchtraj.collision.world import World
+
+__all__ = ["ValidationResult", "validate", "validate_states", "StateValidator"]
+
+
+@dataclass
+class ValidationResult:
+    """Per-problem verdict of `validate` (B problems).
+
+    Attributes:
+        valid: ``(B,)`` bool: within joint limits and collision-free.
+        in_limits: ``(B,)`` bool: every waypoint within the joint limits.
+        collision_free: ``(B,)`` bool: no collision at any check.
+        first_time: ``(B,)`` long: waypoint t of the segment holding the first colliding check
+            (``T - 1`` for the last waypoint; -1 if none).
+        first_s: ``(B,)`` float64: the first colliding check's time ``t + fraction`` (-1 if none).
+        first_pair: per problem ``(link_name, other_name)`` of the first collision, or None.
+        reason: per problem ``""`` if valid, else what failed first.
+        checks: ``(B,)`` long: configurations checked.
+    """
+
+    valid: Tensor
+    in_limits: Tensor
+    collision_free: Tensor
+    first_time: Tensor
+    first_s: Tensor
+    first_pair: list
+    reason: list
+    checks: Tensor
+
+
+class StateValidator:
+    """Collision checking of single configurations against prepared fcl objects (reuse it).
+
+    Args:
+        robot: a `torchtraj.robot.Robot` with collision geometry.
+        world: a World (batch 1, or B: state i is checked in world i).
+        allowed: optional iterable of name pairs ``(a, b)`` never checked (links or obstacles).
+        self_collision: check the robot's `self_collision_pairs`.
+        check_limits: a configuration outside the joint limits is invalid.
+    """
+
+    def __init__(self, robot, world: World, allowed=None, self_collision: bool = True,
+                 check_limits: bool = True) -> None:
+        if not isinstance(world, World):
+            raise TypeError(f"world: expected a torchtraj.World, received {type(world).__name__}")
+        self.robot, self.world = robot, world
+        self.hulls = RobotHulls(robot)
+        self.obstacles = ObstacleObjects(world)
+        self.olo, self.ohi = obstacle_aabbs(world)  # (B, K, 3)
+        self.obb = obstacle_obbs(world)  # center, rot, half (B, K, ...)
+        self.check_limits = bool(check_limits)
+        allowed = _allowed_set(allowed)
+        names = robot.link_names
+        H = self.hulls
+        # (B, S, K) pairs to check: real slot, not allowed
+        ok = world.mask.cpu().numpy()[:, None, :].repeat(len(H.link), 1)
+        for b, row in enumerate(world.names):
+            for k, ob in enumerate(row):
+                for s, li in enumerate(H.link.tolist()):
+                    if frozenset((names[li], ob)) in allowed:
+                        ok[b, s, k] = False
+        self.pair_ok = ok
+        pairs = []
+        if self_collision:
+            for la, lb in robot.self_collision_pairs.tolist():
+                if frozenset((names[la], names[lb])) in allowed:
+                    continue
+                pairs += [(sa, sb) for sa in H.shapes_of.get(la, []) for sb in H.shapes_of.get(lb, [])]
+        self.self_pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self._second = RobotHulls(robot) if len(pairs) else None  # self pairs place two shapes at once
+        self._single = {}  # world index -> SingleStateChecker, made on first use
+        self._lower = robot.lower.detach().cpu().double().numpy()
+        self._upper = robot.upper.detach().cpu().double().numpy()
+
+    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray):
+        """First collision of each group of configurations.
+
+        Args:
+            poses: ``(M, L, 4, 4)`` link poses (float64).
+            prob: ``(M,)`` world index of each configuration.
+            group: ``(M,)`` non-decreasing group ids (checks stop in a group after its first hit).
+
+        Returns:
+            dict group -> (m, link_index, other) with other = slot k >= 0 or -1 - link_b.
+        """
+        H = self.hulls
+        sp = poses[:, H.link]  # (M, S, 4, 4)
+        lo, hi = H.aabbs(sp)  # (M, S, 3)
+        olo, ohi = self.olo[prob], self.ohi[prob]  # (M, K, 3)
+        cand = ((lo[:, :, None] <= ohi[:, None]) & (olo[:, None] <= hi[:, :, None])).all(-1)  # (M, S, K)
+        cand &= self.pair_ok[prob]
+        m1, s1, k1 = np.nonzero(cand)
+        if len(m1):
+            c, R, h = H.obbs(sp[m1, s1], s1)  # (N, ...)
+            oc, oR, oh = (x[prob[m1], k1] for x in self.obb)
+            keep = obb_overlap(c, R, h, oc, oR, oh)
+            m1, s1, k1 = m1[keep], s1[keep], k1[keep]
+        m2 = s2a = s2b = np.zeros(0, dtype=np.int64)
+        if len(self.self_pairs):
+            pa, pb = self.self_pairs.T
+            m2, i2 = np.nonzero(((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] <= hi[:, pa])).all(-1))  # (M, P) pairs
+            s2a, s2b = pa[i2], pb[i2]
+            if len(m2):
+                keep = obb_overlap(*H.obbs(sp[m2, s2a], s2a), *H.obbs(sp[m2, s2b], s2b))
+                m2, s2a, s2b = m2[keep], s2a[keep], s2b[keep]
+        m = np.concatenate([m1, m2])
+        a = np.concatenate([s1, s2a])
+        o = np.concatenate([k1, -1 - s2b])  # slot k, or -1 - shape_b
+        order = np.lexsort((a, m))
+        hits, last, obj_a = {}, None, None
+        req = fcl.CollisionRequest()
+        for i in order.tolist():
+            mi = int(m[i])
+            g = int(group[mi])
+            if g in hits:
+                continue
+            sa, oi = int(a[i]), int(o[i])
+            if (mi, sa) != last:
+                last, obj_a = (mi, sa), H.place(sa, sp[mi, sa])
+            if oi >= 0:
+                obj_b = self.obstacles(int(prob[mi]), oi)
+            else:
+                sb = -1 - oi
+                obj_b = self._second.place(sb, sp[mi, sb])
+            if fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
+                other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
+                hits[g] = (mi, int(H.link[sa]), other)
+        return hits
+
+    def is_valid(self, q, b: int = 0) -> bool:
+        """Validity of one configuration ``q`` (a sequence of n floats, numpy or tensor) in world
+        ``b``: the fast path for a sampling planner's state validity checker (numpy FK and fcl's
+        broadphase managers, no torch)."""
+        qa = np.asarray(q.detach().cpu() if isinstance(q, Tensor) else q, dtype=np.float64).reshape(-1)
+        if qa.shape[0] != self.robot.n or not np.isfinite(qa).all():
+            raise ValueError(f"q: expected {self.robot.n} finite values, received {qa.tolist()}")
+        if self.check_limits and ((qa < self._lower).any() or (qa > self._upper).any()):
+            return False
+        checker = self._single.get(b)
+        if checker is None:
+            checker = SingleStateChecker(self.robot, self.hulls, self.obstacles, b, self.self_pairs, self.pair_ok[b])
+            self._single[b] = checker
+        return checker(qa) is None
+
+    def __call__(self, q: Tensor) -> Tensor:
+        """``(B,)`` bool validity of configurations ``q (B, n)`` (or ``(n,)``: a 0-dim result);
+        a numpy array is taken in the robot's dtype."""
+        if isinstance(q, np.ndarray):
+            q = torch.as_tensor(q, dtype=self.robot.dtype, device=self.robot.device)
+        q = _check_q(self.robot, q, "q")
+        single = q.dim() == 1
+        if single:
+            return torch.tensor(self.is_valid(q), device=q.device)
+        qb = q.reshape(-1, q.shape[-1])  # (M, n)
+        M = qb.shape[0]
+        Bw = self.world.batch_size
+        if Bw not in (1, M):
+            raise ValueError(f"world: expected batch_size 1 or {M} (q's B), received {Bw}")
+        ok = torch.ones(M, dtype=torch.bool)
+        if self.check_limits:
+            ok &= self.robot.within_limits(qb).cpu()
+        with torch.no_grad():
+            poses = self.robot.link_poses(qb).to("cpu", torch.float64).numpy()  # (M, L, 4, 4)
+        prob = np.zeros(M, dtype=np.int64) if Bw == 1 else np.arange(M)
+        for g in self.collisions(poses, prob, np.arange(M)):
+            ok[g] = False
+        ok = ok.to(q.device)
+        return ok[0] if single else ok
+
+
+def validate_states(robot, world: World, q: Tensor, allowed=None, self_collision: bool = True,
+                    check_limits: bool = True) -> Tensor:
+    """``(B,)`` bool: configurations ``q (B, n)`` within limits and collision-free.
+
+    For many calls against one world (a sampling planner's validity checker) build a
+    `StateValidator` once and call it; this function prepares the fcl objects every time.
+    """
+    return StateValidator(robot, world, allowed, self_collision, check_limits)(q)
+
+
+def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allowed=None,
+             self_collision: bool = True, limit_tol: float = 1e-6,
+             max_checks_per_piece: int = 20000) -> ValidationResult:
+    """Exact check of trajectories: joint limits, collisions between waypoints too, self-collision.
+
+    Args:
+        robot: a `torchtraj.robot.Robot` with collision geometry.
+        world: a World of batch size B (or 1, shared).
+        traj: ``(B, T, n)`` waypoints, linearly interpolated in joint space.
+        resolution: largest motion (m) of any link point between two checks.
+        allowed: optional name pairs ``(a, b)`` never checked (links or obstacles), or a MoveIt
+            allowed-collision matrix ``(entry_names, bool matrix)`` (``MBMProblem.allowed_collision``).
+        self_collision: check the robot's `self_collision_pairs`.
+        limit_tol: slack (rad or m) on the joint limits.
+        max_checks_per_piece: segments are cut into pieces of at most 0.1 rad of total joint
+            motion; a piece that needs more checks is capped and its problem reported invalid.
+
+    Returns:
+        `ValidationResult`.
+    """
+    traj = _check_q(robot, traj, "traj")
+    if traj.dim() != 3:
+        raise ValueError(f"traj: expected shape (B, T, {robot.n}), received {tuple(traj.shape)}")
+    if not float(resolution) > 0:
+        raise ValueError(f"resolution: expected a number > 0 (m), received {resolution}")
+    if not isinstance(world, World):
+        raise TypeError(f"world: expected a torchtraj.World, received {type(world).__name__}")
+    B, T, n = traj.shape
+    if world.batch_size not in (1, B):
+        raise ValueError(f"world: expected batch_size 1 or {B} (traj's B), received {world.batch_size}")
+    checker = StateValidator(robot, world, allowed, self_collision, check_limits=False)
+    q = traj.detach()
+    lim = robot.within_limits(q, tol=limit_tol).cpu()  # (B, T)
+    in_limits = lim.all(1)
+    prob, seg, frac, too_long = _schedule(robot, checker.hulls, q, float(resolution), int(max_checks_per_piece))
+    qd = q.to("cpu", torch.float64)
+    nxt = np.minimum(seg + 1, T - 1)
+    f = torch.as_tensor(frac)[:, None]
+    pi, si, ni = (torch.as_tensor(a) for a in (prob, seg, nxt))
+    qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (M, n)
+    hits = {}
+    chunk = 20000
+    for start in range(0, len(prob), chunk):
+        sl = slice(start, start + chunk)
+        with torch.no_grad():
+            poses = robot.link_poses(qs[sl].to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()
+        pr = prob[sl]
+        keep = np.array([b not in hits for b in pr.tolist()])
+        if not keep.any():
+            continue
+        idx = np.nonzero(keep)[0]
+        wprob = pr[idx] if world.batch_size > 1 else np.zeros(len(idx), dtype=np.int64)
+        for g, (mi, li, other) in checker.collisions(poses[idx], wprob, pr[idx]).items():
+            hits[g] = (start + int(idx[mi]), li, other)
+    names = robot.link_names
+    free = torch.ones(B, dtype=torch.bool)
+    first_time = torch.full((B,), -1, dtype=torch.long)
+    first_s = torch.full((B,), -1.0, dtype=torch.float64)
+    pairs, reasons = [None] * B, [""] * B
+    for b, (m, li, other) in hits.items():
+        free[b] = False
+        first_time[b] = int(seg[m])
+        first_s[b] = float(seg[m] + frac[m])
+        wb = b if world.batch_size > 1 else 0
+        pairs[b] = (names[li], world.names[wb][other] if other >= 0 else names[-1 - other])
+        reasons[b] = f"collision {pairs[b][0]} / {pairs[b][1]} at t = {first_s[b].item():.3f}"
+    for b in range(B):
+        if too_long[b].any():
+            free[b] = False
+            t = int(np.nonzero(too_long[b])[0][0])
+            reasons[b] = reasons[b] or (f"segment {t} needs more than {max_checks_per_piece} checks per piece "
+                                        "(not fully checked)")
+        if not in_limits[b]:
+            t = int((~lim[b]).nonzero()[0])
+            bad = ((q[b, t] < robot.lower - limit_tol) | (q[b, t] > robot.upper + limit_tol)).nonzero()[0]
+            j = int(bad[0])
+            reasons[b] = (f"joint limits: {robot.joint_names[j]} = {q[b, t, j].item():.4f} at waypoint {t} "
+                          f"outside [{robot.lower[j].item():.4f}, {robot.upper[j].item():.4f}]"
+                          + (f"; {reasons[b]}" if reasons[b] else ""))
+    checks = torch.as_tensor(np.bincount(prob, minlength=B), dtype=torch.long)
+    dev = traj.device
+    return ValidationResult((in_limits & free).to(dev), in_limits.to(dev), free.to(dev), first_time.to(dev),
+                            first_s.to(dev), pairs, reasons, checks.to(dev))
+
+
+def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1):
+    """The checks of all problems: ``prob, seg, frac (M,)`` (segment t and fraction s of each
+    check, problems in order, the last waypoint closing each trajectory) and ``too_long
+    (B, T-1)`` (segments whose checks were capped at ``max_checks`` per piece).
+
+    Each segment is cut into pieces of at most ``piece`` rad of total joint motion (so the
+    Gronwall factor of the bound stays near 1), each piece into `_substeps` checks.
+    """
+    B, T, n = q.shape
+    dq = (q[:, 1:] - q[:, :-1]).to("cpu", torch.float64)  # (B, T-1, n)
+    P = np.maximum(np.ceil(dq.abs().sum(-1).numpy() / piece), 1).astype(np.int64)  # (B, T-1) pieces
+    pb, pt = np.nonzero(np.ones((B, max(T - 1, 0)), dtype=bool))
+    reps = P[pb, pt] if len(pb) else np.zeros(0, dtype=np.int64)
+    pb, pt = np.repeat(pb, reps), np.repeat(pt, reps)  # (Np,) piece -> problem, segment
+    first = np.repeat(np.cumsum(reps) - reps, reps)
+    pi = np.arange(len(pb)) - first  # piece index inside its segment
+    Pp = P[pb, pt] if len(pb) else np.zeros(0, dtype=np.int64)
+    qd = q.to("cpu", torch.float64)
+    u0 = torch.as_tensor(pi / np.maximum(Pp, 1))[:, None]
+    u1 = torch.as_tensor((pi + 1) / np.maximum(Pp, 1))[:, None]
+    base, step = qd[torch.as_tensor(pb), torch.as_tensor(pt)], dq[torch.as_tensor(pb), torch.as_tensor(pt)]
+    ends = torch.stack([base + u0 * step, base + u1 * step], 1).to(q.dtype).to(q.device)  # (Np, 2, n)
+    counts, bad = _substeps(robot, hulls, ends, resolution)  # (Np, 1)
+    counts, bad = counts[:, 0], bad[:, 0] | (counts[:, 0] > max_checks)
+    counts = np.minimum(counts, max_checks)
+    too_long = np.zeros((B, max(T - 1, 0)), dtype=bool)
+    too_long[pb[bad], pt[bad]] = True
+    # checks: piece k gives fractions (pi + j / c) / P, j < c; then each problem's last waypoint
+    cb, ct = np.repeat(pb, counts), np.repeat(pt, counts)
+    start = np.repeat(np.cumsum(counts) - counts, counts)
+    j = np.arange(len(cb)) - start
+    cf = (np.repeat(pi, counts) + j / np.repeat(counts, counts)) / np.repeat(Pp, counts)
+    prob = np.concatenate([cb, np.arange(B)])
+    seg = np.concatenate([ct, np.full(B, T - 1)])
+    frac = np.concatenate([cf, np.zeros(B)])
+    order = np.lexsort((frac, seg, prob))
+    return prob[order], seg[order], frac[order], too_long
+
+
+def _substeps(robot, hulls: RobotHulls, q: Tensor, resolution: float):
+    """``(B, T-1)`` number of checks per segment from the lever-arm bound (module doc), and
+    a bool array marking segments whose count is not finite."""
+    B, T, n = q.shape
+    if T < 2:
+        return np.zeros((B, 0), dtype=np.int64), np.zeros((B, 0), dtype=bool)
+    L = robot.num_links
+    rho = np.zeros(L)
+    for s, li in enumerate(hulls.link.tolist()):
+        rho[li] = max(rho[li], float(np.linalg.norm(hulls.vertices[s], axis=1).max()))
+    anc = getattr(robot, "_anc_links", None)  # (L, n) link moved by joint; all True if unknown
+    anc = np.ones((L, n), dtype=bool) if anc is None else anc.cpu().numpy()
+    rev = getattr(robot, "_revolute_q", None)  # (n,); all revolute if unknown (conservative)
+    rev = np.ones(n, dtype=bool) if rev is None else rev.cpu().numpy()
+    with torch.no_grad():
+        J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))[2]  # (BT, L, 3, n)
+    lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
+    lever = (lever_o + rho[None, :, None] * (anc & rev[None])[None]).max(1)  # (BT, n)
+    lever = np.where(rev[None], lever, 1.0).reshape(B, T, n)
+    lev = np.maximum(lever[:, :-1], lever[:, 1:])  # (B, T-1, n)
+    dq = (q[:, 1:] - q[:, :-1]).abs().to("cpu", torch.float64).numpy()  # (B, T-1, n)
+    A = (dq * lev).sum(-1)  # (B, T-1)
+    L1 = dq.sum(-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        growth = np.where(L1 > 1e-12, np.expm1(2 * L1) / np.maximum(2 * L1, 1e-300), 1.0)
+        D = A * growth
+        N = np.ceil((A + 2 * L1 * D) / resolution)
+    bad = ~np.isfinite(N) | (N > 1e9)
+    N = np.where(bad, 1e9, N)
+    return np.maximum(N, 1).astype(np.int64), bad
+
+
+def _allowed_set(allowed):
+    """A set of frozenset name pairs from pairs ``(a, b)`` or a MoveIt ACM ``(entry_names, matrix)``."""
+    out = set()
+    if allowed is None:
+        return out
+    if isinstance(allowed, tuple) and len(allowed) == 2 and isinstance(allowed[1], np.ndarray):
+        names, matrix = list(allowed[0]), np.asarray(allowed[1], dtype=bool)
+        if matrix.shape != (len(names), len(names)):
+            raise ValueError(f"allowed: expected an ({len(names)}, {len(names)}) matrix for {len(names)} "
+                             f"entry names, received shape {matrix.shape}")
+        return {frozenset((names[i], names[j])) for i, j in zip(*np.nonzero(matrix)) if i != j}
+    for i, pair in enumerate(allowed):
+        pair = tuple(pair) if isinstance(pair, (tuple, list, frozenset, set)) else (pair,)
+        if len(pair) != 2 or not all(isinstance(x, str) for x in pair):
+            raise ValueError(f"allowed[{i}]: expected a pair of names (str, str), received {pair!r}")
+        out.add(frozenset(pair))
+    return out
+
+
+def _check_q(robot, q, name: str) -> Tensor:
+    if not isinstance(q, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor (..., {robot.n}), received {type(q).__name__}")
+    if not q.is_floating_point():
+        raise TypeError(f"{name}: expected a floating dtype, received {q.dtype}")
+    if q.dim() == 0 or q.shape[-1] != robot.n:
+        raise ValueError(f"{name}: expected shape (..., {robot.n}), received {tuple(q.shape)}")
+    if not bool(torch.isfinite(q).all()):
+        raise ValueError(f"{name}: expected finite values, received NaN or Inf")
+    if q.dtype != robot.dtype or q.device != robot.device:
+        raise TypeError(f"{name}: expected {robot.dtype} on {robot.device} like the robot, received "
+                        f"{q.dtype} on {q.device} (use robot.to({name}.dtype))")
+    return q

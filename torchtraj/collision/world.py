@@ -1,0 +1,350 @@
+"""World: a batch of obstacle sets held as tensors, so gradients reach poses and sizes.
+
+A `World` holds ``B`` worlds (one per planning problem) of ``K`` obstacle slots each,
+padded: worlds with fewer obstacles have slots with ``mask`` False. Every slot is one
+primitive: a box, a sphere, a cylinder, a capsule or a convex mesh.
+
+Conventions (all tensors batch first):
+
+- ``kind (B, K)`` long, values of `ObstacleKind`.
+- ``size (B, K, 3)``: BOX half extents; SPHERE ``(r, 0, 0)``; CYLINDER and CAPSULE
+  ``(r, half_length, 0)`` with the axis along the local z; MESH a per-axis scale of the
+  object-frame vertices (``(1, 1, 1)`` as loaded).
+- ``position (B, K, 3)`` and ``quaternion (B, K, 4)`` as ``(w, x, y, z)``: the slot's pose
+  in the robot base frame. Quaternions need not be unit: `poses` normalizes them.
+- ``mask (B, K)`` bool: True for a real obstacle.
+- ``names``: ``B`` lists of ``K`` names (``""`` for padding); ``mesh_vertices``: ``B``
+  lists of ``K`` entries, an ``(V, 3)`` numpy array of object-frame convex-hull vertices
+  for MESH slots, else None.
+
+A MoveIt PlanningScene loads with `World.from_planning_scene` (the YAML of the bundled
+MotionBenchMaker scenes; see ``torchtraj.data.mbm``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchtraj.collision.planning_scene import parse_planning_scene
+
+__all__ = ["ObstacleKind", "World", "quaternion_to_matrix"]
+
+
+class ObstacleKind(enum.IntEnum):
+    """Obstacle primitive kinds, the values of ``World.kind``."""
+
+    BOX = 0
+    SPHERE = 1
+    CYLINDER = 2
+    CAPSULE = 3
+    MESH = 4
+
+
+def quaternion_to_matrix(quaternion: Tensor) -> Tensor:
+    """Rotation matrices of (not necessarily unit) quaternions ``(w, x, y, z)``.
+
+    Args:
+        quaternion: ``(..., 4)``.
+
+    Returns:
+        ``(..., 3, 3)``, differentiable; the quaternion is normalized first.
+    """
+    q = quaternion / quaternion.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # (..., 4)
+    w, x, y, z = q.unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]
+    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))  # (..., 3, 3)
+
+
+_KIND_NAMES = {k.name.lower(): k for k in ObstacleKind}
+
+
+@dataclass
+class World:
+    """A batch of ``B`` worlds with ``K`` padded obstacle slots each (see module doc).
+
+    Build one with `World.from_obstacles`, `World.from_planning_scene` or `World.stack`;
+    the constructor checks shapes, dtypes, finiteness and signs and raises ValueError or
+    TypeError naming the field. For gradients with respect to obstacles, give
+    ``position``/``quaternion``/``size`` with ``requires_grad`` (for example
+    ``dataclasses.replace(world, position=p)``).
+    """
+
+    kind: Tensor
+    size: Tensor
+    position: Tensor
+    quaternion: Tensor
+    mask: Tensor
+    names: list = field(default=None)
+    mesh_vertices: list = field(default=None)
+
+    def __post_init__(self) -> None:
+        for name in ("kind", "size", "position", "quaternion", "mask"):
+            if not isinstance(getattr(self, name), Tensor):
+                raise TypeError(f"World.{name}: expected a torch.Tensor, received {type(getattr(self, name)).__name__}")
+        if self.kind.dim() != 2:
+            raise ValueError(f"World.kind: expected shape (B, K), received {tuple(self.kind.shape)}")
+        B, K = self.kind.shape
+        expect = {"size": (B, K, 3), "position": (B, K, 3), "quaternion": (B, K, 4), "mask": (B, K)}
+        for name, shape in expect.items():
+            if tuple(getattr(self, name).shape) != shape:
+                raise ValueError(f"World.{name}: expected shape {shape}, received {tuple(getattr(self, name).shape)}")
+        if self.kind.dtype != torch.long:
+            raise TypeError(f"World.kind: expected dtype torch.int64, received {self.kind.dtype}")
+        if self.mask.dtype != torch.bool:
+            raise TypeError(f"World.mask: expected dtype torch.bool, received {self.mask.dtype}")
+        for name in ("size", "position", "quaternion"):
+            t = getattr(self, name)
+            if not t.is_floating_point():
+                raise TypeError(f"World.{name}: expected a floating dtype, received {t.dtype}")
+            if t.dtype != self.position.dtype or t.device != self.position.device:
+                raise TypeError(f"World.{name}: expected {self.position.dtype} on {self.position.device} like "
+                                f"World.position, received {t.dtype} on {t.device}")
+        if self.names is None:
+            self.names = [[""] * K for _ in range(B)]
+        if self.mesh_vertices is None:
+            self.mesh_vertices = [[None] * K for _ in range(B)]
+        if len(self.names) != B or any(len(n) != K for n in self.names):
+            raise ValueError(f"World.names: expected {B} lists of {K} names")
+        if len(self.mesh_vertices) != B or any(len(v) != K for v in self.mesh_vertices):
+            raise ValueError(f"World.mesh_vertices: expected {B} lists of {K} entries")
+        self._check_values()
+
+    def _check_values(self) -> None:
+        B, K = self.kind.shape
+        if B * K == 0:
+            return
+        with torch.no_grad():
+            m = self.mask
+            bad_kind = m & ((self.kind < 0) | (self.kind > int(ObstacleKind.MESH)))
+            checks = [
+                ("kind", bad_kind, f"one of {[k.name for k in ObstacleKind]} ({[int(k) for k in ObstacleKind]})"),
+                ("position", m & ~torch.isfinite(self.position).all(-1), "finite values"),
+                ("quaternion", m & ~torch.isfinite(self.quaternion).all(-1), "finite values"),
+                ("quaternion", m & (self.quaternion.norm(dim=-1) < 1e-9), "a nonzero quaternion"),
+                ("size", m & ~torch.isfinite(self.size).all(-1), "finite values"),
+                ("size", m & (self.size < 0).any(-1), "sizes >= 0"),
+            ]
+            for name, bad, what in checks:
+                if bool(bad.any()):
+                    b, k = (int(i) for i in bad.nonzero()[0])
+                    value = getattr(self, name)[b, k].tolist()
+                    raise ValueError(f"World.{name}[{b}, {k}] (obstacle {self.names[b][k]!r}): expected "
+                                     f"{what}, received {value}")
+            is_mesh = (m & (self.kind == int(ObstacleKind.MESH))).cpu()
+            for b, k in is_mesh.nonzero().tolist():
+                v = self.mesh_vertices[b][k]
+                if v is None or np.asarray(v).ndim != 2 or np.asarray(v).shape[1] != 3 or len(v) < 4:
+                    raise ValueError(f"World.mesh_vertices[{b}][{k}] (obstacle {self.names[b][k]!r}): expected "
+                                     f"a (V >= 4, 3) array for a MESH slot, received {None if v is None else np.shape(v)}")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_obstacles(cls, obstacles: Sequence[Mapping[str, Any]], dtype: torch.dtype = torch.float32,
+                       device: torch.device | str | None = None) -> "World":
+        """One world (B = 1) from a list of obstacle dicts.
+
+        Each dict: ``kind`` (an `ObstacleKind` or its lower-case name), ``size`` (3 numbers
+        in the World convention; fewer are zero-padded), ``position`` (3,), optional
+        ``quaternion`` (4,) as (w, x, y, z) (identity by default), optional ``name`` and,
+        for meshes, ``vertices`` (V, 3) in the object frame.
+        """
+        K = len(obstacles)
+        kind = torch.zeros(1, K, dtype=torch.long)
+        size = torch.zeros(1, K, 3, dtype=torch.float64)
+        pos = torch.zeros(1, K, 3, dtype=torch.float64)
+        quat = torch.zeros(1, K, 4, dtype=torch.float64)
+        quat[..., 0] = 1.0
+        names, verts = [], []
+        for k, ob in enumerate(obstacles):
+            where = f"obstacles[{k}]"
+            kd = ob.get("kind")
+            if isinstance(kd, str):
+                if kd.lower() not in _KIND_NAMES:
+                    raise ValueError(f"{where}.kind: expected one of {sorted(_KIND_NAMES)}, received {kd!r}")
+                kd = _KIND_NAMES[kd.lower()]
+            try:
+                kd = ObstacleKind(int(kd))
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}.kind: expected one of {sorted(_KIND_NAMES)}, received {kd!r}") from None
+            kind[0, k] = int(kd)
+            s = np.asarray(ob.get("size", (1.0, 1.0, 1.0) if kd == ObstacleKind.MESH else ()), dtype=np.float64).ravel()
+            if s.size > 3 or s.size == 0:
+                raise ValueError(f"{where}.size: expected 1 to 3 numbers, received {s.tolist()}")
+            size[0, k, : s.size] = torch.from_numpy(s)
+            p = np.asarray(ob.get("position", (0.0, 0.0, 0.0)), dtype=np.float64).ravel()
+            if p.size != 3:
+                raise ValueError(f"{where}.position: expected 3 numbers, received {p.tolist()}")
+            pos[0, k] = torch.from_numpy(p)
+            if "quaternion" in ob:
+                qv = np.asarray(ob["quaternion"], dtype=np.float64).ravel()
+                if qv.size != 4:
+                    raise ValueError(f"{where}.quaternion: expected 4 numbers (w, x, y, z), received {qv.tolist()}")
+                quat[0, k] = torch.from_numpy(qv)
+            names.append(str(ob.get("name", f"obstacle{k}")))
+            v = ob.get("vertices")
+            verts.append(None if v is None else np.asarray(v, dtype=np.float64).reshape(-1, 3))
+        return cls(kind.to(device), size.to(dtype=dtype, device=device), pos.to(dtype=dtype, device=device),
+                   quat.to(dtype=dtype, device=device), torch.ones(1, K, dtype=torch.bool, device=device),
+                   [names], [verts])
+
+    @classmethod
+    def empty(cls, batch_size: int = 1, dtype: torch.dtype = torch.float32,
+              device: torch.device | str | None = None) -> "World":
+        """``batch_size`` worlds without obstacles (K = 0)."""
+        B = int(batch_size)
+        z = torch.zeros(B, 0, 3, dtype=dtype, device=device)
+        return cls(torch.zeros(B, 0, dtype=torch.long, device=device), z, z.clone(),
+                   torch.zeros(B, 0, 4, dtype=dtype, device=device),
+                   torch.zeros(B, 0, dtype=torch.bool, device=device))
+
+    @classmethod
+    def from_planning_scene(cls, scene: str | os.PathLike | Mapping[str, Any], dtype: torch.dtype = torch.float32,
+                            device: torch.device | str | None = None) -> "World":
+        """One world (B = 1) from a MoveIt ``moveit_msgs/PlanningScene`` (YAML file or parsed mapping).
+
+        Box dimensions are full side lengths, cylinder dimensions ``[height, radius]``,
+        orientations ``x y z w``; poses are taken in the robot base frame. Each primitive of
+        a collision object becomes one slot named ``"<id>"`` (``"<id>/<i>"`` when the object
+        has several); meshes become MESH slots (their convex hull). See
+        ``torchtraj.collision.planning_scene`` for the parser's details and error messages.
+        """
+        return cls.from_obstacles(parse_planning_scene(scene), dtype=dtype, device=device)
+
+    @classmethod
+    def stack(cls, worlds: Sequence["World"]) -> "World":
+        """Concatenate worlds along the batch, padding every world to the largest K.
+
+        Padded slots have ``mask`` False, kind SPHERE, size 0, identity pose. dtype and
+        device follow the first world. Differentiable with respect to the inputs' tensors.
+        """
+        if len(worlds) == 0:
+            raise ValueError("worlds: expected at least one World, received an empty sequence")
+        for i, w in enumerate(worlds):
+            if not isinstance(w, World):
+                raise TypeError(f"worlds[{i}]: expected a World, received {type(w).__name__}")
+        K = max(w.num_slots for w in worlds)
+        ref = worlds[0]
+        parts = {n: [] for n in ("kind", "size", "position", "quaternion", "mask")}
+        names, verts = [], []
+        for w in worlds:
+            w = w.to(dtype=ref.dtype, device=ref.device)
+            pad = K - w.num_slots
+            B = w.batch_size
+            parts["kind"].append(torch.cat([w.kind, w.kind.new_full((B, pad), int(ObstacleKind.SPHERE))], 1))
+            parts["size"].append(torch.cat([w.size, w.size.new_zeros(B, pad, 3)], 1))
+            parts["position"].append(torch.cat([w.position, w.position.new_zeros(B, pad, 3)], 1))
+            qpad = w.quaternion.new_zeros(B, pad, 4)
+            qpad[..., 0] = 1.0
+            parts["quaternion"].append(torch.cat([w.quaternion, qpad], 1))
+            parts["mask"].append(torch.cat([w.mask, w.mask.new_zeros(B, pad)], 1))
+            names += [list(n) + [""] * pad for n in w.names]
+            verts += [list(v) + [None] * pad for v in w.mesh_vertices]
+        return cls(**{n: torch.cat(p, 0) for n, p in parts.items()}, names=names, mesh_vertices=verts)
+
+    # ------------------------------------------------------------------ access
+    @property
+    def batch_size(self) -> int:
+        """B, the number of worlds."""
+        return self.kind.shape[0]
+
+    @property
+    def num_slots(self) -> int:
+        """K, the number of (padded) obstacle slots per world."""
+        return self.kind.shape[1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.position.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.position.device
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    def rotations(self) -> Tensor:
+        """``(B, K, 3, 3)`` slot rotation matrices (differentiable in ``quaternion``)."""
+        return quaternion_to_matrix(self.quaternion)
+
+    def poses(self) -> Tensor:
+        """``(B, K, 4, 4)`` slot poses in the robot base frame (differentiable)."""
+        B, K = self.kind.shape
+        top = torch.cat([self.rotations(), self.position.unsqueeze(-1)], -1)  # (B, K, 3, 4)
+        bottom = self.position.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(B, K, 1, 4)  # (B, K, 1, 4)
+        return torch.cat([top, bottom], -2)  # (B, K, 4, 4)
+
+    def expand(self, batch_size: int) -> "World":
+        """The same single world repeated ``batch_size`` times (gradients sum over the copies)."""
+        if self.batch_size != 1:
+            raise ValueError(f"World.expand: expected a world with batch_size 1, received {self.batch_size}")
+        B = int(batch_size)
+        if B < 1:
+            raise ValueError(f"batch_size: expected >= 1, received {batch_size}")
+        return World(self.kind.expand(B, -1), self.size.expand(B, -1, -1), self.position.expand(B, -1, -1),
+                     self.quaternion.expand(B, -1, -1), self.mask.expand(B, -1),
+                     [list(self.names[0]) for _ in range(B)], [list(self.mesh_vertices[0]) for _ in range(B)])
+
+    def to(self, *args, **kwargs) -> "World":
+        """A World with float tensors moved/cast like ``Tensor.to``; kind and mask follow the device only."""
+        pos = self.position.to(*args, **kwargs)
+        dev = pos.device
+        return World(self.kind.to(dev), self.size.to(*args, **kwargs), pos, self.quaternion.to(*args, **kwargs),
+                     self.mask.to(dev), self.names, self.mesh_vertices)
+
+    def __getitem__(self, index: int | slice | Sequence[int] | Tensor) -> "World":
+        """Select worlds: an int gives a batch of one; a slice, list or LongTensor/bool mask a sub-batch."""
+        if isinstance(index, int):
+            if not -self.batch_size <= index < self.batch_size:
+                raise IndexError(f"index: expected in [-{self.batch_size}, {self.batch_size}), received {index}")
+            index = [index % self.batch_size]
+        if isinstance(index, slice):
+            rows = list(range(self.batch_size))[index]
+        else:
+            idx = torch.as_tensor(index)
+            if idx.dtype == torch.bool:
+                idx = idx.nonzero().flatten()
+            rows = [int(i) % self.batch_size for i in idx.flatten().tolist()]
+        sel = torch.tensor(rows, dtype=torch.long, device=self.device)
+        return World(self.kind[sel], self.size[sel], self.position[sel], self.quaternion[sel], self.mask[sel],
+                     [list(self.names[i]) for i in rows], [list(self.mesh_vertices[i]) for i in rows])
+
+    def replace(self, **changes: Any) -> "World":
+        """A copy with some fields replaced, e.g. ``world.replace(position=p)`` (checked again)."""
+        return dataclasses.replace(self, **changes)
+
+    def bounding_radius(self) -> Tensor:
+        """``(B, K)`` radius of a sphere around each slot's origin that holds the whole slot."""
+        s = self.size
+        r_box = s.norm(dim=-1)
+        r_sph = s[..., 0]
+        r_cyl = torch.sqrt(s[..., 0] ** 2 + s[..., 1] ** 2)
+        r_cap = s[..., 0] + s[..., 1]
+        r_mesh = torch.zeros_like(r_sph)
+        is_mesh = (self.kind == int(ObstacleKind.MESH)) & self.mask
+        if bool(is_mesh.any()):
+            for b, k in is_mesh.nonzero().tolist():
+                v = torch.as_tensor(np.asarray(self.mesh_vertices[b][k]), dtype=s.dtype, device=s.device)
+                r_mesh[b, k] = (v * s[b, k]).norm(dim=-1).max()
+        kd = self.kind
+        out = torch.where(kd == ObstacleKind.BOX, r_box, r_sph)
+        out = torch.where(kd == ObstacleKind.CYLINDER, r_cyl, out)
+        out = torch.where(kd == ObstacleKind.CAPSULE, r_cap, out)
+        return torch.where(kd == ObstacleKind.MESH, r_mesh, out)  # (B, K)
+
+    def __repr__(self) -> str:
+        counts = self.mask.sum(1).tolist()
+        return f"World(batch_size={self.batch_size}, slots={self.num_slots}, obstacles={counts}, dtype={self.dtype})"
+

@@ -1,0 +1,8 @@
+"""Stage 1, kinematics: URDF/SRDF parsing (pytorch-kinematics), the batched `Robot`, bundled robots.
+
+Imports nothing else of torchtraj.
+"""
+from torchtraj.kinematics import robots
+from torchtraj.kinematics.robot import CollisionShape, Robot
+
+__all__ = ["Robot", "CollisionShape", "robots"]

@@ -1,0 +1,394 @@
+"""`Robot`: batched forward kinematics and point Jacobians of any URDF robot, as an `nn.Module`.
+
+Notation (used in shape comments):
+    B... : any batch shape of `q`        n : movable (planned) joints
+    L    : links (all frames of the tree) P : (link, point) pairs
+
+pytorch-kinematics parses the URDF once; the hot path here is a flat, vectorized tensor program
+over the frame tree (one 4x4 product per frame, all joints' local motions computed at once), and
+the Jacobian of any set of points fixed on links comes from the same FK in one broadcasted cross
+product, `J[:, j] = z_j x (p - o_j)` for revolute and `z_j` for prismatic ancestors j of the link.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from torchtraj.kinematics.urdf import CollisionShape, RobotDescription, parse_srdf, parse_urdf
+
+__all__ = ["Robot", "CollisionShape"]
+
+_KIND = {"fixed": 0, "revolute": 1, "prismatic": 2}
+
+
+class Robot(nn.Module):
+    """A robot from a URDF: batched FK of all links, point Jacobians, limits, collision geometry.
+
+    Build it with `Robot.from_urdf(path, srdf=None)`. All tensors are registered buffers, so
+    `robot.to(torch.float64)` / `robot.to("cuda")` move everything. Inputs must match the robot's
+    dtype and device (a clear `TypeError` otherwise: convert with `robot.to(q.dtype)`).
+
+    Attributes:
+        n: number of planned joints.
+        joint_names: planned joints, in URDF order unless `joint_names=` chose them.
+        link_names: all links, in URDF declaration order; `link_poses` uses this order.
+        lower, upper: (n,) joint limits (±inf for continuous joints).
+        collision_shapes: per link index, a list of `CollisionShape` (link frame).
+        collision_links: indices of links that have collision geometry.
+        disabled_pairs: set of frozenset link-name pairs never checked for self-collision (SRDF).
+        self_collision_pairs: (S, 2) long, link-index pairs that are checked.
+    """
+
+    def __init__(self, desc: RobotDescription, joint_names=None, fixed_positions=None, disabled_pairs=None):
+        super().__init__()
+        self.name = desc.name
+        frames = desc.frames
+        movable = desc.movable
+        if joint_names is None:
+            joint_names = list(movable)
+        else:
+            joint_names = list(joint_names)
+            unknown = [j for j in joint_names if j not in movable]
+            if unknown:
+                raise ValueError(f"joint_names: {unknown} are not movable joints of the urdf; movable joints: {movable}")
+        fixed_positions = dict(fixed_positions or {})
+        for j in fixed_positions:
+            if j not in movable:
+                raise ValueError(f"fixed_positions: {j!r} is not a movable joint; movable joints: {movable}")
+        self.joint_names = joint_names
+        self.n = len(joint_names)
+        if self.n == 0:
+            raise ValueError("the robot has no movable joints to plan for")
+
+        # frames in topological order -> link_names in URDF order via a permutation
+        frame_of_link = {f.child: i for i, f in enumerate(frames)}
+        self.link_names = [name for name in desc.link_order if name in frame_of_link]
+        self._link_index = {name: i for i, name in enumerate(self.link_names)}
+        L = len(frames)
+        parent = [f.parent for f in frames]
+        kind = [_KIND[f.kind] for f in frames]
+        qidx = []  # for each frame: index into q, or -1 (fixed frame or held joint)
+        hold = []  # value for held movable joints
+        for f in frames:
+            if f.kind != "fixed" and f.name in joint_names:
+                qidx.append(joint_names.index(f.name))
+                hold.append(0.0)
+            else:
+                qidx.append(-1)
+                v = float(fixed_positions.get(f.name, 0.0))
+                if f.kind != "fixed" and not (f.lower <= v <= f.upper):
+                    v = min(max(v, f.lower), f.upper) if f.name not in fixed_positions else v
+                hold.append(v if f.kind != "fixed" else 0.0)
+        self._parent = parent
+        self._frame_of_q = [0] * self.n  # frame index of each planned joint
+        for i, k in enumerate(qidx):
+            if k >= 0:
+                self._frame_of_q[k] = i
+        # ancestor mask: frame i is moved by planned joint k
+        anc = np.zeros((L, self.n), dtype=bool)
+        for i in range(L):
+            j = i
+            while j >= 0:
+                if qidx[j] >= 0:
+                    anc[i, qidx[j]] = True
+                j = parent[j]
+        perm = [frame_of_link[name] for name in self.link_names]
+        f64 = torch.float64
+        self.register_buffer("_offset", torch.tensor(np.stack([f.offset for f in frames]), dtype=f64))  # (L, 4, 4)
+        self.register_buffer("_axis", torch.tensor(np.stack([f.axis for f in frames]), dtype=f64))  # (L, 3)
+        self.register_buffer("_hold", torch.tensor(hold, dtype=f64))  # (L,)
+        self.register_buffer("_kind", torch.tensor(kind), persistent=False)  # (L,)
+        self.register_buffer("_qidx", torch.tensor(qidx), persistent=False)  # (L,)
+        self.register_buffer("_perm", torch.tensor(perm), persistent=False)  # (L,) link -> frame
+        self.register_buffer("_anc_links", torch.tensor(anc[perm]), persistent=False)  # (L, n) link_names order
+        self.register_buffer("_fq", torch.tensor(self._frame_of_q), persistent=False)  # (n,) frame of joint
+        rev_q = [kind[self._frame_of_q[k]] == 1 for k in range(self.n)]
+        self.register_buffer("_revolute_q", torch.tensor(rev_q), persistent=False)  # (n,)
+        lo = [frames[self._frame_of_q[k]].lower for k in range(self.n)]
+        hi = [frames[self._frame_of_q[k]].upper for k in range(self.n)]
+        self.register_buffer("lower", torch.tensor(lo, dtype=f64))
+        self.register_buffer("upper", torch.tensor(hi, dtype=f64))
+
+        # collision geometry, in link_names order
+        self.collision_shapes: list[list[CollisionShape]] = [desc.collision.get(name, []) for name in self.link_names]
+        self.collision_links = [i for i, s in enumerate(self.collision_shapes) if s]
+        self.disabled_pairs = set(disabled_pairs) if disabled_pairs is not None else self._adjacent_pairs()
+        pairs = []
+        for a_i, a in enumerate(self.collision_links):
+            for b in self.collision_links[a_i + 1 :]:
+                if frozenset((self.link_names[a], self.link_names[b])) not in self.disabled_pairs:
+                    if not (anc[perm[a]] == anc[perm[b]]).all():  # rigidly attached links cannot collide
+                        pairs.append((a, b))
+        self.self_collision_pairs = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2)
+        # float64 masters of the float buffers: `.to(float32).to(float64)` must not lose precision
+        self._masters = {k: self._buffers[k].clone() for k in ("_offset", "_axis", "_hold", "lower", "upper")}
+        self.to(torch.float32)
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        ref = self._buffers["_offset"]
+        for k, master in self._masters.items():
+            self._buffers[k] = master.to(device=ref.device, dtype=ref.dtype)
+        return self
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_urdf(cls, path, srdf=None, joint_names=None, fixed_positions=None, package_dirs=None, load_geometry=True):
+        """Load a robot from a URDF file (meshes resolved relative to it, `package://` included).
+
+        Args:
+            path: URDF file.
+            srdf: optional SRDF file; its `disable_collisions` pairs are never checked for
+                self-collision. Without one, directly connected links are not checked.
+            joint_names: the joints to plan for, in this order (default: all movable joints in
+                URDF order). Other movable joints are held at `fixed_positions` (default 0).
+            fixed_positions: mapping joint name -> value for joints not planned.
+            package_dirs: mapping package name -> folder for `package://` URIs.
+            load_geometry: load collision meshes (False: kinematics only).
+
+        Returns:
+            a float32 `Robot` on the CPU; use `.to(...)` for other dtypes and devices.
+        """
+        desc = parse_urdf(str(path), package_dirs=package_dirs, load_geometry=load_geometry)
+        disabled = None
+        if srdf is not None:
+            disabled = parse_srdf(str(srdf), [f.child for f in desc.frames])
+        return cls(desc, joint_names=joint_names, fixed_positions=fixed_positions, disabled_pairs=disabled)
+
+    def _adjacent_pairs(self) -> set:
+        """Pairs of collision links connected through one joint (the nearest collision ancestor)."""
+        out = set()
+        frame_of_link = {name: i for i, name in enumerate(self.link_names)}
+        child_frames = self._perm.tolist()
+        link_of_frame = {f: i for i, f in enumerate(child_frames)}
+        has_geom = set(self.collision_links)
+        for li in self.collision_links:
+            f = self._parent[child_frames[li]]
+            while f >= 0 and link_of_frame[f] not in has_geom:
+                f = self._parent[f]
+            if f >= 0:
+                out.add(frozenset((self.link_names[li], self.link_names[link_of_frame[f]])))
+        del frame_of_link
+        return out
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._offset.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self._offset.device
+
+    @property
+    def num_links(self) -> int:
+        return len(self.link_names)
+
+    def link_index(self, name) -> int:
+        """Index of a link in `link_names` (ints pass through, checked)."""
+        if isinstance(name, (int, np.integer)):
+            if not 0 <= int(name) < self.num_links:
+                raise ValueError(f"link index {name} out of range [0, {self.num_links})")
+            return int(name)
+        if name not in self._link_index:
+            raise ValueError(f"link {name!r} is not a link of robot {self.name!r}; links: {self.link_names}")
+        return self._link_index[name]
+
+    def link_indices(self, links) -> torch.Tensor:
+        """A (P,) long tensor of link indices from names or ints."""
+        if isinstance(links, torch.Tensor):
+            if links.dtype not in (torch.int32, torch.int64) or links.dim() != 1:
+                raise TypeError(f"links must be a 1-D integer tensor, got dtype {links.dtype} shape {tuple(links.shape)}")
+            if links.numel() and (int(links.min()) < 0 or int(links.max()) >= self.num_links):
+                raise ValueError(f"links: indices must lie in [0, {self.num_links}), got range [{int(links.min())}, {int(links.max())}]")
+            return links.long()
+        if isinstance(links, (str, int)):
+            links = [links]
+        return torch.tensor([self.link_index(x) for x in links], dtype=torch.long)
+
+    # ------------------------------------------------------------------ checks
+    def check_q(self, q, name: str = "q") -> torch.Tensor:
+        """Validate a configuration tensor `(..., n)`: type, dtype, device, shape, finiteness."""
+        if not isinstance(q, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape (..., {self.n}), got {type(q).__name__}")
+        if not q.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got dtype {q.dtype}")
+        if q.dtype != self.dtype:
+            raise TypeError(
+                f"{name} has dtype {q.dtype} but the robot is {self.dtype}; call robot.to({q.dtype}) "
+                f"or convert {name} with .to({self.dtype})"
+            )
+        if q.device != self.device:
+            raise TypeError(f"{name} is on {q.device} but the robot is on {self.device}; call robot.to({name}.device)")
+        if q.dim() == 0 or q.shape[-1] != self.n:
+            raise ValueError(f"{name} must have shape (..., {self.n}) for joints {self.joint_names}, got {tuple(q.shape)}")
+        if not torch.isfinite(q).all():
+            raise ValueError(f"{name} contains NaN or Inf")
+        return q
+
+    # ------------------------------------------------------------------ kinematics
+    def _local(self, q: torch.Tensor) -> torch.Tensor:
+        """Local transforms of all frames `(..., L, 4, 4)`: joint origin times joint motion."""
+        batch = q.shape[:-1]
+        L = self._offset.shape[0]
+        qidx = self._qidx
+        kind = self._kind
+        theta = torch.where(qidx >= 0, q[..., qidx.clamp(min=0)], self._hold)  # (..., L)
+        ax = self._axis  # (L, 3)
+        rev = (kind == 1).to(q.dtype)  # (L,)
+        pri = (kind == 2).to(q.dtype)
+        th = theta * rev
+        c, s = torch.cos(th), torch.sin(th)  # (..., L)
+        K = torch.zeros(L, 3, 3, dtype=q.dtype, device=q.device)
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -ax[:, 2], ax[:, 1], -ax[:, 0]
+        K = K - K.transpose(-1, -2)  # (L, 3, 3) skew(axis)
+        KK = K @ K
+        R = torch.eye(3, dtype=q.dtype, device=q.device) + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (..., L, 3, 3)
+        t = (theta * pri)[..., None] * ax  # (..., L, 3)
+        motion = torch.cat([R, t[..., None]], dim=-1)  # (..., L, 3, 4)
+        bottom = torch.zeros(*batch, L, 1, 4, dtype=q.dtype, device=q.device)
+        bottom[..., 3] = 1
+        motion = torch.cat([motion, bottom], dim=-2)  # (..., L, 4, 4)
+        return self._offset @ motion
+
+    def _frame_poses(self, q: torch.Tensor) -> torch.Tensor:
+        """World poses of all frames in topological order `(..., L, 4, 4)`."""
+        local = self._local(q)
+        out = []
+        for i, p in enumerate(self._parent):
+            out.append(local[..., i, :, :] if p < 0 else out[p] @ local[..., i, :, :])
+        return torch.stack(out, dim=-3)
+
+    def link_poses(self, q: torch.Tensor) -> torch.Tensor:
+        """World poses of all links.
+
+        Args:
+            q: (..., n) joint positions (robot dtype and device).
+
+        Returns:
+            (..., L, 4, 4) homogeneous transforms in `link_names` order.
+        """
+        q = self.check_q(q)
+        return self._frame_poses(q)[..., self._perm, :, :]
+
+    def _joint_axes(self, frames: torch.Tensor):
+        """World axis z_k and origin o_k of each planned joint `(..., n, 3)` from frame poses."""
+        fq = self._fq
+        Tj = frames[..., fq, :, :]  # (..., n, 4, 4)
+        z = (Tj[..., :3, :3] @ self._axis[fq][..., None])[..., 0]  # (..., n, 3)
+        o = Tj[..., :3, 3]  # (..., n, 3)
+        return z, o
+
+    def joint_frames(self, q: torch.Tensor):
+        """Link poses and the world axis and origin of every planned joint, from one FK.
+
+        With `revolute` and `moved_by`, any point Jacobian follows:
+        `J[:, k] = moved_by[l, k] * (z_k x (p - o_k) if revolute[k] else z_k)`.
+
+        Args:
+            q: (..., n) joint positions.
+
+        Returns:
+            poses (..., L, 4, 4) in `link_names` order, z (..., n, 3), o (..., n, 3).
+        """
+        q = self.check_q(q)
+        frames = self._frame_poses(q)
+        z, o = self._joint_axes(frames)
+        return frames[..., self._perm, :, :], z, o
+
+    @property
+    def revolute(self) -> torch.Tensor:
+        """(n,) bool: planned joint k is revolute (else prismatic)."""
+        return self._revolute_q
+
+    @property
+    def moved_by(self) -> torch.Tensor:
+        """(L, n) bool: link l (`link_names` order) is moved by planned joint k."""
+        return self._anc_links
+
+    def _point_jac(self, z, o, p, links) -> torch.Tensor:
+        """Position Jacobians `(..., P, 3, n)` of world points p `(..., P, 3)` on `links`."""
+        rev = self._revolute_q  # (n,)
+        lever = p[..., :, None, :] - o[..., None, :, :]  # (..., P, n, 3)
+        zz = z[..., None, :, :].expand_as(lever)  # (..., P, n, 3)
+        col = torch.where(rev[:, None], torch.linalg.cross(zz, lever, dim=-1), zz)  # (..., P, n, 3)
+        mask = self._anc_links[links]  # (P, n)
+        col = col * mask[..., None].to(p.dtype)
+        return col.transpose(-1, -2)  # (..., P, 3, n)
+
+    def kinematics(self, q: torch.Tensor, links=None, points=None):
+        """The hot path: link poses, and optionally world points and their Jacobians, from one FK.
+
+        Args:
+            q: (..., n) joint positions.
+            links: (P,) link indices (or names) of the points.
+            points: (P, 3) or (..., P, 3) points in those links' frames.
+
+        Returns:
+            poses (..., L, 4, 4); and if points are given also p_world (..., P, 3) and
+            J (..., P, 3, n).
+        """
+        q = self.check_q(q)
+        frames = self._frame_poses(q)  # (..., L, 4, 4) topological
+        poses = frames[..., self._perm, :, :]  # (..., L, 4, 4)
+        if points is None:
+            return poses
+        links = self.link_indices(links).to(q.device)
+        points = self._check_points(points, links, q)
+        T = poses[..., links, :, :]  # (..., P, 4, 4)
+        p = (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]  # (..., P, 3)
+        z, o = self._joint_axes(frames)
+        return poses, p, self._point_jac(z, o, p, links)
+
+    def _check_points(self, points, links, q) -> torch.Tensor:
+        if not isinstance(points, torch.Tensor):
+            raise TypeError(f"points must be a torch.Tensor of shape (P, 3), got {type(points).__name__}")
+        if points.dtype != q.dtype or points.device != q.device:
+            raise TypeError(f"points must match q's dtype/device ({q.dtype}, {q.device}), got ({points.dtype}, {points.device})")
+        if points.dim() < 2 or points.shape[-1] != 3 or points.shape[-2] != links.shape[0]:
+            raise ValueError(f"points must have shape (P, 3) with P = len(links) = {links.shape[0]}, got {tuple(points.shape)}")
+        return points
+
+    def point_jacobians(self, q: torch.Tensor, links, points: torch.Tensor) -> torch.Tensor:
+        """Position Jacobians of points fixed on links.
+
+        Args:
+            q: (..., n) joint positions.
+            links: (P,) link indices or names.
+            points: (P, 3) (or (..., P, 3)) points in the frames of those links.
+
+        Returns:
+            (..., P, 3, n): d p_world / d q.
+        """
+        return self.kinematics(q, links, points)[2]
+
+    def link_jacobian(self, q: torch.Tensor, link) -> torch.Tensor:
+        """Geometric Jacobian `(..., 6, n)` of a link frame: rows [linear velocity; angular velocity]."""
+        q = self.check_q(q)
+        li = self.link_index(link)
+        frames = self._frame_poses(q)
+        poses = frames[..., self._perm, :, :]
+        z, o = self._joint_axes(frames)
+        p = poses[..., li : li + 1, :3, 3]  # (..., 1, 3)
+        lin = self._point_jac(z, o, p, torch.tensor([li], device=q.device))[..., 0, :, :]  # (..., 3, n)
+        rev = self._revolute_q & self._anc_links[li]  # (n,)
+        ang = (z * rev[:, None].to(q.dtype)).transpose(-1, -2)  # (..., 3, n)
+        return torch.cat([lin, ang], dim=-2)
+
+    def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
+        """(...,) bool: every joint within [lower - tol, upper + tol]."""
+        q = self.check_q(q)
+        return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
+
+    def random_configurations(self, count: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(count, n) uniform samples within the joint limits (continuous joints in [-pi, pi])."""
+        lo = torch.where(torch.isfinite(self.lower), self.lower, torch.full_like(self.lower, -math.pi))
+        hi = torch.where(torch.isfinite(self.upper), self.upper, torch.full_like(self.upper, math.pi))
+        u = torch.rand(count, self.n, generator=generator, dtype=self.dtype).to(self.device)
+        return lo + u * (hi - lo)
+
+    def extra_repr(self) -> str:
+        return f"name={self.name!r}, n={self.n}, links={self.num_links}, dtype={self.dtype}"

@@ -1,0 +1,35 @@
+"""Stage 3, optimization: the `Problem`, its terms, the batched QP layer and TrajOpt's SCO loop.
+
+Imports `torchtraj.kinematics` and `torchtraj.collision` only.
+"""
+from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
+from torchtraj.optim.terms import (
+    Collision,
+    JointAcceleration,
+    JointGoalCost,
+    JointVelocity,
+    PoseGoal,
+    Rows,
+    Term,
+    UserTerm,
+)
+
+__all__ = [
+    # problems and terms
+    "Problem",
+    "PoseTarget",
+    "Term",
+    "Rows",
+    "JointVelocity",
+    "JointAcceleration",
+    "JointGoalCost",
+    "PoseGoal",
+    "Collision",
+    "UserTerm",
+    # the solver
+    "SCOSolver",
+    "SCOSettings",
+    "SCOResult",
+    "Status",
+]
