@@ -18,7 +18,7 @@ Conventions (all tensors batch first):
   for MESH slots, else None.
 
 A MoveIt PlanningScene loads with `World.from_planning_scene` (the YAML of the bundled
-MotionBenchMaker scenes; see ``torchtraj.data.mbm``).
+MotionBenchMaker scenes; see ``torchtraj.collision.planning_scene``).
 """
 from __future__ import annotations
 
@@ -68,6 +68,36 @@ def quaternion_to_matrix(quaternion: Tensor) -> Tensor:
 
 
 _KIND_NAMES = {k.name.lower(): k for k in ObstacleKind}
+_OBSTACLE_KEYS = {"kind", "size", "position", "quaternion", "name", "vertices"}
+# how many numbers `size` holds for each kind (see the module doc)
+_SIZE_COUNTS = {ObstacleKind.BOX: (3,), ObstacleKind.SPHERE: (1,), ObstacleKind.CYLINDER: (2,),
+                ObstacleKind.CAPSULE: (2,), ObstacleKind.MESH: (1, 3)}
+
+
+def _obstacle_kind(value: Any, where: str) -> ObstacleKind:
+    """The `ObstacleKind` of a name, an int value or an ObstacleKind; a ValueError naming `where` otherwise."""
+    expected = f"one of {sorted(_KIND_NAMES)} or their values {[int(k) for k in ObstacleKind]}"
+    if isinstance(value, str):
+        if value.lower() in _KIND_NAMES:
+            return _KIND_NAMES[value.lower()]
+    elif isinstance(value, (int, np.integer)) and not isinstance(value, bool) and int(value) in set(map(int, ObstacleKind)):
+        return ObstacleKind(int(value))
+    raise ValueError(f"{where}: expected {expected}, received {value!r}")
+
+
+def _numbers(value: Any, where: str, counts: tuple[int, ...], what: str = "") -> np.ndarray:
+    """A finite float64 vector of one of the allowed lengths, or a ValueError naming `where`."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.ndim > 1 or (arr.ndim == 1 and arr.size not in counts) or (arr.ndim == 0 and 1 not in counts):
+        expect = " or ".join(map(str, counts))
+        raise ValueError(f"{where}: expected {expect} numbers{' for a ' + what if what else ''}, received {value!r}")
+    arr = arr.reshape(-1)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{where}: expected finite numbers, received {value!r}")
+    return arr
 
 
 @dataclass
@@ -104,7 +134,7 @@ class World:
             raise TypeError(f"World.kind: expected dtype torch.int64, received {self.kind.dtype}")
         if self.mask.dtype != torch.bool:
             raise TypeError(f"World.mask: expected dtype torch.bool, received {self.mask.dtype}")
-        for name in ("size", "position", "quaternion"):
+        for name in ("position", "size", "quaternion"):  # position first: the others must match it
             t = getattr(self, name)
             if not t.is_floating_point():
                 raise TypeError(f"World.{name}: expected a floating dtype, received {t.dtype}")
@@ -155,11 +185,16 @@ class World:
                        device: torch.device | str | None = None) -> "World":
         """One world (B = 1) from a list of obstacle dicts.
 
-        Each dict: ``kind`` (an `ObstacleKind` or its lower-case name), ``size`` (3 numbers
-        in the World convention; fewer are zero-padded), ``position`` (3,), optional
-        ``quaternion`` (4,) as (w, x, y, z) (identity by default), optional ``name`` and,
-        for meshes, ``vertices`` (V, 3) in the object frame.
+        Each dict: ``kind`` (an `ObstacleKind`, its int value or its lower-case name),
+        ``size`` in the World convention with exactly the numbers the kind has (BOX 3 half
+        extents; SPHERE 1 radius; CYLINDER and CAPSULE 2: radius, half length; MESH 1 or 3
+        scale factors, default 1), ``position`` (3,), optional ``quaternion`` (4,) as
+        (w, x, y, z) (identity by default), optional ``name`` and, for meshes, ``vertices``
+        (V >= 4, 3) in the object frame. Other keys are refused (a misspelt key would
+        otherwise be ignored).
         """
+        if isinstance(obstacles, (Mapping, str, bytes)) or not isinstance(obstacles, Sequence):
+            raise TypeError(f"obstacles: expected a list of obstacle dicts, received {type(obstacles).__name__}")
         K = len(obstacles)
         kind = torch.zeros(1, K, dtype=torch.long)
         size = torch.zeros(1, K, 3, dtype=torch.float64)
@@ -169,32 +204,37 @@ class World:
         names, verts = [], []
         for k, ob in enumerate(obstacles):
             where = f"obstacles[{k}]"
-            kd = ob.get("kind")
-            if isinstance(kd, str):
-                if kd.lower() not in _KIND_NAMES:
-                    raise ValueError(f"{where}.kind: expected one of {sorted(_KIND_NAMES)}, received {kd!r}")
-                kd = _KIND_NAMES[kd.lower()]
-            try:
-                kd = ObstacleKind(int(kd))
-            except (TypeError, ValueError):
-                raise ValueError(f"{where}.kind: expected one of {sorted(_KIND_NAMES)}, received {kd!r}") from None
+            if not isinstance(ob, Mapping):
+                raise TypeError(f"{where}: expected a dict with kind, size, position, received {type(ob).__name__} {ob!r}")
+            unknown = sorted(set(map(str, ob)) - _OBSTACLE_KEYS)
+            if unknown:
+                raise ValueError(f"{where}: unknown keys {unknown}; expected some of {sorted(_OBSTACLE_KEYS)}")
+            kd = _obstacle_kind(ob.get("kind"), f"{where}.kind")
             kind[0, k] = int(kd)
-            s = np.asarray(ob.get("size", (1.0, 1.0, 1.0) if kd == ObstacleKind.MESH else ()), dtype=np.float64).ravel()
-            if s.size > 3 or s.size == 0:
-                raise ValueError(f"{where}.size: expected 1 to 3 numbers, received {s.tolist()}")
+            counts = _SIZE_COUNTS[kd]
+            default = (1.0,) if kd == ObstacleKind.MESH else None
+            if "size" not in ob and default is None:
+                raise ValueError(f"{where}.size: expected {' or '.join(map(str, counts))} numbers for a "
+                                 f"{kd.name.lower()}, received nothing")
+            s = _numbers(ob.get("size", default), f"{where}.size", counts, kd.name.lower())
+            if kd == ObstacleKind.MESH and s.size == 1:
+                s = np.repeat(s, 3)
             size[0, k, : s.size] = torch.from_numpy(s)
-            p = np.asarray(ob.get("position", (0.0, 0.0, 0.0)), dtype=np.float64).ravel()
-            if p.size != 3:
-                raise ValueError(f"{where}.position: expected 3 numbers, received {p.tolist()}")
-            pos[0, k] = torch.from_numpy(p)
+            pos[0, k] = torch.from_numpy(_numbers(ob.get("position", (0.0, 0.0, 0.0)), f"{where}.position", (3,)))
             if "quaternion" in ob:
-                qv = np.asarray(ob["quaternion"], dtype=np.float64).ravel()
-                if qv.size != 4:
-                    raise ValueError(f"{where}.quaternion: expected 4 numbers (w, x, y, z), received {qv.tolist()}")
-                quat[0, k] = torch.from_numpy(qv)
+                quat[0, k] = torch.from_numpy(_numbers(ob["quaternion"], f"{where}.quaternion", (4,), "(w, x, y, z)"))
             names.append(str(ob.get("name", f"obstacle{k}")))
             v = ob.get("vertices")
-            verts.append(None if v is None else np.asarray(v, dtype=np.float64).reshape(-1, 3))
+            if v is not None:
+                try:
+                    v = np.asarray(v, dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"{where}.vertices: expected a (V, 3) array of numbers, received {v!r}") from None
+                if v.ndim != 2 or v.shape[1] != 3:
+                    raise ValueError(f"{where}.vertices: expected a (V, 3) array, received shape {v.shape}")
+                if kd != ObstacleKind.MESH:
+                    raise ValueError(f"{where}.vertices: only a mesh has vertices, this obstacle is a {kd.name.lower()}")
+            verts.append(v)
         return cls(kind.to(device), size.to(dtype=dtype, device=device), pos.to(dtype=dtype, device=device),
                    quat.to(dtype=dtype, device=device), torch.ones(1, K, dtype=torch.bool, device=device),
                    [names], [verts])
@@ -203,6 +243,8 @@ class World:
     def empty(cls, batch_size: int = 1, dtype: torch.dtype = torch.float32,
               device: torch.device | str | None = None) -> "World":
         """``batch_size`` worlds without obstacles (K = 0)."""
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 0:
+            raise ValueError(f"batch_size: expected an int >= 0, received {batch_size!r}")
         B = int(batch_size)
         z = torch.zeros(B, 0, 3, dtype=dtype, device=device)
         return cls(torch.zeros(B, 0, dtype=torch.long, device=device), z, z.clone(),
