@@ -12,7 +12,7 @@
    env at 8 and 32 sub-environments (one planner call per step), and of Gymnasium's
    `SyncVectorEnv` of 8 single envs (a loop: one planner call per sub-environment).
 
-Output: ``benchmarks/results/envs.json``. Run: ``python benchmarks/envs.py`` (about 5-10 min on
+Output: ``benchmarks/results/envs.json``. Run: ``python -m benchmarks.envs`` (about 5-10 min on
 2 busy cores; ``--quick``: a smoke run, written to the temp folder; ``--parts throughput``: redo
 one part, keep the other from the JSON).
 """
@@ -21,22 +21,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import sys
-import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-# run as a script, this file's folder comes first on sys.path and its name would hide the `envs` package
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != HERE]
+import gymnasium
+import numpy as np
+import torch
 
-import gymnasium  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-import envs  # noqa: E402  (registers the ids)
-from torchtraj.data.mbm import load_mbm_problems  # noqa: E402
-from torchtraj.kinematics.robots import panda  # noqa: E402
+import envs  # registers the ids
+from benchmarks._common import add_common_args, machine_info, output_path, write_json
+from torchtraj import robots
+from torchtraj.data import load_mbm_problems
 
 REACH, PENDULUM = envs.ENV_IDS
 
@@ -109,23 +103,19 @@ def main():
     ap.add_argument("--calls", type=int, default=6, help="timed vector steps per throughput case")
     ap.add_argument("--parts", nargs="+", choices=["warm", "throughput"], default=["warm", "throughput"],
                     help="what to measure (the other part is kept from an existing --out file)")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "envs.json"))
+    add_common_args(ap, default_out="benchmarks/results/envs.json")
     args = ap.parse_args()
     if args.quick:  # a smoke run: never overwrites the measured results
         args.episodes, args.steps, args.calls, args.problems = 1, 3, 1, 4
-        if args.out == ap.get_default("out"):
-            args.out = os.path.join(tempfile.gettempdir(), "torchtraj_envs_quick.json")
+    args.out = output_path(args)
     torch.set_num_threads(1)
-    robot = panda().to(torch.float64)
+    robot = robots.panda().to(torch.float64)
     problems = load_mbm_problems(args.family, joint_names=robot.joint_names, dtype=torch.float64)[: args.problems]
     reach_kw = {"robot": robot, "problems": problems}
     pol_seek = lambda o, rng, sp: seek(o)  # noqa: E731
     pol_rand = lambda o, rng, sp: rng.uniform(sp.low, sp.high).astype(np.float32)  # noqa: E731
     pol_zero = lambda o, rng, sp: np.zeros(sp.shape, np.float32)  # noqa: E731
-    result = {"machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                          "load_average": os.getloadavg(), "python": platform.python_version(),
-                          "torch": torch.__version__},
+    result = {"machine": machine_info(),
               "setup": {"family": args.family, "problems": len(problems), "episodes": args.episodes,
                         "steps": args.steps, "reach": "n_steps=8, n_exec=3, collision=fcl",
                         "pendulum": "horizon=25, n_exec=2, mpc_iters=10"}}
@@ -161,9 +151,7 @@ def main():
     if "throughput" in args.parts:
         result["throughput"].pop("reach", None)
     result["seconds"] = time.perf_counter() - t_all
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    write_json(result, args.out)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 import torch
 from torch import Tensor
 
@@ -92,18 +93,6 @@ def _ee(robot, q: Tensor) -> Tensor:
     return robot.link_poses(q)[:, robot.link_index(EE_LINK), :3, 3]  # (B, 3)
 
 
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Quaternion products (w, x, y, z), a (4,) times b (K, 4)."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b.T
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
-
-
 def perturb_world(world: World, rng: np.random.Generator, config: ReachConfig) -> World:
     """MotionBenchMaker's idea on a nominal scene (B = 1): the whole scene moves rigidly (a shift in
     x, y and a yaw about the scene's centroid), and each small object (bounding radius below
@@ -115,11 +104,11 @@ def perturb_world(world: World, rng: np.random.Generator, config: ReachConfig) -
     shift = np.concatenate([rng.uniform(-config.scene_shift, config.scene_shift, 2), [0.0]])
     obj = np.concatenate([rng.uniform(-config.object_shift, config.object_shift, (len(pos), 2)),
                           np.zeros((len(pos), 1))], 1) * small[:, None]  # (K, 3)
-    c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    turn = Rotation.from_euler("z", yaw)
     center = pos.mean(0, keepdims=True) if len(pos) else np.zeros((1, 3))
-    new_pos = (pos - center) @ rot.T + center + shift + obj
-    new_quat = _qmul(_yaw_quat(yaw), quat) if len(pos) else quat
+    new_pos = turn.apply(pos - center) + center + shift + obj if len(pos) else pos
+    # World quaternions are (w, x, y, z), scipy's (x, y, z, w)
+    new_quat = np.roll((turn * Rotation.from_quat(np.roll(quat, -1, axis=1))).as_quat(), 1, axis=1) if len(pos) else quat
     like = world.position
     return world.replace(position=torch.as_tensor(new_pos, dtype=like.dtype, device=like.device)[None],
                          quaternion=torch.as_tensor(new_quat, dtype=like.dtype, device=like.device)[None])
