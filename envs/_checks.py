@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -36,17 +38,55 @@ def check_render_mode(render_mode, modes) -> None:
         raise ValueError(f"render_mode: expected None or one of {list(modes)}, got {render_mode!r}")
 
 
+def check_int(name: str, value, low: int, high: int | None = None, what: str = "") -> int:
+    """``value`` as an int in ``[low, high]``, or a TypeError (not an int) / ValueError (out of range) naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected an int >= {low}{what}, got {value!r}")
+    if value < low or (high is not None and value > high):
+        bound = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name}: expected an int {bound}{what}, got {value!r}")
+    return int(value)
+
+
+def check_number(name: str, value, low: float = 0.0, strict: bool = True) -> float:
+    """``value`` as a finite float ``> low`` (``>= low`` when not strict), or an error naming it."""
+    sign = ">" if strict else ">="
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a finite number {sign} {low}, got {value!r}") from None
+    if not math.isfinite(x) or (x <= low if strict else x < low):
+        raise ValueError(f"{name}: expected a finite number {sign} {low}, got {value!r}")
+    return x
+
+
+def check_bool(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected a bool, got {value!r}")
+    return bool(value)
+
+
 def vector_seeds(seed, num_envs: int) -> list:
     """Per sub-environment seeds, as `gymnasium.vector.SyncVectorEnv` gives them: an int s -> s, s+1, ...;
     a list is taken as is; None -> None for each."""
     if seed is None:
         return [None] * num_envs
-    if isinstance(seed, (int, np.integer)):
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
         return [int(seed) + i for i in range(num_envs)]
+    if isinstance(seed, (str, bytes)) or not hasattr(seed, "__len__"):
+        raise TypeError(f"seed: expected an int, None or {num_envs} seeds, received {seed!r}")
     seeds = list(seed)
     if len(seeds) != num_envs:
         raise ValueError(f"seed: expected an int, None or {num_envs} seeds, received {len(seeds)}")
+    for i, s in enumerate(seeds):
+        if s is not None and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0):
+            raise TypeError(f"seed[{i}]: expected a non-negative int or None, received {s!r}")
     return seeds
+
+
+def vector_reset_seed(seed):
+    """The seed to hand to `gymnasium.vector.VectorEnv.reset` (which takes an int only)."""
+    return seed if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) else None
 
 
 def new_rng(seed) -> np.random.Generator:

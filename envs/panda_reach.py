@@ -84,12 +84,13 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from envs._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
+from envs._checks import (check_action, check_int, check_number, check_render_mode, new_rng, reset_mask,
+                          vector_reset_seed, vector_seeds)
 from envs._render import draw_reach, new_figure
 from envs.reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
-from torchtraj import Planner, World, make_collision_model
-from torchtraj.data import load_mbm_problems
-from torchtraj import robots
+from torchtraj import Planner, Robot, World, make_collision_model, robots
+from torchtraj.collision import COLLISION_BACKENDS
+from torchtraj.data import MBMProblem, load_mbm_problems
 
 __all__ = ["PandaReachEnv", "PandaReachVectorEnv"]
 
@@ -99,11 +100,22 @@ def _build(families, problems, robot, collision, n_steps, n_exec, max_delta, d_s
     """(config, robot, problems, collision model, planner) shared by the single and the vector env."""
     config = ReachConfig(n_steps=n_steps, n_exec=n_exec, max_delta=max_delta, warm_start=warm_start,
                          max_obstacles=max_obstacles)
+    if robot is not None and not isinstance(robot, Robot):
+        raise TypeError(f"robot: expected a torchtraj.Robot (the Panda) or None, received {type(robot).__name__}")
+    check_number("d_safe", d_safe, 0.0, strict=False)
+    check_number("validate_resolution", validate_resolution)
     robot = robots.panda().to(torch.float64) if robot is None else robot
     if problems is None:
         problems = load_mbm_problems(families, joint_names=robot.joint_names, dtype=torch.float64)
     if len(problems) == 0:
         raise ValueError("problems: expected at least one MBMProblem, received none")
+    for i, p in enumerate(problems):
+        if not isinstance(p, MBMProblem):
+            raise TypeError(f"problems[{i}]: expected an MBMProblem (torchtraj.data.load_mbm_problems), "
+                            f"received {type(p).__name__}")
+    if isinstance(collision, str) and collision not in COLLISION_BACKENDS:
+        raise ValueError(f"collision: expected one of {sorted(COLLISION_BACKENDS)} or a CollisionModel, "
+                         f"received {collision!r}")
     model = make_collision_model(robot, collision) if isinstance(collision, str) else collision
     planner = Planner(robot, n_steps=n_steps, collision=model, d_safe=d_safe, backward="none",
                       validate_resolution=validate_resolution)
@@ -189,6 +201,7 @@ class PandaReachVectorEnv(VectorEnv):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
         check_render_mode(render_mode, self.metadata["render_modes"])
+        check_int("num_envs", num_envs, 1)
         self.num_envs, self.max_episode_steps, self.render_mode = num_envs, max_episode_steps, render_mode
         self.config, self.robot, self.problems, self.collision, self.planner = _build(
             families, problems, robot, collision, n_steps, n_exec, max_delta, d_safe, warm_start,
@@ -239,11 +252,12 @@ class PandaReachVectorEnv(VectorEnv):
         return obs, reward, term, trunc, infos
 
     def reset(self, *, seed=None, options: dict | None = None):
-        super().reset(seed=seed)
+        seeds = vector_seeds(seed, self.num_envs)  # checked before anything changes
+        super().reset(seed=vector_reset_seed(seed))
         mask = reset_mask(options, self.num_envs)
         if self._states[0] is None and not mask.all():
             raise ResetNeeded("reset: the first reset must reset every sub-environment")
-        for i, s in enumerate(vector_seeds(seed, self.num_envs)):
+        for i, s in enumerate(seeds):
             if mask[i]:
                 if s is not None or self._states[i] is None:
                     self._rngs[i] = new_rng(s)

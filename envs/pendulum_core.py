@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from envs._checks import Timing
+from envs._checks import Timing, check_bool, check_int, check_number
 from torchtraj.control import ILQR, FunctionCost, ILQRSettings, Pendulum, SolverStatus
 
 __all__ = ["PendulumConfig", "PendulumState", "mpc_step", "sample_start", "observe", "weights",
@@ -44,10 +44,17 @@ class PendulumConfig:
     warm_start: bool = True
 
     def __post_init__(self):
-        if not 1 <= self.n_exec <= self.horizon:
-            raise ValueError(f"n_exec: expected an int in [1, horizon = {self.horizon}], got {self.n_exec!r}")
-        if not self.max_torque > 0:
+        check_int("horizon", self.horizon, 1)
+        check_int("n_exec", self.n_exec, 1, self.horizon, what=f" (horizon = {self.horizon})")
+        check_int("mpc_iters", self.mpc_iters, 1)
+        if not self.max_torque > 0:  # NaN fails here too
             raise ValueError(f"max_torque: expected > 0, got {self.max_torque!r}")
+        check_number("max_torque", self.max_torque)
+        for name in ("k", "dt", "max_speed"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"{name}: expected a finite number, got {getattr(self, name)!r}")
+        check_number("dt", self.dt)
+        check_bool("warm_start", self.warm_start)
 
 
 @dataclass

@@ -61,7 +61,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from envs._checks import check_action, check_render_mode, new_rng, reset_mask, vector_seeds
+from envs._checks import check_action, check_int, check_render_mode, new_rng, reset_mask, vector_reset_seed, vector_seeds
 from envs._render import draw_pendulum, new_figure
 from envs.pendulum_core import PendulumConfig, PendulumState, mpc_step, observe, sample_start, status_name
 from torchtraj.control import Pendulum, rollout
@@ -141,6 +141,7 @@ class PendulumMPCVectorEnv(VectorEnv):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
         check_render_mode(render_mode, self.metadata["render_modes"])
+        check_int("num_envs", num_envs, 1)
         self.num_envs, self.max_episode_steps, self.render_mode = num_envs, max_episode_steps, render_mode
         self.config = PendulumConfig(horizon=horizon, n_exec=n_exec, mpc_iters=mpc_iters, warm_start=warm_start,
                                      k=k, max_torque=max_torque)
@@ -183,11 +184,12 @@ class PendulumMPCVectorEnv(VectorEnv):
         return obs, reward, np.zeros(N, dtype=bool), trunc, infos
 
     def reset(self, *, seed=None, options: dict | None = None):
-        super().reset(seed=seed)
+        seeds = vector_seeds(seed, self.num_envs)  # checked before anything changes
+        super().reset(seed=vector_reset_seed(seed))
         mask = reset_mask(options, self.num_envs)
         if self._states[0] is None and not mask.all():
             raise ResetNeeded("reset: the first reset must reset every sub-environment")
-        for i, s in enumerate(vector_seeds(seed, self.num_envs)):
+        for i, s in enumerate(seeds):
             if mask[i]:
                 if s is not None or self._states[i] is None:
                     self._rngs[i] = new_rng(s)

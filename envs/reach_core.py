@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 import torch
 from torch import Tensor
 
-from envs._checks import Timing
+from envs._checks import Timing, check_bool, check_int, check_number
 from torchtraj import Planner, Status, World, validate_states
 from torchtraj.data import MBMProblem
 
@@ -54,12 +54,13 @@ class ReachConfig:
     warm_start: bool = True
 
     def __post_init__(self):
-        if not 3 <= self.n_steps:
-            raise ValueError(f"n_steps: expected an int >= 3, got {self.n_steps!r}")
-        if not 1 <= self.n_exec <= self.n_steps - 1:
-            raise ValueError(f"n_exec: expected an int in [1, n_steps - 1 = {self.n_steps - 1}], got {self.n_exec!r}")
-        if not self.max_delta > 0:
+        check_int("n_steps", self.n_steps, 3)
+        check_int("n_exec", self.n_exec, 1, self.n_steps - 1, what=f" (n_steps - 1 = {self.n_steps - 1})")
+        if not self.max_delta > 0:  # NaN fails here too
             raise ValueError(f"max_delta: expected > 0 (rad), got {self.max_delta!r}")
+        check_number("max_delta", self.max_delta)
+        check_int("max_obstacles", self.max_obstacles, 0)
+        check_bool("warm_start", self.warm_start)
 
 
 @dataclass
