@@ -15,10 +15,13 @@ from torchtraj.collision.shapes import (
     sd_capsule,
     sd_convex,
     sd_cylinder,
+    sd_of_kind,
     sd_primitive,
     sd_segment,
     sd_sphere,
+    segment_closest_to_origin,
 )
+from torchtraj.collision.sphere_self import self_pair_floor
 from torchtraj.collision.sphere_fit import fit_hull_spheres, fit_link_spheres
 from torchtraj.collision.world import ObstacleKind, World
 from torchtraj.data import load_mbm_problems, stack_problems
@@ -342,3 +345,250 @@ def test_rows_on_cuda_match_cpu(model64, mbm64):
     gpu = m.rows(traj.cuda(), world.to("cuda"), 0.05).sort()
     model64.robot.to("cpu")
     assert gpu.sd.device.type == "cuda" and torch.allclose(gpu.sd.cpu(), cpu.sd, atol=1e-9)
+
+
+# ---------------------------------------------------------------------- vectorized kernels vs plain references
+def _per_kind(p, kind, size, planes=None):
+    """sd_primitive the plain way: one formula per kind, by a Python loop over the points' kinds."""
+    sd, n = torch.zeros(p.shape[:-1], dtype=p.dtype), torch.zeros(p.shape, dtype=p.dtype)
+    for k in torch.unique(kind).tolist():
+        i = kind == k
+        s_k, n_k = sd_of_kind(k, p[i], size[i], None if planes is None else planes[i])
+        sd[i], n[i] = s_k, n_k
+    return sd, n
+
+
+def _sequential_segment(a, b, kind, size, planes, iterations):
+    """sd_segment's bisection one step at a time (the definition `_dyadic_search` must reproduce)."""
+    d = b - a
+    lo, hi = torch.zeros(a.shape[0], dtype=a.dtype), torch.ones(a.shape[0], dtype=a.dtype)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        _, n = _per_kind(a + mid[:, None] * d, kind, size, planes)
+        up = (n * d).sum(-1) > 0
+        hi, lo = torch.where(up, mid, hi), torch.where(up, lo, mid)
+    s = 0.5 * (lo + hi)
+    cand = torch.stack([torch.zeros_like(s), s, torch.ones_like(s)], -1)
+    sdc = torch.stack([_per_kind(a + cand[:, j, None] * d, kind, size, planes)[0] for j in range(3)], -1)
+    return torch.gather(cand, -1, sdc.argmin(-1, keepdim=True)).squeeze(-1)
+
+
+def _mixed_points(count, seed, dtype=F64):
+    g = torch.Generator().manual_seed(seed)
+    p = (torch.rand(count, 3, generator=g, dtype=dtype) - 0.5) * 4
+    e = (torch.rand(count, 3, generator=g, dtype=dtype) - 0.5) * 4
+    kind = torch.randint(0, 5, (count,), generator=g)
+    size = torch.rand(count, 3, generator=g, dtype=dtype) + 0.2
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * [1.0, 0.5, 0.7]
+    pl = torch.tensor(hull_planes(cube), dtype=dtype)
+    planes = torch.zeros(count, pl.shape[0] + 2, 4, dtype=dtype)
+    planes[..., 3] = 1e9  # padding planes
+    planes[:, : pl.shape[0]] = pl
+    return p, e, kind, size, planes
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_sd_primitive_all_kinds_at_once_equals_per_kind_formulas(dtype):
+    p, _, kind, size, planes = _mixed_points(3000, 5, dtype)
+    sd, n = sd_primitive(p, kind, size, planes)
+    sd_r, n_r = _per_kind(p, kind, size, planes)
+    assert torch.equal(sd, sd_r) and torch.equal(n, n_r)  # the same operations on the same numbers
+
+
+def test_sd_primitive_gradients_of_mixed_kinds_are_finite_and_match():
+    p, _, kind, size, planes = _mixed_points(200, 6)
+    size[kind == int(ObstacleKind.SPHERE), 1:] = 0.0  # zeros in unused sizes must not poison gradients
+    p.requires_grad_(True)
+    size.requires_grad_(True)
+    gp, gs = torch.autograd.grad(sd_primitive(p, kind, size, planes)[0].sum(), (p, size))
+    rp, rs = torch.autograd.grad(_per_kind(p, kind, size, planes)[0].sum(), (p, size))
+    assert torch.isfinite(gp).all() and torch.isfinite(gs).all()
+    assert torch.allclose(gp, rp, atol=1e-12) and torch.allclose(gs, rs, atol=1e-12)
+
+
+@pytest.mark.parametrize("count", [40, 6000])  # few segments: wide rounds; many: single steps
+def test_dyadic_search_reproduces_sequential_bisection(count):
+    a, b, kind, size, planes = _mixed_points(count, 7)
+    _, s, _ = sd_segment(a, b, kind, size, planes, iterations=14)
+    assert torch.equal(s, _sequential_segment(a, b, kind, size, planes, 14))
+
+
+# ---------------------------------------------------------------------- rows vs a dense reference
+def _reference_rows(model, traj, world, d_max, continuous):
+    """Every (b, t, link, obstacle) and every SRDF pair with every sphere, no broad phase, the
+    per-kind formulas, sequential bisection, Jacobians from `Robot.point_jacobians`.
+    Returns {(b, t, link, other): (sd, alpha, jac (2, n))}."""
+    robot, fit = model.robot, model.fit
+    B, T, n = traj.shape
+    Tn = T - 1 if continuous else T
+    poses = robot.link_poses(traj)  # (B, T, L, 4, 4)
+    cen = {}
+    for li in sorted(set(fit.links.tolist())):
+        loc = torch.tensor(fit.centers[fit.links == li], dtype=traj.dtype)  # (m, 3)
+        P = poses[:, :, li]
+        cen[li] = (torch.einsum("btij,mj->btmi", P[..., :3, :3], loc) + P[..., None, :3, 3], loc,
+                   torch.tensor(fit.radii[fit.links == li], dtype=traj.dtype))
+
+    def jac_row(b, t, li, local, nrm):
+        return nrm @ robot.point_jacobians(traj[b, t], [li], local[None])[0]  # (n,)
+
+    out = {}
+    rot = world.rotations()
+    for b in range(B):
+        for k in range(world.num_slots):
+            if not bool(world.mask[b, k]):
+                continue
+            kind = int(world.kind[b, k])
+            planes = None
+            if kind == int(ObstacleKind.MESH):
+                planes = torch.tensor(hull_planes(world.mesh_vertices[b][k]), dtype=traj.dtype)
+            for li, (c, loc, rad) in cen.items():
+                a = c[b, :Tn].reshape(-1, 3)  # (Tn*m, 3)
+                e = c[b, 1:].reshape(-1, 3) if continuous else a
+                la, le = (a - world.position[b, k]) @ rot[b, k], (e - world.position[b, k]) @ rot[b, k]
+                m = rad.shape[0]
+                kk = torch.full((la.shape[0],), kind)
+                sz = world.size[b, k].expand(la.shape[0], 3)
+                pl = None if planes is None else planes.expand(la.shape[0], -1, -1)
+                s = _sequential_segment(la, le, kk, sz, pl, model.iterations) if continuous else torch.zeros(la.shape[0], dtype=la.dtype)
+                sd, nl = _per_kind(la + s[:, None] * (le - la), kk, sz, pl)
+                sd = (sd.reshape(Tn, m) - rad)
+                best, j = sd.min(1)
+                for t in (best < d_max).nonzero().flatten().tolist():
+                    i = t * m + int(j[t])
+                    nrm = rot[b, k] @ nl[i]
+                    jt = jac_row(b, t, li, loc[j[t]], nrm)
+                    j1 = jac_row(b, t + 1, li, loc[j[t]], nrm) if continuous else torch.zeros_like(jt)
+                    out[(b, t, li, k)] = (best[t], 1 - s[i], torch.stack([(1 - s[i]) * jt, s[i] * j1]))
+    for la_, lb_ in robot.self_collision_pairs.tolist():
+        ca, loca, ra = cen[la_]
+        cb, locb, rb = cen[lb_]
+        for b in range(B):
+            d0 = ca[b, :Tn, :, None] - cb[b, :Tn, None]  # (Tn, ma, mb, 3)
+            s = torch.zeros(d0.shape[:-1], dtype=d0.dtype)
+            if continuous:
+                d1 = ca[b, 1:, :, None] - cb[b, 1:, None]
+                s = segment_closest_to_origin(d0, d1)
+                d0 = d0 + s[..., None] * (d1 - d0)
+            sd = d0.norm(dim=-1) - ra[:, None] - rb[None]
+            best, j = sd.flatten(1).min(1)
+            for t in (best < d_max).nonzero().flatten().tolist():
+                ia, ib = divmod(int(j[t]), rb.shape[0])
+                dv = d0[t, ia, ib]
+                nrm = dv / dv.norm()
+                st = s[t, ia, ib]
+                jt = jac_row(b, t, la_, loca[ia], nrm) - jac_row(b, t, lb_, locb[ib], nrm)
+                j1 = (jac_row(b, t + 1, la_, loca[ia], nrm) - jac_row(b, t + 1, lb_, locb[ib], nrm)
+                      if continuous else torch.zeros_like(jt))
+                out[(b, t, la_, -1 - lb_)] = (best[t], 1 - st, torch.stack([(1 - st) * jt, st * j1]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def mixed_world(mbm64):
+    """The MBM scenes plus one scene of every kind, a mesh among them."""
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * [0.08, 0.05, 0.1]
+    extra = World.from_obstacles([
+        {"kind": "sphere", "size": [0.1], "position": [0.45, 0.15, 0.5]},
+        {"kind": "capsule", "size": [0.05, 0.15], "position": [0.45, -0.05, 0.55], "quaternion": [0.9, 0.3, 0.2, 0.1]},
+        {"kind": "cylinder", "size": [0.06, 0.1], "position": [0.55, 0.0, 0.3]},
+        {"kind": "box", "size": [0.1, 0.2, 0.02], "position": [0.5, 0.0, 0.7], "quaternion": [0.95, 0.0, 0.3, 0.0]},
+        {"kind": "mesh", "vertices": cube, "size": [1.0, 1.5, 1.0], "position": [0.3, 0.3, 0.6],
+         "quaternion": [0.8, 0.1, 0.5, 0.3]},
+    ], dtype=F64)
+    world, start, goal = stack_problems(mbm64)
+    return World.stack([world, extra]), torch.cat([start, start[:1]]), torch.cat([goal, goal[:1]])
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_rows_equal_a_dense_reference(model64, mixed_world, continuous):
+    world, start, goal = mixed_world
+    g = torch.Generator().manual_seed(8)
+    traj = torch.cat([_straight(start, goal, 5), model64.robot.random_configurations(
+        world.batch_size * 3, generator=g).reshape(world.batch_size, 3, 7)], 1)  # (B, 8, 7)
+    d_max = 0.05
+    rows = model64.rows(traj, world, d_max, continuous=continuous)
+    ref = _reference_rows(model64, traj, world, d_max, continuous)
+    got = {(int(b), int(t), int(li), int(k)): i for i, (b, t, li, k) in
+           enumerate(zip(rows.batch, rows.time, rows.link, rows.other))}
+    assert set(got) == set(ref) and len(got) == rows.num_rows > 100
+    assert bool((rows.other >= 0).any()) and bool((rows.other < 0).any())
+    assert {int(k) for b, _, _, k in got if b == world.batch_size - 1 and k >= 0} == {0, 1, 2, 3, 4}  # every kind met
+    for key, i in got.items():
+        sd, alpha, jac = ref[key]
+        assert abs(float(rows.sd[i] - sd)) < 1e-10, key
+        assert abs(float(rows.alpha[i] - alpha)) < 1e-10, key
+        assert torch.allclose(rows.jac[i], jac, atol=1e-10), key
+
+
+def test_self_pair_floor_is_conservative_and_culling_keeps_the_rows():
+    robot = panda().to(F64)
+    ix = robot.link_index
+    robot.self_collision_pairs = torch.tensor([  # two pairs that never come near, one that does, the fingers
+        (ix("panda_link3"), ix("panda_link6")), (ix("panda_link4"), ix("panda_link7")),
+        (ix("panda_link0"), ix("panda_link5")), (ix("panda_leftfinger"), ix("panda_rightfinger"))])
+    cut = make_collision_model(robot, "spheres", cull_self_pairs=False)
+    floor = self_pair_floor(cut, target=0.05)
+    assert torch.isfinite(floor).tolist() == [True, True, False, True]  # link0-link5 collide (SRDF pair)
+    # conservative: no sampled configuration beats a certified floor
+    g = torch.Generator().manual_seed(9)
+    q = robot.random_configurations(4000, generator=g)
+    kin = cut.sphere_kinematics(q, jacobian=False)
+    for p, (a, b) in enumerate(cut.self_pairs.tolist()):
+        ia, ib = cut.pad_index[a], cut.pad_index[b]
+        d = torch.cdist(kin.centers[:, ia], kin.centers[:, ib]) - cut.sphere_radius[ia][:, None] \
+            - cut.sphere_radius[ib][None]
+        d = d.masked_fill(~(cut.pad_valid[a][:, None] & cut.pad_valid[b][None]), float("inf"))
+        assert float(d.flatten(1).min()) >= float(floor[p]) - 1e-12
+    # the culled model gives exactly the uncut rows, at every check distance
+    culled = make_collision_model(robot, "spheres")
+    assert bool(torch.isfinite(culled.self_pair_floor).any())
+    traj = q[:600].reshape(30, 20, 7)
+    empty = World.empty(30, dtype=F64)
+    for d_max in (0.02, 0.12, 0.3):
+        for cont in (False, True):
+            a, b = culled.rows(traj, empty, d_max, continuous=cont).sort(), cut.rows(traj, empty, d_max,
+                                                                                     continuous=cont).sort()
+            assert a.num_rows == b.num_rows and torch.equal(a.other, b.other) and torch.equal(a.sd, b.sd)
+    assert culled.active_self_pairs(0.02).shape[0] < cut.self_pairs.shape[0]
+
+
+@pytest.mark.parametrize("vertices, name", [
+    (np.zeros((4, 3)) + [0.5, 0.0, 0.4], "4 equal"),
+    (np.array([[0.4, -0.1, 0.4], [0.6, -0.1, 0.4], [0.4, 0.1, 0.4], [0.6, 0.1, 0.4]]), "4 coplanar"),
+    (np.array([[0.4, 0.0, 0.4], [0.5, 0.0, 0.4], [0.55, 0.0, 0.4], [0.6, 0.0, 0.4]]), "4 collinear"),
+])
+def test_degenerate_mesh_obstacles_give_conservative_distances(model64, vertices, name):
+    w = World.from_obstacles([{"kind": "mesh", "vertices": vertices, "position": [0.0, 0.0, 0.0]}], dtype=F64)
+    q = torch.tensor([[[0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8], [0.1, 0.3, 0.0, -1.8, 0.0, 2.0, 0.8]]], dtype=F64)
+    for cont in (False, True):
+        rows = model64.rows(q, w, 1.0, continuous=cont, self_collision=False)
+        assert rows.num_rows > 0 and torch.isfinite(rows.sd).all() and torch.isfinite(rows.jac).all(), name
+    # point distances against the exact distance to the (flat) set, sampled densely
+    planes = torch.tensor(hull_planes(vertices), dtype=F64)
+    g = torch.Generator().manual_seed(10)
+    p = torch.tensor(vertices.mean(0)) + (torch.rand(400, 3, generator=g, dtype=F64) - 0.5) * 0.6
+    sd, _ = sd_convex(p, planes)
+    u = torch.rand(20000, 2, generator=g, dtype=F64)
+    v = torch.tensor(vertices)
+    if name == "4 coplanar":  # a rectangle: v0 + u0 (v1 - v0) + u1 (v2 - v0)
+        pts = v[0] + u[:, :1] * (v[1] - v[0]) + u[:, 1:] * (v[2] - v[0])
+    else:
+        pts = v[0] + u[:, :1] * (v[3] - v[0])
+    exact = torch.cdist(p, pts).min(1).values
+    assert (sd <= exact + 1e-9).all(), name  # never more clearance than the truth
+    ratio = {"4 equal": 0.88, "4 coplanar": 0.0, "4 collinear": 0.7}[name]
+    assert (sd >= ratio * exact - 5e-3).all(), name  # and close to it (the sampling is ~3 mm)
+    if name == "4 collinear":  # beside the segment: within cos(pi / 16) of the distance to it
+        beside = (p[:, 0] >= 0.4) & (p[:, 0] <= 0.6)
+        assert (sd[beside] >= 0.98 * exact[beside] - 5e-3).all()
+    if name == "4 coplanar":  # exact above and below the polygon
+        over = (p[:, 0] - 0.5).abs().le(0.1) & (p[:, 1]).abs().le(0.1)
+        assert torch.allclose(sd[over], (p[over, 2] - 0.4).abs(), atol=1e-12)
+
+
+def test_model_refuses_robots_without_joint_axes():
+    class Bare(torch.nn.Module):
+        dtype = F64
+    with pytest.raises(TypeError, match="robot"):
+        make_collision_model(Bare(), "spheres", fit=object())

@@ -37,13 +37,18 @@ __all__ = [
     "sd_convex",
     "sd_primitive",
     "sd_of_kind",
+    "primitive_params",
+    "sd_params",
+    "scaled_planes",
     "sd_segment",
+    "sd_segment_params",
     "hull_planes",
     "segment_closest_to_origin",
     "closest_point_triangle",
 ]
 
 _BOX, _SPHERE, _CYLINDER, _CAPSULE, _MESH = 0, 1, 2, 3, 4
+_SEARCH_POINTS = 1 << 15  # points tested per round of `_dyadic_search` (see there)
 
 
 def _norm(v: Tensor, tiny: float = 1e-30) -> Tensor:
@@ -52,7 +57,7 @@ def _norm(v: Tensor, tiny: float = 1e-30) -> Tensor:
 
 
 def _sign(x: Tensor) -> Tensor:
-    return torch.where(x >= 0, torch.ones_like(x), -torch.ones_like(x))
+    return torch.where(x >= 0, 1.0, -1.0).to(x.dtype)
 
 
 def to_local(points: Tensor, rotation: Tensor, position: Tensor) -> Tensor:
@@ -169,42 +174,170 @@ def sd_of_kind(kind: int, p: Tensor, size: Tensor, planes: Tensor | None = None)
     raise ValueError(f"kind: expected values in 0..4 (ObstacleKind), received {kind}")
 
 
+def primitive_params(kind: Tensor, size: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Parameters of the one formula `sd_params` evaluates for every primitive kind.
+
+    Box, sphere and capsule are all "rounded boxes", ``sd = sd_box(p, half) - rad``: a box has
+    ``rad = 0``, a sphere ``half = 0``, a capsule ``half = (0, 0, h)``. A cylinder is a box in
+    the reduced coordinates ``(rho, 0, z)`` (``rho = |p_xy|``) with ``half = (r, BIG, h)``: the
+    2-D distance of `sd_cylinder`. So one pass over all points, whatever their kinds, replaces
+    one pass per kind (masking by kind instead of splitting); MESH slots get zeros here.
+
+    Args:
+        kind: ``(...)`` long, ``ObstacleKind`` values.
+        size: ``(..., 3)`` World-convention sizes.
+
+    Returns:
+        half ``(..., 3)``, rad ``(...)``, cyl ``(...)`` bool.
+    """
+    box, sph = kind == _BOX, kind == _SPHERE
+    cyl, cap = kind == _CYLINDER, kind == _CAPSULE
+    s0, s1, s2 = size.unbind(-1)
+    zero = torch.zeros_like(s0)
+    big = torch.full_like(s0, _big(size.dtype))
+    hx = torch.where(box | cyl, s0, zero)
+    hy = torch.where(box, s1, torch.where(cyl, big, zero))
+    hz = torch.where(box, s2, torch.where(cyl | cap, s1, zero))
+    rad = torch.where(sph | cap, s0, zero)
+    return torch.stack([hx, hy, hz], -1), rad, cyl
+
+
+def _big(dtype: torch.dtype) -> float:
+    """A half extent that never wins a max and whose clamped excess is exactly 0."""
+    return float(torch.finfo(dtype).max) ** 0.5
+
+
+def sd_params(p: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor | None = None,
+              mesh: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Signed distance and local normal of local points, all kinds in one pass (`primitive_params`).
+
+    Equal to `sd_box`/`sd_sphere`/`sd_cylinder`/`sd_capsule` up to rounding (the same
+    operations on the same numbers: ``s * |p| = p``, ``(-z) - h = -(z + h)``).
+
+    Args:
+        p: ``(..., 3)`` local points.
+        half, rad, cyl: from `primitive_params` (broadcast with p).
+        planes: optional ``(..., F, 4)`` hull planes, already scaled (`sd_convex` without
+            scale), used where ``mesh`` is True; rows of other kinds must hold finite values
+            (padding ``(0, 0, 0, d)``).
+        mesh: ``(...)`` bool, the points of MESH slots (needed with planes).
+
+    Returns:
+        sd ``(...)`` and unit normal ``(..., 3)``.
+    """
+    x, y, z = p.unbind(-1)  # (...)
+    rho = torch.sqrt((x * x + y * y).clamp_min(1e-30))  # (...) cylinder radial coordinate
+    pr = torch.stack([torch.where(cyl, rho, x), torch.where(cyl, torch.zeros_like(y), y), z], -1)  # (..., 3)
+    s = _sign(pr)
+    q = pr.abs() - half  # (..., 3) per-axis excess
+    qpos = q.clamp_min(0)
+    out = _norm(qpos)  # (...)
+    qmax, imax = q.max(-1)
+    outside = qmax > 0
+    sd = torch.where(outside, out, qmax) - rad
+    n_in = torch.nn.functional.one_hot(imax, 3).to(p.dtype)  # (..., 3)
+    n = s * torch.where(outside.unsqueeze(-1), qpos / out.unsqueeze(-1), n_in)  # (..., 3) reduced coordinates
+    n0 = n[..., 0]
+    n = torch.where(cyl.unsqueeze(-1), torch.stack([n0 * (x / rho), n0 * (y / rho), n[..., 2]], -1), n)
+    if planes is not None:
+        if mesh is None:
+            raise ValueError("mesh: expected a bool mask (...) of MESH points with planes, received None")
+        sd_m, n_m = sd_convex(p, planes)
+        sd = torch.where(mesh, sd_m, sd)
+        n = torch.where(mesh.unsqueeze(-1), n_m, n)
+    return sd, n
+
+
+def scaled_planes(planes: Tensor, scale: Tensor) -> Tensor:
+    """Hull planes ``(..., F, 4)`` of a polytope scaled per axis by ``scale (..., 3)`` (unit normals)."""
+    m = planes[..., :3] / scale.unsqueeze(-2)  # (..., F, 3)
+    length = torch.sqrt((m * m).sum(-1).clamp_min(1e-30))  # (..., F)
+    return torch.cat([m / length.unsqueeze(-1), (planes[..., 3] / length).unsqueeze(-1)], -1)
+
+
 def sd_primitive(p: Tensor, kind: Tensor, size: Tensor, planes: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Signed distance of local points to the primitive ``kind`` (World kinds) of ``size``.
 
-    Each kind's formula runs only on the points of that kind (split by index), so mixed
-    worlds cost what their parts cost.
+    All kinds in one pass (`sd_params`): a fixed number of tensor operations whatever the
+    mix of kinds.
 
     Args:
         p: ``(..., 3)`` local points.
         kind: ``(...)`` long, ``ObstacleKind`` values (broadcast with p).
-        size: ``(..., 3)`` World-convention sizes.
+        size: ``(..., 3)`` World-convention sizes (the per-axis scale of MESH hulls).
         planes: ``(..., F, 4)`` hull planes, needed only where kind is MESH.
 
     Returns:
         sd ``(...)`` and local unit normal ``(..., 3)``.
     """
-    shape = torch.broadcast_shapes(p.shape[:-1], kind.shape, size.shape[:-1])
-    N = 1
-    for d in shape:
-        N *= d
-    pf = p.expand(shape + (3,)).reshape(N, 3)
-    kf = kind.expand(shape).reshape(N)
-    sf = size.expand(shape + (3,)).reshape(N, 3)
-    plf = None if planes is None else planes.expand(shape + planes.shape[-2:]).reshape((N,) + planes.shape[-2:])
-    present = torch.bincount(kf, minlength=5).nonzero().squeeze(1).tolist() if N > 0 else [_BOX]
-    if len(present) == 1:
-        sd, n = sd_of_kind(int(present[0]), pf, sf, plf)
-        return sd.reshape(shape), n.reshape(shape + (3,))
-    sd = pf.new_zeros(N)
-    n = pf.new_zeros(N, 3)
-    for k in present:
-        idx = (kf == k).nonzero().squeeze(1)
-        s_k, n_k = sd_of_kind(int(k), pf.index_select(0, idx), sf.index_select(0, idx),
-                           None if plf is None else plf.index_select(0, idx))
-        sd = sd.index_copy(0, idx, s_k)
-        n = n.index_copy(0, idx, n_k)
-    return sd.reshape(shape), n.reshape(shape + (3,))
+    half, rad, cyl = primitive_params(kind, size)
+    mesh = None
+    if planes is not None:
+        mesh = kind == _MESH
+        # other kinds' sizes may hold zeros: scale their (unused) planes by 1 so no NaN reaches a gradient
+        scale = torch.where(mesh.unsqueeze(-1), size, torch.ones_like(size))
+        planes = scaled_planes(planes, scale)
+    elif bool((kind == _MESH).any()):
+        raise ValueError("planes: expected hull planes (..., F, 4) for MESH obstacles, received None")
+    return sd_params(p, half, rad, cyl, planes, mesh)
+
+
+def _dyadic_search(up_at, a: Tensor, d: Tensor, iterations: int) -> Tensor:
+    """The bisection of `sd_segment` in a few wide steps; returns the final midpoint s.
+
+    Bisection on the sign of a monotone test (``up_at(s)``: sd increasing at s) visits only
+    dyadic points, and after ``k`` steps it holds the dyadic interval of width ``2**-k`` whose
+    right end is the first point of the grid ``j 2**-k`` where the test is True. Testing the
+    ``2**b - 1`` interior points of the current interval at once finds that interval's next
+    ``b`` bits in one step: the same points, the same tests, the same answer as ``k`` single
+    steps (exact in floating point: dyadic numbers of <= 24 bits). Each round tests as many
+    bits as keep ``N (2**b - 1) <= _SEARCH_POINTS`` points (at most 7 bits): few, wide rounds
+    when few segments are searched (eager dispatch dominates), single steps when many are
+    (arithmetic dominates).
+    """
+    lo = torch.zeros(a.shape[:-1], dtype=a.dtype, device=a.device)  # (...)
+    N = max(1, lo.numel())
+    per = 1
+    while per < 7 and N * ((1 << (per + 1)) - 1) <= _SEARCH_POINTS:
+        per += 1
+    width, left = 1.0, int(iterations)
+    while left > 0:
+        bits = min(per, left)
+        left -= bits
+        G = 1 << bits
+        width /= G
+        k = torch.arange(1, G, dtype=a.dtype, device=a.device) * width  # (G-1,)
+        mid = lo.unsqueeze(-1) + k  # (..., G-1)
+        up = up_at(mid)  # (..., G-1) bool
+        # index of the first True (G - 1 when none): the interval [lo + j w, lo + (j+1) w]
+        up = torch.cat([up, torch.ones_like(up[..., :1])], -1)
+        lo = lo + up.to(torch.uint8).argmax(-1).to(a.dtype) * width
+    return lo + width / 2
+
+
+def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor | None = None,
+                      mesh: Tensor | None = None, iterations: int = 18) -> tuple[Tensor, Tensor, Tensor]:
+    """`sd_segment` with the per-point parameters of `sd_params` (shapes ``(N, 3)``, ``(N,)``,
+    planes ``(N, F, 4)``)."""
+    with torch.no_grad():
+        d = b - a  # (N, 3)
+        ex = (lambda t: t.unsqueeze(1))  # a column for the tested points of each segment
+
+        def up_at(mid):  # (N, G) -> (N, G) bool: sd increasing at a + mid d
+            pts = ex(a) + mid.unsqueeze(-1) * ex(d)  # (N, G, 3)
+            _, n = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
+                             None if mesh is None else ex(mesh))
+            return (n * ex(d)).sum(-1) > 0
+
+        s = _dyadic_search(up_at, a, d, iterations)  # (N,)
+        # the end points may be better than the interior estimate (flat or monotone cases)
+        cand = torch.stack([torch.zeros_like(s), s, torch.ones_like(s)], -1)  # (N, 3)
+        pts = ex(a) + cand.unsqueeze(-1) * ex(d)  # (N, 3, 3)
+        sdc, _ = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
+                           None if mesh is None else ex(mesh))
+        s = torch.gather(cand, -1, sdc.argmin(-1, keepdim=True)).squeeze(-1)
+    sd, n = sd_params(a + s.unsqueeze(-1) * (b - a), half, rad, cyl, planes, mesh)
+    return sd, s, n
 
 
 def sd_segment(a: Tensor, b: Tensor, kind: Tensor, size: Tensor, planes: Tensor | None = None,
@@ -212,9 +345,10 @@ def sd_segment(a: Tensor, b: Tensor, kind: Tensor, size: Tensor, planes: Tensor 
     """Smallest point signed distance along segments ``a + s (b - a)``, ``s in [0, 1]``.
 
     The point sd of a convex set is convex along a line, so bisection on the sign of
-    ``normal . (b - a)`` finds the minimizer to ``2**-iterations`` of the segment. The
-    search runs without gradient; the returned sd is evaluated at the found point with
-    gradient (the envelope theorem makes that the derivative of the minimum).
+    ``normal . (b - a)`` finds the minimizer to ``2**-iterations`` of the segment (run as
+    `_dyadic_search`: the same result in a few wide steps). The search runs without
+    gradient; the returned sd is evaluated at the found point with gradient (the envelope
+    theorem makes that the derivative of the minimum).
 
     Args:
         a, b: ``(..., 3)`` local segment end points.
@@ -224,25 +358,17 @@ def sd_segment(a: Tensor, b: Tensor, kind: Tensor, size: Tensor, planes: Tensor 
     Returns:
         sd ``(...)``, parameter s ``(...)`` (0 at a, 1 at b), local normal ``(..., 3)``.
     """
-    with torch.no_grad():
-        d = b - a  # (..., 3)
-        lo = torch.zeros(a.shape[:-1], dtype=a.dtype, device=a.device)
-        hi = torch.ones_like(lo)
-        for _ in range(iterations):
-            mid = 0.5 * (lo + hi)
-            _, n = sd_primitive(a + mid.unsqueeze(-1) * d, kind, size, planes)
-            up = (n * d).sum(-1) > 0  # sd increasing at mid: the minimum lies below
-            hi = torch.where(up, mid, hi)
-            lo = torch.where(up, lo, mid)
-        s = 0.5 * (lo + hi)
-        # the end points may be better than the interior estimate (flat or monotone cases)
-        cand = torch.stack([torch.zeros_like(s), s, torch.ones_like(s)], -1)  # (..., 3)
-        pts = a.unsqueeze(-2) + cand.unsqueeze(-1) * d.unsqueeze(-2)  # (..., 3, 3)
-        sdc, _ = sd_primitive(pts, kind.unsqueeze(-1), size.unsqueeze(-2),
-                              None if planes is None else planes.unsqueeze(-3))
-        s = torch.gather(cand, -1, sdc.argmin(-1, keepdim=True)).squeeze(-1)
-    sd, n = sd_primitive(a + s.unsqueeze(-1) * (b - a), kind, size, planes)
-    return sd, s, n
+    shape = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1], kind.shape, size.shape[:-1])
+    a, b = a.expand(shape + (3,)).reshape(-1, 3), b.expand(shape + (3,)).reshape(-1, 3)
+    kind, size = kind.expand(shape).reshape(-1), size.expand(shape + (3,)).reshape(-1, 3)
+    half, rad, cyl = primitive_params(kind, size)
+    mesh = None
+    if planes is not None:
+        planes = planes.expand(shape + planes.shape[-2:]).reshape((-1,) + planes.shape[-2:])
+        mesh = kind == _MESH
+        planes = scaled_planes(planes, torch.where(mesh.unsqueeze(-1), size, torch.ones_like(size)))
+    sd, s, n = sd_segment_params(a, b, half, rad, cyl, planes, mesh, iterations)
+    return sd.reshape(shape), s.reshape(shape), n.reshape(shape + (3,))
 
 
 def segment_closest_to_origin(d0: Tensor, d1: Tensor) -> Tensor:
@@ -256,19 +382,80 @@ def segment_closest_to_origin(d0: Tensor, d1: Tensor) -> Tensor:
     return (-(d0 * e).sum(-1) / ee.clamp_min(1e-30)).clamp(0, 1)  # (...)
 
 
+def _unique_planes(planes: np.ndarray) -> np.ndarray:
+    """Merge coplanar facets of triangulated faces (equal rounded planes)."""
+    _, keep = np.unique(np.round(planes, 9), axis=0, return_index=True)
+    return planes[np.sort(keep)]
+
+
+def _fan(u: np.ndarray, count: int) -> np.ndarray:
+    """``count`` unit vectors evenly around the circle perpendicular to unit ``u (3,)``."""
+    e1 = np.linalg.svd(u[None])[2][1]  # (3,) any unit vector perpendicular to u
+    e2 = np.cross(u, e1)
+    th = 2 * np.pi * np.arange(count) / count
+    return np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2  # (count, 3)
+
+
+def _directions() -> np.ndarray:
+    """The 26 unit directions of a cube's faces, edges and corners."""
+    g = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)], float)
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
 def hull_planes(vertices: np.ndarray) -> np.ndarray:
-    """Unit half-spaces ``(F, 4)`` ``[n, d]`` with ``n . x <= d`` of the convex hull of ``vertices (V, 3)``."""
-    from scipy.spatial import ConvexHull
+    """Unit half-spaces ``(F, 4)`` ``[n, d]`` with ``n . x <= d`` of the convex hull of ``vertices (V, 3)``.
+
+    Degenerate point sets (Qhull: "initial simplex is flat") get the half-spaces of the
+    lower-dimensional hull they span, so that `sd_convex` stays a lower bound of the true
+    distance that is exact where it is for full hulls:
+
+    - flat (rank 2): the 2-D hull's edges as planes perpendicular to the polygon plus the
+      polygon's two faces: exact above and below the polygon, a lower bound elsewhere;
+    - a segment (rank 1): its two end caps and 16 planes through it around the axis: beside
+      the segment the distance is underestimated by at most ``1 - cos(pi / 16)`` (1.9%),
+      beyond its ends (where caps and fan meet, as at a box edge) by at most 1 - 1/sqrt(2);
+    - a point (rank 0): 26 planes through it (a cube's faces, edges and corners): the
+      distance is underestimated by at most 1 - cos(27.6 deg) (11%, measured on 2e5 random
+      directions).
+    """
+    from scipy.spatial import ConvexHull, QhullError
 
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if v.shape[0] < 4:
         raise ValueError(f"vertices: expected at least 4 points for a convex hull, received {v.shape[0]}")
-    eq = ConvexHull(v).equations  # (F, 4): n . x + c <= 0
-    planes = np.concatenate([eq[:, :3], -eq[:, 3:]], 1)
-    # merge coplanar facets of triangulated faces
-    key = np.round(planes, 9)
-    _, keep = np.unique(key, axis=0, return_index=True)
-    return planes[np.sort(keep)]
+    if not np.isfinite(v).all():
+        raise ValueError("vertices: expected finite coordinates")
+    c = v.mean(0)
+    _, sv, vt = np.linalg.svd(v - c, full_matrices=False)  # principal directions of the points
+    tol = 1e-9 * max(1.0, float(np.abs(v).max()))
+    rank = int((sv > tol).sum())
+    if rank == 3:
+        try:
+            eq = ConvexHull(v).equations  # (F, 4): n . x + c <= 0
+        except QhullError:  # nearly flat: a joggled hull is within ~1e-11 of the points
+            eq = ConvexHull(v, qhull_options="QJ").equations
+        return _unique_planes(np.concatenate([eq[:, :3], -eq[:, 3:]], 1))
+    if rank == 2:
+        e = vt[:2]  # (2, 3) basis of the polygon plane
+        try:
+            eq2 = ConvexHull((v - c) @ e.T).equations  # (F, 3): m . y + off <= 0
+        except QhullError:
+            rank = 1
+        else:
+            n = eq2[:, :2] @ e  # (F, 3) in-plane outward normals
+            w = vt[2]  # the polygon's normal
+            planes = np.concatenate([np.concatenate([n, (n @ c - eq2[:, 2])[:, None]], 1),
+                                     [[*w, float((v @ w).max())]], [[*(-w), float((-v @ w).max())]]])
+            return _unique_planes(planes)
+    if rank == 1:
+        u = vt[0]
+        t = v @ u  # (V,) positions along the segment
+        fan = _fan(u, 16)
+        planes = np.concatenate([[[*u, float(t.max())]], [[*(-u), float(-t.min())]],
+                                 np.concatenate([fan, (fan @ c)[:, None]], 1)])
+        return planes
+    dirs = _directions()
+    return np.concatenate([dirs, (dirs @ c)[:, None]], 1)
 
 
 def closest_point_triangle(p: Tensor, a: Tensor, b: Tensor, c: Tensor) -> Tensor:

@@ -1,36 +1,45 @@
 """Self-collision rows of the ``spheres`` backend: pairs of robot links from the SRDF.
 
 Notation: B problems, T waypoints, Lc collision links, M spheres per link (padded),
-N candidate link pairs, Q candidate sphere pairs, R rows.
+P self pairs, N candidate link pairs, Q candidate sphere pairs, R rows.
 
 Two bounds drop far pairs before any sphere pair is measured: link ball against link ball,
 then each sphere against the other link's ball. For continuous rows both centres move
 linearly, so their difference moves on a segment and `segment_closest_to_origin` gives the
 exact time of closest approach ``s``; the row is split ``1 - s`` / ``s`` between t and t + 1.
+
+Pairs that can never come near are dropped once per robot: `self_pair_floor` certifies a
+lower bound of each pair's distance over the whole joint box (branch and bound, below).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 
 from torchtraj.collision.base import CollisionRows
 from torchtraj.collision.shapes import segment_closest_to_origin
 
-__all__ = ["self_collision_rows"]
+__all__ = ["self_collision_rows", "self_pair_floor"]
 
 
-def self_collision_rows(model, q, c, ball, kin, B, T, d_max, continuous):
+def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
     """Self-collision rows of a `SphereCollisionModel` (see its module doc); values detached.
 
     Args:
-        model: the SphereCollisionModel (its buffers: spheres, balls, self pairs).
-        q: ``(BT, n)`` configurations; c: ``(BT, S, 3)`` sphere centres; ball: ``(BT, Lc, 3)``
-            link ball centres; kin: the kinematics of `SphereCollisionModel._spheres`.
+        model: the SphereCollisionModel (its public pieces: `gather`, `row_jacobian`, the
+            sphere and ball buffers).
+        kin: `SphereKinematics` at the ``(BT, n)`` configurations, with the joint axes.
+        pairs: ``(P, 2)`` link-slot pairs to check (`SphereCollisionModel.active_self_pairs`).
         B, T: batch and waypoints; d_max: keep rows with sd < d_max; continuous: swept rows.
+        floor: optional ``(P,)`` certified distances of the pairs at any configuration
+            (`self_pair_floor`), used for continuous rows (see below).
 
     Returns:
         `CollisionRows` or None when no pair is near.
     """
-    pa, pb = model.self_pairs.unbind(1)  # (P,)
+    c, ball = kin.centers, kin.balls
+    pa, pb = pairs.unbind(1)  # (P,)
     br = model.ball_radius
     Lc = model.link_ids.shape[0]
     gap = ((ball[:, pa] - ball[:, pb]).norm(dim=-1) - br[pa] - br[pb]).reshape(B, T, -1)  # (B, T, P)
@@ -38,36 +47,45 @@ def self_collision_rows(model, q, c, ball, kin, B, T, d_max, continuous):
         ball4 = ball.reshape(B, T, -1, 3)
         mv = (ball4[:, 1:] - ball4[:, :-1]).norm(dim=-1)  # (B, T-1, Lc)
         gap = torch.minimum(gap[:, 1:], gap[:, :-1]) - (mv[..., pa] + mv[..., pb]) / 2
+        if floor is not None:
+            # the swept model moves centres on chords, which leave the reachable set: a floor
+            # holds at both ends only. With d(s) = (1 - s) d_0 + s d_1 for a sphere pair whose
+            # centres move by da, db: |d(s) - d_0| <= s (da + db), |d(s) - d_1| <= (1 - s)(da + db),
+            # so min_s |d(s)| - r_i - r_j >= floor - (da + db) / 2.
+            c5 = c.reshape(B, T, Lc, -1, 3)
+            mvs = (c5[:, 1:] - c5[:, :-1]).norm(dim=-1).amax(-1)  # (B, T-1, Lc) largest sphere move
+            gap = torch.maximum(gap, floor - (mvs[..., pa] + mvs[..., pb]) / 2)
     cand = (gap < d_max).nonzero()  # (N, 3): b, t, p
     if cand.shape[0] == 0:
         return None
     b, t, p = cand.unbind(1)
     la, lb = pa[p], pb[p]  # (N,) link slots
     bt = b * T + t
-    ia, ib = model.pad_index[la], model.pad_index[lb]  # (N, M)
-    ra, rb = model.sphere_radius[ia], model.sphere_radius[ib]
+    N = cand.shape[0]
+    # both sides at once: side 0 = the spheres of la against lb's ball, side 1 the reverse
+    own, oth = torch.stack([la, lb], 1), torch.stack([lb, la], 1)  # (N, 2)
+    ii = model.pad_index[own]  # (N, 2, M)
+    M = ii.shape[-1]
+    rs = model.sphere_radius[ii]  # (N, 2, M)
     bf = ball.reshape(-1, 3)
-
-    def sphere_vs_ball(cs, rs, other, step):  # bound for each sphere of one link against the other ball
-        g0 = (model._gather(c, step, cs) - bf.index_select(0, step * Lc + other)[:, None]).norm(dim=-1)
-        return g0 - rs - br[other][:, None]
-
-    ga, gb = sphere_vs_ball(ia, ra, lb, bt), sphere_vs_ball(ib, rb, la, bt)  # (N, M)
+    steps = torch.stack([bt, bt + 1], 1) if continuous else bt.unsqueeze(1)  # (N, E)
+    E = steps.shape[1]
+    cs = model.gather(c, steps.repeat_interleave(2, 1).reshape(-1), ii.repeat(1, E, 1).reshape(-1, M))
+    cs = cs.reshape(N, E, 2, M, 3)  # sphere centres at each end, each side
+    bo = bf.index_select(0, (steps.unsqueeze(2) * Lc + oth.unsqueeze(1)).reshape(-1)).reshape(N, E, 2, 1, 3)
+    g = (cs - bo).norm(dim=-1) - rs.unsqueeze(1) - br[oth][:, None, :, None]  # (N, E, 2, M)
     if continuous:
-        ga1, gb1 = sphere_vs_ball(ia, ra, lb, bt + 1), sphere_vs_ball(ib, rb, la, bt + 1)
-        mva = (model._gather(c, bt + 1, ia) - model._gather(c, bt, ia)).norm(dim=-1)  # (N, M)
-        mvb = (model._gather(c, bt + 1, ib) - model._gather(c, bt, ib)).norm(dim=-1)
-        mball_a = (bf.index_select(0, (bt + 1) * Lc + la) - bf.index_select(0, bt * Lc + la)).norm(dim=-1)
-        mball_b = (bf.index_select(0, (bt + 1) * Lc + lb) - bf.index_select(0, bt * Lc + lb)).norm(dim=-1)
-        ga = torch.minimum(ga, ga1) - (mva + mball_b[:, None]) / 2
-        gb = torch.minimum(gb, gb1) - (mvb + mball_a[:, None]) / 2
-    keep_a = model.pad_valid[la] & (ga < d_max)
-    keep_b = model.pad_valid[lb] & (gb < d_max)
-    pq = (keep_a.unsqueeze(2) & keep_b.unsqueeze(1)).nonzero()  # (Q, 3): candidate, ma, mb
+        mv_s = (cs[:, 1] - cs[:, 0]).norm(dim=-1)  # (N, 2, M) sphere moves
+        mv_b = (bo[:, 1] - bo[:, 0]).norm(dim=-1)  # (N, 2, 1) the other ball's move
+        g = torch.minimum(g[:, 0], g[:, 1]) - (mv_s + mv_b) / 2  # (N, 2, M)
+    else:
+        g = g[:, 0]
+    keep = model.pad_valid[own] & (g < d_max)  # (N, 2, M)
+    pq = (keep[:, 0].unsqueeze(2) & keep[:, 1].unsqueeze(1)).nonzero()  # (Q, 3): candidate, ma, mb
     if pq.shape[0] == 0:
         return None
     ni, ma, mb = pq.unbind(1)
-    sa, sb = ia[ni, ma], ib[ni, mb]  # (Q,) sphere indices
+    sa, sb = ii[ni, 0, ma], ii[ni, 1, mb]  # (Q,) sphere indices
     S = c.shape[1]
     cf = c.reshape(-1, 3)
     btq = bt.index_select(0, ni)
@@ -81,7 +99,6 @@ def self_collision_rows(model, q, c, ball, kin, B, T, d_max, continuous):
         s = torch.zeros_like(d0[:, 0])
         d = d0
     sd = d.norm(dim=-1) - model.sphere_radius[sa] - model.sphere_radius[sb]  # (Q,)
-    N = cand.shape[0]
     best = sd.new_full((N,), float("inf")).scatter_reduce(0, ni, sd, "amin")  # (N,)
     pos = torch.arange(sd.shape[0], device=sd.device)
     first = torch.full((N,), sd.shape[0], dtype=torch.long, device=sd.device).scatter_reduce(
@@ -95,14 +112,169 @@ def self_collision_rows(model, q, c, ball, kin, B, T, d_max, continuous):
     nrm = dv / dv.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # (R, 3)
     link_a, link_b = model.link_ids[la[row]], model.link_ids[lb[row]]
     a0, b0 = a0[j], b0[j]
-    jt = model._row_jac(q, kin, bt, link_a, a0, nrm) - model._row_jac(q, kin, bt, link_b, b0, nrm)
+    # every Jacobian row in one product: n^T (J_a - J_b) = n^T J_a + (-n)^T J_b
     if continuous:
         a1, b1 = a1[j], b1[j]
-        j1 = model._row_jac(q, kin, bt + 1, link_a, a1, nrm) - model._row_jac(q, kin, bt + 1, link_b, b1, nrm)
-        jac = torch.stack([(1 - s)[:, None] * jt, s[:, None] * j1], 1)
+        jj = model.row_jacobian(kin, torch.cat([bt, bt, bt + 1, bt + 1]), torch.cat([link_a, link_b] * 2),
+                                torch.cat([a0, b0, a1, b1]), torch.cat([nrm, -nrm] * 2))
+        ja, jb, ja1, jb1 = jj.chunk(4)
+        jac = torch.stack([(1 - s)[:, None] * (ja + jb), s[:, None] * (ja1 + jb1)], 1)
         a0, b0 = a0 + s[:, None] * (a1 - a0), b0 + s[:, None] * (b1 - b0)
     else:
+        ja, jb = model.row_jacobian(kin, torch.cat([bt, bt]), torch.cat([link_a, link_b]), torch.cat([a0, b0]),
+                                    torch.cat([nrm, -nrm])).chunk(2)
+        jt = ja + jb
         jac = torch.stack([jt, torch.zeros_like(jt)], 1)
     ra, rb = model.sphere_radius[sa], model.sphere_radius[sb]
     return CollisionRows(b, t, link_a, -1 - link_b, best, nrm, a0 - ra[:, None] * nrm, b0 + rb[:, None] * nrm,
                          1 - s, jac, continuous)
+
+
+# ---------------------------------------------------------------------- culling
+# A pair (a, b) of links moves relative to itself only through the planned joints that move
+# exactly one of them, X = moved_by[a] xor moved_by[b] (a joint moving both carries them
+# rigidly together; one moving neither moves neither). Over a box of those joints with
+# centre q_c and widths w_k, every configuration is reached from q_c by moving each joint k
+# by at most w_k / 2. Moving revolute joint k by delta moves every point of the link it
+# carries (of a and b, exactly one) by at most |delta| * |p - o_k| (an arc about its axis),
+# a prismatic joint by |delta|. |p - o_k| is bounded by the chain from o_k to p:
+#     |p - o_k| <= sum_i |o_{j_{i+1}} - o_{j_i}| + |p - o_{j_m}| =: rho_k,
+# over the planned joints k = j_0, ..., j_m from k down to the link; each term is a distance
+# between two points of one rigid body (a joint origin stays on its axis), so rho_k is a
+# constant of the robot. The sphere distance of the pair, min |c_a - c_b| - r_a - r_b, then
+# obeys, by the triangle inequality over the joints moved one after the other,
+#     D(q) >= D(q_c) - sum_k (w_k / 2) rho_k    for every q of the box.
+# Branch and bound over the joint box: a box whose bound is >= `target` is certified; a box
+# whose centre is below `target` is a witness that the pair comes near (it is kept); other
+# boxes are split in two along their largest w_k rho_k. A pair is certified (its floor is
+# the smallest certified bound) only when every box was; otherwise its floor is -inf.
+def _pair_distance(model, centers: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Sphere distance ``(Nb,)`` of link slots ``a, b (Nb,)`` with sphere centres ``(Nb, S, 3)``."""
+    bt = torch.arange(centers.shape[0], device=centers.device)
+    index, radius, valid = model.pad_index.cpu(), model.sphere_radius.cpu().to(centers.dtype), model.pad_valid.cpu()
+    ia, ib = index[a], index[b]  # (Nb, M)
+    ca, cb = model.gather(centers, bt, ia), model.gather(centers, bt, ib)  # (Nb, M, 3)
+    d = torch.cdist(ca, cb, compute_mode="donot_use_mm_for_euclid_dist")  # (Nb, M, M), exact differences
+    d = d - radius[ia][:, :, None] - radius[ib][:, None]
+    d = d.masked_fill(~(valid[a][:, :, None] & valid[b][:, None]), float("inf"))
+    return d.flatten(1).min(1).values
+
+
+def _centers(model, q: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+    """World sphere centres ``(Nb, S, 3)`` at configurations ``q (Nb, n)`` (float64, CPU)."""
+    dt, dev = model.pad_center.dtype, model.pad_center.device
+    out = [model.sphere_kinematics(q[i:i + chunk].to(dt).to(dev), jacobian=False).centers.to(torch.float64).cpu()
+           for i in range(0, q.shape[0], chunk)]
+    return torch.cat(out) if out else q.new_zeros(0, model.pad_index.numel(), 3)
+
+
+@torch.no_grad()
+def self_pair_floor(model, target: float = 0.1, samples: int = 2048, max_boxes: int = 20_000,
+                    max_rounds: int = 40, seed: int = 0) -> torch.Tensor:
+    """Certified lower bound ``(P,)`` of each self pair's sphere distance over the joint limits.
+
+    ``-inf`` where the pair comes within ``target`` (a sampled or branch-and-bound witness)
+    or where no bound >= ``target`` was certified within the budget (``max_boxes`` boxes
+    evaluated, ``max_rounds`` splits). See the derivation above. Deterministic (``seed``).
+    """
+    robot = model.robot
+    pairs = model.self_pairs  # (P, 2) link slots
+    P = pairs.shape[0]
+    floor = torch.full((P,), float("-inf"), dtype=torch.float64)
+    if P == 0:
+        return floor
+    dt, dev = model.pad_center.dtype, model.pad_center.device
+    n = robot.n
+    lo = robot.lower.detach().to(torch.float64).cpu().clone()
+    hi = robot.upper.detach().to(torch.float64).cpu().clone()
+    rev = robot.revolute.cpu()
+    lo = torch.where(rev & ~torch.isfinite(lo), torch.full_like(lo, -math.pi), lo)  # a turn covers every angle
+    hi = torch.where(rev & ~torch.isfinite(hi), torch.full_like(hi, math.pi), hi)
+    finite = torch.isfinite(lo) & torch.isfinite(hi)
+    q0 = ((lo + hi) / 2).where(finite, torch.zeros_like(lo))  # (n,)
+    moved = robot.moved_by.cpu()  # (L, n) bool
+    links = model.link_ids.cpu()
+    # rho[l, k]: the chain bound of joint k for collision link slot l (see above)
+    with torch.no_grad():
+        poses, _, o = robot.joint_frames(q0.to(dt).to(dev)[None])
+        o = o[0].to(torch.float64).cpu()  # (n, 3) joint origins
+        kin = model.sphere_kinematics(q0.to(dt).to(dev)[None], jacobian=False)
+    centers = kin.centers[0].to(torch.float64).cpu().reshape(links.shape[0], -1, 3)  # (Lc, M, 3)
+    valid = model.pad_valid.cpu()
+    count = moved.sum(0)  # (n,) links moved by each joint: upstream joints move more
+    rho = torch.zeros(links.shape[0], n, dtype=torch.float64)
+    for s, li in enumerate(links.tolist()):
+        chain = [k for k in sorted(range(n), key=lambda k: -int(count[k])) if bool(moved[li, k])]
+        if not chain:
+            continue
+        tail = (centers[s][valid[s]] - o[chain[-1]]).norm(dim=-1).max()
+        acc = tail
+        for i in range(len(chain) - 1, -1, -1):
+            if i < len(chain) - 1:
+                acc = acc + (o[chain[i + 1]] - o[chain[i]]).norm()
+            k = chain[i]
+            rho[s, k] = acc if bool(rev[k]) else 1.0
+    la, lb = pairs[:, 0].cpu(), pairs[:, 1].cpu()
+    X = moved[links[la]] ^ moved[links[lb]]  # (P, n) joints that move the pair
+    lip = torch.where(moved[links[la]], rho[la], rho[lb]) * X  # (P, n) rho_k of the link joint k carries
+    ok = (finite | ~X).all(1)  # an unbounded prismatic joint: nothing to certify
+    # 1. samples: most pairs that come near show it at once
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(samples, n, generator=g, dtype=torch.float64)
+    qs = torch.where(finite, lo + u * (hi - lo), q0)  # (samples, n)
+    near = ~ok
+    start = 0
+    for stop in (min(256, samples), samples):  # a few samples first: most SRDF pairs show it at once
+        if stop <= start or bool(near.all()):
+            break
+        cs = _centers(model, qs[start:stop])
+        for p in (~near).nonzero().flatten().tolist():
+            near[p] = bool((_pair_distance(model, cs, la[p].expand(stop - start), lb[p].expand(stop - start))
+                            < target).any())
+        start = stop
+    near &= ok
+    todo = [p for p in range(P) if bool(ok[p]) and not bool(near[p])]
+    if not todo:
+        return floor
+    # 2. branch and bound, all boxes of all remaining pairs per round
+    box_p = torch.tensor(todo, dtype=torch.long)  # (Nb,) pair of each box
+    blo = torch.where(finite, lo, q0).expand(len(todo), n).clone()  # joints outside X keep width 0 * rho = 0
+    bhi = torch.where(finite, hi, q0).expand(len(todo), n).clone()
+    best = torch.full((P,), float("inf"), dtype=torch.float64)
+    failed = torch.zeros(P, dtype=torch.bool)
+    used = 0
+    for _ in range(max_rounds):
+        if box_p.numel() == 0:
+            break
+        used += box_p.numel()
+        if used > max_boxes:
+            failed[box_p] = True
+            break
+        X_b = X[box_p]  # (Nb, n)
+        qc = torch.where(X_b, (blo + bhi) / 2, q0)  # (Nb, n) other joints anywhere: they do not matter
+        d = _pair_distance(model, _centers(model, qc), la[box_p], lb[box_p])
+        slack = ((bhi - blo) / 2 * lip[box_p]).sum(1)  # (Nb,)
+        # float rounding of the model's dtype: a margin far above it
+        bound = d - slack - (1e-5 if dt == torch.float32 else 1e-9)
+        witness = d < target
+        failed[box_p[witness]] = True
+        done = bound >= target
+        best.scatter_reduce_(0, box_p[done], bound[done], "amin")
+        split = ~witness & ~done & ~failed[box_p]
+        if not bool(split.any()):
+            box_p = box_p[:0]
+            break
+        box_p, blo, bhi = box_p[split], blo[split], bhi[split]
+        k = ((bhi - blo) * lip[box_p]).argmax(1)  # (Nb,) the joint with the largest slack
+        mid = (blo.gather(1, k[:, None]) + bhi.gather(1, k[:, None])) / 2
+        lo2, hi2 = blo.clone(), bhi.clone()
+        hi2.scatter_(1, k[:, None], mid)  # lower half
+        lo3 = blo.clone()
+        lo3.scatter_(1, k[:, None], mid)  # upper half
+        box_p = torch.cat([box_p, box_p])
+        blo, bhi = torch.cat([lo2, lo3]), torch.cat([hi2, bhi])
+    failed[box_p] = True  # boxes left when the rounds ran out
+    for p in todo:
+        if not bool(failed[p]) and math.isfinite(float(best[p])):
+            floor[p] = best[p]
+    return floor

@@ -12,26 +12,139 @@ closest point along it, at ``s``, splits the row as TrajOpt does, ``alpha = 1 - 
 ``q_t`` and ``s`` for ``q_{t+1}``. Self pairs use the same spheres (for continuous rows, the
 exact closest approach of the two linearly moving centers). Far pairs are dropped early by
 a link-level bound (an enclosing ball per link), so the cost follows the pairs that are
-near. Everything is batched torch on the inputs' device.
+near; self pairs that no configuration within the joint limits brings near are dropped
+once per robot (`sphere_self.self_pair_floor`).
+
+Cost model: eager PyTorch pays per tensor operation (a few µs of dispatch each), so one
+linearization is written as a fixed, small number of large operations whatever the batch,
+the number of links or the mix of obstacle kinds: all links' spheres from one gather of
+the link poses, all obstacles of all kinds through one formula (`shapes.sd_params`,
+masking by kind), both ends of every swept sphere in one call, the bisection along swept
+spheres in wide steps (`shapes.sd_segment_params`), every Jacobian row of a call in one
+product. Everything is batched torch on the inputs' device.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from torchtraj.collision.base import CollisionModel, CollisionRows
-from torchtraj.collision.shapes import hull_planes, sd_of_kind, sd_primitive, sd_segment, segment_closest_to_origin
+from torchtraj.collision.shapes import (
+    hull_planes,
+    primitive_params,
+    scaled_planes,
+    sd_params,
+    sd_segment_params,
+    segment_closest_to_origin,
+)
 from torchtraj.collision.sphere_fit import SphereFit, fit_link_spheres
-from torchtraj.collision.sphere_self import self_collision_rows
+from torchtraj.collision.sphere_self import self_collision_rows, self_pair_floor
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["SphereCollisionModel"]
+__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable"]
+
+_PLANE_CACHE: dict = {}  # hull planes by vertex bytes: a world is linearized many times
+_PLANE_CACHE_SIZE = 4096
 
 
-def _has_joint_axes(robot) -> bool:
-    """Whether the robot exposes `joint_frames`, `revolute` and `moved_by` (per-row Jacobians)."""
-    return all(hasattr(robot, a) for a in ("joint_frames", "revolute", "moved_by"))
+def _cached_hull_planes(vertices) -> np.ndarray:
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).reshape(-1, 3))
+    key = v.tobytes()
+    out = _PLANE_CACHE.get(key)
+    if out is None:
+        if len(_PLANE_CACHE) >= _PLANE_CACHE_SIZE:
+            _PLANE_CACHE.clear()
+        out = _PLANE_CACHE[key] = hull_planes(v)
+    return out
+
+
+@dataclass
+class SphereKinematics:
+    """Sphere centres and what the Jacobian rows need, at BT configurations.
+
+    Attributes:
+        centers: ``(BT, S, 3)`` world sphere centres in the padded layout (s = l*M + m).
+        balls: ``(BT, Lc, 3)`` world centres of the links' enclosing balls.
+        z, o: ``(BT, n, 3)`` world axis and origin of every planned joint (None without Jacobian).
+    """
+
+    centers: Tensor
+    balls: Tensor
+    z: Tensor | None = None
+    o: Tensor | None = None
+
+
+@dataclass
+class ObstacleTable:
+    """Per-slot data of a World, flat over ``BK = B * K`` slots, for `shapes.sd_params`.
+
+    Attributes:
+        rot, pos: ``(BK, 3, 3)``, ``(BK, 3)`` slot poses.
+        half, rad, cyl: `shapes.primitive_params` of each slot.
+        mesh: ``(BK,)`` bool, MESH slots.
+        planes: ``(BK, F, 4)`` scaled hull planes (padding elsewhere), or None without meshes.
+        bound: ``(B, K)`` enclosing radius of each slot (``inf``-masked where empty).
+    """
+
+    rot: Tensor
+    pos: Tensor
+    half: Tensor
+    rad: Tensor
+    cyl: Tensor
+    mesh: Tensor
+    planes: Tensor | None
+    bound: Tensor
+
+    @classmethod
+    def from_world(cls, world: World) -> "ObstacleTable":
+        BK = world.batch_size * world.num_slots
+        kind, size = world.kind.reshape(BK), world.size.reshape(BK, 3)
+        half, rad, cyl = primitive_params(kind, size)
+        mesh = (world.kind == int(ObstacleKind.MESH)) & world.mask  # (B, K)
+        planes = None
+        if bool(mesh.any()):
+            idx = mesh.nonzero().tolist()
+            raw = {(b, k): _cached_hull_planes(world.mesh_vertices[b][k]) for b, k in idx}
+            F = max(p.shape[0] for p in raw.values())
+            out = np.zeros((world.batch_size, world.num_slots, F, 4))
+            out[..., 3] = 1e9  # padding planes never win
+            for (b, k), p in raw.items():
+                out[b, k, : p.shape[0]] = p
+            pl = torch.as_tensor(out, dtype=world.dtype, device=world.device).reshape(BK, F, 4)
+            mf = mesh.reshape(BK)
+            planes = scaled_planes(pl, torch.where(mf.unsqueeze(-1), size, torch.ones_like(size)))
+        return cls(world.rotations().reshape(BK, 3, 3), world.position.reshape(BK, 3), half, rad, cyl,
+                   mesh.reshape(BK), planes, world.bounding_radius())
+
+    def local(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
+        """World points ``p (N, P, 3)`` of slots ``(N,)`` in the slot frames, and their rotations (N, 3, 3)."""
+        R = self.rot.index_select(0, slot)  # (N, 3, 3)
+        d = p - self.pos.index_select(0, slot).unsqueeze(1)  # (N, P, 3)
+        return torch.bmm(d, R), R  # rows d^T R = (R^T d)^T
+
+    def params(self, slot: Tensor):
+        """`shapes.sd_params` parameters of slots ``(N,)`` (a column for the points of each)."""
+        col = (lambda x: x.index_select(0, slot).unsqueeze(1))
+        planes = None if self.planes is None else col(self.planes)
+        mesh = None if self.planes is None else col(self.mesh)
+        return col(self.half), col(self.rad), col(self.cyl), planes, mesh
+
+    def sd(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
+        """sd ``(N, P)`` and world normal ``(N, P, 3)`` of world points ``p (N, P, 3)`` to slots ``(N,)``."""
+        loc, R = self.local(p, slot)
+        sd, n = sd_params(loc, *self.params(slot))
+        return sd, torch.bmm(n, R.transpose(1, 2))
+
+    def segment_sd(self, a: Tensor, e: Tensor, slot: Tensor, iterations: int):
+        """Swept points ``a -> e (Q, 3)`` of slots ``(Q,)``: sd (Q,), s (Q,), world normal (Q, 3)."""
+        la, R = self.local(a.unsqueeze(1), slot)
+        le, _ = self.local(e.unsqueeze(1), slot)
+        half, rad, cyl, planes, mesh = (None if x is None else x.squeeze(1) for x in self.params(slot))
+        sd, s, n = sd_segment_params(la[:, 0], le[:, 0], half, rad, cyl, planes, mesh, iterations)
+        return sd, s, torch.bmm(n.unsqueeze(1), R.transpose(1, 2))[:, 0]
 
 
 class SphereCollisionModel(CollisionModel):
@@ -42,15 +155,25 @@ class SphereCollisionModel(CollisionModel):
         fit: a precomputed `SphereFit` (default: `fit_link_spheres(robot, **fit_options)`,
             cached on disk).
         bisection_iterations: steps of the search along swept spheres (continuous rows).
+        cull_self_pairs: drop the self pairs whose certified distance over the joint box
+            (`sphere_self.self_pair_floor`) is at least the ``d_max`` of a call (the rows
+            are the same either way; False keeps every SRDF pair).
         **fit_options: passed to `fit_link_spheres` (``max_protrusion``, ``max_spheres``,
             ``resolution``, ``seed``, ``cache_dir``, ``cache``).
 
     Attributes:
         fit: the `SphereFit` (tightness in ``fit.summary()``).
+        self_pair_floor: ``(P,)`` lower bound of each self pair's sphere distance over the
+            joint limits (``-inf`` where none was certified).
     """
 
-    def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14, **fit_options) -> None:
+    def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14,
+                 cull_self_pairs: bool = True, **fit_options) -> None:
         super().__init__(robot)
+        for a in ("joint_frames", "revolute", "moved_by"):
+            if not hasattr(robot, a):
+                raise TypeError(f"robot: expected a torchtraj Robot (with joint_frames, revolute, moved_by), "
+                                f"received {type(robot).__name__} without {a!r}")
         if fit is None:
             fit = fit_link_spheres(robot, **fit_options)
         elif fit_options:
@@ -59,6 +182,7 @@ class SphereCollisionModel(CollisionModel):
             raise ValueError(f"bisection_iterations: expected >= 1, received {bisection_iterations}")
         self.fit = fit
         self.iterations = int(bisection_iterations)
+        self.cull_self_pairs = bool(cull_self_pairs)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -87,130 +211,60 @@ class SphereCollisionModel(CollisionModel):
         pairs = [(slot_of[int(a)], slot_of[int(b)]) for a, b in robot.self_collision_pairs.tolist()
                  if int(a) in slot_of and int(b) in slot_of]
         self.register_buffer("self_pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2), persistent=False)
+        floor = torch.full((len(pairs),), float("-inf"), dtype=torch.float64)
+        if self.cull_self_pairs and pairs:
+            floor = self_pair_floor(self)
+        self.register_buffer("self_pair_floor", floor.to(dt), persistent=False)  # (P,)
 
-    # ------------------------------------------------------------------ helpers
-    def _spheres(self, q: Tensor, jacobian: bool):
-        """World sphere centres (BT, S, 3) in the padded layout (s = l*M + m), link ball centres
-        (BT, Lc, 3), and (joint axes (z, o) or None, link poses)."""
+    # ------------------------------------------------------------------ public pieces
+    def sphere_kinematics(self, q: Tensor, jacobian: bool) -> SphereKinematics:
+        """World sphere centres and link balls at configurations ``q (BT, n)``; with
+        ``jacobian``, also the joint axes for `row_jacobian`."""
         r = self.robot
         if self.pad_center.dtype != q.dtype or self.pad_center.device != q.device:
             raise TypeError(f"traj: expected {self.pad_center.dtype} on {self.pad_center.device} like the "
                             f"collision model, received {q.dtype} on {q.device} (move the model with .to())")
-        axes = None
-        if jacobian and _has_joint_axes(r):
+        z = o = None
+        if jacobian:
             poses, z, o = r.joint_frames(q)  # (BT, L, 4, 4) link_names order; (BT, n, 3) each
-            axes = (z, o)
         else:
             poses = r.link_poses(q)  # (BT, L, 4, 4)
-        Tl = poses[..., self.link_ids, :, :]  # (BT, Lc, 4, 4)
+        Tl = poses.index_select(1, self.link_ids)  # (BT, Lc, 4, 4): one gather for all links
         R, t = Tl[..., :3, :3], Tl[..., :3, 3]  # (BT, Lc, 3, 3), (BT, Lc, 3)
         c = torch.einsum("blij,lmj->blmi", R, self.pad_center) + t.unsqueeze(-2)  # (BT, Lc, M, 3)
         c = c.reshape(c.shape[0], -1, 3)  # (BT, S = Lc*M, 3), sphere s = l*M + m
         ball = (R @ self.ball_center.unsqueeze(-1)).squeeze(-1) + t  # (BT, Lc, 3)
-        return c, ball, (axes, poses)
+        return SphereKinematics(c, ball, z, o)
 
-    def _row_jac(self, q: Tensor, kin, bt: Tensor, link: Tensor, point: Tensor, nrm: Tensor) -> Tensor:
-        """``n^T J_p(q_bt)`` (R, n) for world points p (R, 3) fixed on robot links (R,)."""
-        axes, poses = kin
-        r = self.robot
-        if axes is not None:
-            z, o = axes[0].index_select(0, bt), axes[1].index_select(0, bt)  # (R, n, 3)
-            lever = point.unsqueeze(1) - o  # (R, n, 3)
-            col = torch.where(r.revolute[:, None], torch.linalg.cross(z, lever, dim=-1), z)  # (R, n, 3)
-            col = col * r.moved_by.index_select(0, link).unsqueeze(-1).to(col.dtype)
-            return (col * nrm.unsqueeze(1)).sum(-1)  # (R, n)
-        out = nrm.new_zeros(point.shape[0], q.shape[-1])
-        for li in torch.unique(link).tolist():  # generic path: the robot's public point Jacobians
-            sel = (link == li).nonzero().squeeze(1)
-            T = poses[bt[sel], li]  # (r, 4, 4)
-            local = (T[:, :3, :3].transpose(-1, -2) @ (point[sel] - T[:, :3, 3]).unsqueeze(-1)).squeeze(-1)
-            J = self.robot.point_jacobians(q[bt[sel]], [li], local.unsqueeze(1))[:, 0]  # (r, 3, n)
-            out[sel] = torch.einsum("ri,rin->rn", nrm[sel], J)
-        return out
+    def row_jacobian(self, kin: SphereKinematics, bt: Tensor, link: Tensor, point: Tensor, normal: Tensor) -> Tensor:
+        """``n^T J_p(q_bt)`` (R, n) for world points ``p (R, 3)`` fixed on robot links ``(R,)``.
 
-    @staticmethod
-    def _planes(world: World) -> Tensor | None:
-        """(B, K, F, 4) hull planes of MESH slots (padding planes never win), or None."""
-        is_mesh = (world.kind == int(ObstacleKind.MESH)) & world.mask
-        if not bool(is_mesh.any()):
-            return None
-        idx = is_mesh.nonzero().tolist()
-        planes = {(b, k): hull_planes(world.mesh_vertices[b][k]) for b, k in idx}
-        F = max(p.shape[0] for p in planes.values())
-        out = np.zeros((world.batch_size, world.num_slots, F, 4))
-        out[..., 3] = 1e9
-        for (b, k), p in planes.items():
-            out[b, k, : p.shape[0]] = p
-        return torch.as_tensor(out, dtype=world.dtype, device=world.device)
-
-    @staticmethod
-    def _slots(world: World) -> dict:
-        """Flat (B*K, ...) slot data for index_select: rot, pos, kind, size, planes."""
-        BK = world.batch_size * world.num_slots
-        planes = SphereCollisionModel._planes(world)
-        return {"rot": world.rotations().reshape(BK, 3, 3), "pos": world.position.reshape(BK, 3),
-                "kind": world.kind.reshape(BK), "size": world.size.reshape(BK, 3),
-                "planes": None if planes is None else planes.reshape((BK,) + planes.shape[2:])}
-
-    @staticmethod
-    def _local(p: Tensor, slot: Tensor, W: dict):
-        """Points p (N, ..., 3) of slots (N,) in the slot frames; returns local points and (R, kind, size, planes)."""
-        extra = (1,) * (p.dim() - 2)
-        R = W["rot"].index_select(0, slot)  # (N, 3, 3)
-        pos = W["pos"].index_select(0, slot)  # (N, 3)
-        kind = W["kind"].index_select(0, slot).reshape((-1,) + extra)
-        size = W["size"].index_select(0, slot).reshape((-1,) + extra + (3,))
-        pl = W["planes"]
-        if pl is not None:
-            pl = pl.index_select(0, slot).reshape((-1,) + extra + pl.shape[1:])
-        d = (p - pos.reshape((-1,) + extra + (3,))).reshape(p.shape[0], -1, 3)  # (N, P, 3)
-        loc = torch.bmm(d, R).reshape(p.shape)  # rows d^T R = (R^T d)^T
-        return loc, (R, kind, size, pl)
-
-    @staticmethod
-    def _to_world(n: Tensor, R: Tensor) -> Tensor:
-        """Local vectors n (N, ..., 3) of slots with rotations R (N, 3, 3) to the world."""
-        return torch.bmm(n.reshape(n.shape[0], -1, 3), R.transpose(1, 2)).reshape(n.shape)
-
-    def _obstacle_sd(self, p: Tensor, slot: Tensor, W: dict, groups=None) -> tuple[Tensor, Tensor]:
-        """sd (N, ...) and world normal (N, ..., 3) of world points p (N, ..., 3) to slots (N,).
-
-        ``groups``: optional [(kind, start, end)] when the slots come sorted by kind (then each
-        kind's formula runs on its slice, with no split and no select).
+        ``J[:, k] = moved_by[l, k] (z_k x (p - o_k) if revolute[k] else z_k)``, so
+        ``n^T J[:, k] = moved_by[l, k] n . (z_k x (p - o_k))`` (or ``n . z_k``).
         """
-        loc, (R, kind, size, pl) = self._local(p, slot, W)
-        if groups is None:
-            sd, n = sd_primitive(loc, kind, size, pl)
-        else:
-            parts = [sd_of_kind(kd, loc[a:e], size[a:e], None if pl is None else pl[a:e]) for kd, a, e in groups]
-            sd, n = torch.cat([x[0] for x in parts]), torch.cat([x[1] for x in parts])
-        return sd, self._to_world(n, R)
+        if kin.z is None:
+            raise ValueError("kin: expected sphere_kinematics(..., jacobian=True)")
+        r = self.robot
+        z, o = kin.z.index_select(0, bt), kin.o.index_select(0, bt)  # (R, n, 3)
+        lever = point.unsqueeze(1) - o  # (R, n, 3)
+        col = torch.where(r.revolute[:, None], torch.linalg.cross(z, lever, dim=-1), z)  # (R, n, 3)
+        col = col * r.moved_by.index_select(0, link).unsqueeze(-1).to(col.dtype)
+        return (col * normal.unsqueeze(1)).sum(-1)  # (R, n)
 
     @staticmethod
-    def _by_kind(keep: Tensor, slot: Tensor, W: dict):
-        """Reorder candidate indices so their slots are grouped by kind; returns (keep, groups)."""
-        kinds = W["kind"].index_select(0, slot.index_select(0, keep))
-        order = torch.sort(kinds, stable=True).indices
-        counts = torch.bincount(kinds, minlength=5).tolist()
-        groups, start = [], 0
-        for kd, cnt in enumerate(counts):
-            if cnt:
-                groups.append((kd, start, start + cnt))
-                start += cnt
-        return keep.index_select(0, order), groups
-
-    def _segment_sd(self, a: Tensor, e: Tensor, slot: Tensor, W: dict):
-        """Swept points a -> e (N, 3) of slots (N,): sd (N,), s (N,), world normal (N, 3)."""
-        la, (R, kind, size, pl) = self._local(a, slot, W)
-        le, _ = self._local(e, slot, W)
-        sd, s, n = sd_segment(la, le, kind, size, pl, self.iterations)
-        return sd, s, self._to_world(n, R)
-
-    def _gather(self, c: Tensor, bt: Tensor, idx: Tensor) -> Tensor:
-        """Sphere centres c (BT, S, 3) at rows bt (N,) and sphere indices idx (N, M) -> (N, M, 3)."""
+    def gather(c: Tensor, bt: Tensor, idx: Tensor) -> Tensor:
+        """Sphere centres ``c (BT, S, 3)`` at rows ``bt (N,)`` and sphere indices ``idx (N, M)`` -> (N, M, 3)."""
         S = c.shape[1]
         flat = (bt.unsqueeze(1) * S + idx).reshape(-1)
         return c.reshape(-1, 3).index_select(0, flat).reshape(idx.shape + (3,))
+
+    def active_self_pairs(self, d_max: float) -> Tensor:
+        """``(P', 2)`` link-slot pairs that may come within ``d_max`` at some configuration within
+        the joint limits (the culled SRDF pairs; discrete rows)."""
+        if not self.cull_self_pairs:
+            return self.self_pairs
+        keep = self.self_pair_floor < d_max
+        return self.self_pairs if bool(keep.all()) else self.self_pairs[keep]
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
@@ -223,26 +277,34 @@ class SphereCollisionModel(CollisionModel):
             return CollisionRows.empty(n, traj.dtype, traj.device, True)
         with torch.no_grad():
             q = traj.detach().reshape(B * T, n)  # (BT, n)
-            c, ball, kin = self._spheres(q, jacobian=True)  # (BT, S, 3), (BT, Lc, 3)
+            kin = self.sphere_kinematics(q, jacobian=True)
             parts = []
             if world.num_slots > 0:
-                parts.append(self._obstacle_rows(q, c, ball, kin, world, B, T, d_max, continuous))
+                parts.append(self._obstacle_rows(kin, world, B, T, d_max, continuous))
             if self_collision and self.self_pairs.shape[0] > 0:
-                parts.append(self._self_rows(q, c, ball, kin, B, T, d_max, continuous))
+                if continuous:  # the floors hold at configurations, not along chords: a bound per segment
+                    pairs = self.self_pairs
+                    floor = self.self_pair_floor if self.cull_self_pairs and bool(
+                        self.self_pair_floor.isfinite().any()) else None
+                else:
+                    pairs, floor = self.active_self_pairs(d_max), None
+                if pairs.shape[0] > 0:
+                    parts.append(self_collision_rows(self, kin, pairs, B, T, d_max, continuous, floor))
         parts = [p for p in parts if p is not None]
         if not parts:
             return CollisionRows.empty(n, traj.dtype, traj.device, continuous)
         return CollisionRows.cat(parts)
 
-    def _obstacle_rows(self, q, c, ball, kin, world: World, B, T, d_max, continuous):
+    def _obstacle_rows(self, kin: SphereKinematics, world: World, B, T, d_max, continuous):
+        c, ball = kin.centers, kin.balls
         Lc = self.link_ids.shape[0]
         K = world.num_slots
-        W = self._slots(world)
+        W = ObstacleTable.from_world(world)
         br = self.ball_radius  # (Lc,)
         ball4 = ball.reshape(B, T, Lc, 3)
         # stage 1: centre-distance bound between enclosing balls (B, T, Lc, K)
         cheap = (ball4.unsqueeze(3) - world.position[:, None, None]).norm(dim=-1) - br[:, None] \
-            - world.bounding_radius()[:, None, None]  # (B, T, Lc, K)
+            - W.bound[:, None, None]  # (B, T, Lc, K)
         cheap = cheap.masked_fill(~world.mask[:, None, None], float("inf"))
         if continuous:
             step = (ball4[:, 1:] - ball4[:, :-1]).norm(dim=-1)[..., None] / 2  # (B, T-1, Lc, 1)
@@ -252,34 +314,34 @@ class SphereCollisionModel(CollisionModel):
             return None
         b, t, l, k = cand.unbind(1)
         bt, slot = b * T + t, b * K + k
-        # stage 2: exact sd of the enclosing ball(s)
+        # stage 2: exact sd of the enclosing ball(s), both ends of a sweep in one call
         bf = ball.reshape(-1, 3)
-        sd_b, _ = self._obstacle_sd(bf.index_select(0, bt * Lc + l), slot, W)
-        lb = sd_b - br[l]
+        ends = torch.stack([bt, bt + 1], 1) if continuous else bt.unsqueeze(1)  # (N, E)
+        pb = bf.index_select(0, (ends * Lc + l.unsqueeze(1)).reshape(-1)).reshape(ends.shape + (3,))  # (N, E, 3)
+        sd_b, _ = W.sd(pb, slot)  # (N, E)
+        lb = sd_b - br[l].unsqueeze(1)
         if continuous:
-            sd_b1, _ = self._obstacle_sd(bf.index_select(0, (bt + 1) * Lc + l), slot, W)
-            step = (bf.index_select(0, (bt + 1) * Lc + l) - bf.index_select(0, bt * Lc + l)).norm(dim=-1) / 2
-            lb = torch.minimum(lb, sd_b1 - br[l]) - step
+            lb = lb.min(1).values - (pb[:, 1] - pb[:, 0]).norm(dim=-1) / 2
+        else:
+            lb = lb[:, 0]
         keep = (lb < d_max).nonzero().squeeze(1)
         if keep.shape[0] == 0:
             return None
-        keep, groups = self._by_kind(keep, slot, W)
         b, t, l, k, bt, slot = (x.index_select(0, keep) for x in (b, t, l, k, bt, slot))
-        # stage 3: the link's spheres (N, M)
+        # stage 3: the link's spheres (N, M), both ends of a sweep in one call (N, E*M)
         idx = self.pad_index.index_select(0, l)  # (N, M)
         valid = self.pad_valid.index_select(0, l)
         r = self.sphere_radius[idx]  # (N, M)
         N, M = idx.shape
-        ca = self._gather(c, bt, idx)  # (N, M, 3)
-        slot_m = slot.unsqueeze(1).expand(N, M)
+        ca = self.gather(c, bt, idx)  # (N, M, 3)
         if not continuous:
-            sd_p, nrm = self._obstacle_sd(ca, slot, W, groups)  # (N, M), (N, M, 3)
+            sd_p, nrm = W.sd(ca, slot)  # (N, M), (N, M, 3)
             s = torch.zeros_like(sd_p)
             ce = ca
         else:
-            ce = self._gather(c, bt + 1, idx)  # (N, M, 3)
-            sa, na = self._obstacle_sd(ca, slot, W, groups)  # (N, M)
-            se, ne = self._obstacle_sd(ce, slot, W, groups)
+            ce = self.gather(c, bt + 1, idx)  # (N, M, 3)
+            sd2, n2 = W.sd(torch.cat([ca, ce], 1), slot)  # (N, 2M), (N, 2M, 3)
+            sa, se, na, ne = sd2[:, :M], sd2[:, M:], n2[:, :M], n2[:, M:]
             # sd is convex along the sweep: the end points decide unless it dips in between
             # (slope < 0 at a and > 0 at e); the tangents at both ends bound that dip below
             dseg = ce - ca  # (N, M, 3)
@@ -287,13 +349,15 @@ class SphereCollisionModel(CollisionModel):
             dip = (ga < 0) & (ge > 0)
             s_x = ((sa - se + ge) / (ge - ga).clamp_min(1e-12)).clamp(0, 1)
             near = valid & dip & (sa + ga * s_x - r < d_max)
+            later = se < sa
             sd_p = torch.minimum(sa, se)
-            s = (se < sa).to(sa.dtype)
-            nrm = torch.where((se < sa).unsqueeze(-1), ne, na)
+            s = later.to(sa.dtype)
+            nrm = torch.where(later.unsqueeze(-1), ne, na)
             i = near.reshape(-1).nonzero().squeeze(1)
             if i.shape[0] > 0:
-                sd_i, s_i, n_i = self._segment_sd(ca.reshape(-1, 3).index_select(0, i), ce.reshape(-1, 3).index_select(0, i),
-                                                  slot_m.reshape(-1).index_select(0, i), W)
+                slot_i = slot.unsqueeze(1).expand(N, M).reshape(-1).index_select(0, i)
+                sd_i, s_i, n_i = W.segment_sd(ca.reshape(-1, 3).index_select(0, i),
+                                              ce.reshape(-1, 3).index_select(0, i), slot_i, self.iterations)
                 sd_p = sd_p.reshape(-1).index_copy(0, i, sd_i).reshape(N, M)
                 s = s.reshape(-1).index_copy(0, i, s_i).reshape(N, M)
                 nrm = nrm.reshape(-1, 3).index_copy(0, i, n_i).reshape(N, M, 3)
@@ -305,20 +369,19 @@ class SphereCollisionModel(CollisionModel):
         b, t, l, k, bt, m, best = (x.index_select(0, row) for x in (b, t, l, k, bt, m, best))
         sph = idx[row, m]  # (R,) sphere index
         nrm, s = nrm[row, m], s[row, m]  # (R, 3), (R,)
-        ctr = ca[row, m] + s[:, None] * (ce[row, m] - ca[row, m])  # (R, 3) swept centre at s
+        a0, e0 = ca[row, m], ce[row, m]  # (R, 3) the sphere's centre at t and t + 1
+        ctr = a0 + s[:, None] * (e0 - a0)  # (R, 3) swept centre at s
         rad = self.sphere_radius[sph]
         link = self.link_ids[l]
-        jt = self._row_jac(q, kin, bt, link, ca[row, m], nrm)  # (R, n)
-        if continuous:
-            j1 = self._row_jac(q, kin, bt + 1, link, ce[row, m], nrm)
+        if continuous:  # both ends' Jacobian rows in one product
+            j2 = self.row_jacobian(kin, torch.cat([bt, bt + 1]), link.repeat(2), torch.cat([a0, e0]), nrm.repeat(2, 1))
+            jt, j1 = j2.chunk(2)
             jac = torch.stack([(1 - s)[:, None] * jt, s[:, None] * j1], 1)  # (R, 2, n)
         else:
+            jt = self.row_jacobian(kin, bt, link, a0, nrm)  # (R, n)
             jac = torch.stack([jt, torch.zeros_like(jt)], 1)
         return CollisionRows(b, t, link, k, best, nrm, ctr - rad[:, None] * nrm,
                              ctr - (best + rad)[:, None] * nrm, 1 - s, jac, continuous)
-
-    def _self_rows(self, q, c, ball, kin, B, T, d_max, continuous):
-        return self_collision_rows(self, q, c, ball, kin, B, T, d_max, continuous)
 
     # ------------------------------------------------------------------ distance
     def distance(self, traj: Tensor, world: World, rows: CollisionRows) -> Tensor:
@@ -343,7 +406,7 @@ class SphereCollisionModel(CollisionModel):
         # spheres only at the configurations the rows reference: the backward pass differentiates
         # this function twice per Hessian-vector product, and most waypoints have no active row
         need = torch.unique(torch.cat([bt, bt + 1]) if continuous else bt)  # (U,)
-        c_u, _, _ = self._spheres(traj.reshape(B * T, n)[need], jacobian=False)  # (U, S, 3)
+        c_u = self.sphere_kinematics(traj.reshape(B * T, n)[need], jacobian=False).centers  # (U, S, 3)
         c = c_u.new_zeros((B * T,) + tuple(c_u.shape[1:])).index_put((need,), c_u)  # (BT, S, 3)
         out = traj.new_zeros(R)
         obst = rows.other >= 0
@@ -352,15 +415,15 @@ class SphereCollisionModel(CollisionModel):
             slot, li, bti = rows.batch[i] * world.num_slots + rows.other[i], l[i], bt[i]
             idx, valid = self.pad_index[li], self.pad_valid[li]  # (N, M)
             N, M = idx.shape
-            W = self._slots(world)
-            ca = self._gather(c, bti, idx)
+            W = ObstacleTable.from_world(world)
+            ca = self.gather(c, bti, idx)
             if continuous:
-                ce = self._gather(c, bti + 1, idx)
-                sd_p, _, _ = self._segment_sd(ca.reshape(-1, 3), ce.reshape(-1, 3),
-                                              slot.unsqueeze(1).expand(N, M).reshape(-1), W)
+                ce = self.gather(c, bti + 1, idx)
+                sd_p, _, _ = W.segment_sd(ca.reshape(-1, 3), ce.reshape(-1, 3),
+                                          slot.unsqueeze(1).expand(N, M).reshape(-1), self.iterations)
                 sd_p = sd_p.reshape(N, M)
             else:
-                sd_p, _ = self._obstacle_sd(ca, slot, W)
+                sd_p, _ = W.sd(ca, slot)
             sd = (sd_p - self.sphere_radius[idx]).masked_fill(~valid, float("inf"))
             out = out.index_put((i,), sd.min(1).values)
         if bool((~obst).any()):
@@ -368,9 +431,9 @@ class SphereCollisionModel(CollisionModel):
             la, lb = l[i], self.slot_of_link[-1 - rows.other[i]]
             ia, ib = self.pad_index[la], self.pad_index[lb]
             bti = bt[i]
-            d0 = self._gather(c, bti, ia)[:, :, None] - self._gather(c, bti, ib)[:, None]  # (N, M, M, 3)
+            d0 = self.gather(c, bti, ia)[:, :, None] - self.gather(c, bti, ib)[:, None]  # (N, M, M, 3)
             if continuous:
-                d1 = self._gather(c, bti + 1, ia)[:, :, None] - self._gather(c, bti + 1, ib)[:, None]
+                d1 = self.gather(c, bti + 1, ia)[:, :, None] - self.gather(c, bti + 1, ib)[:, None]
                 s = segment_closest_to_origin(d0.detach(), d1.detach())
                 d0 = d0 + s[..., None] * (d1 - d0)
             sd = torch.sqrt((d0 * d0).sum(-1).clamp_min(1e-30)) - self.sphere_radius[ia][:, :, None] \
@@ -381,5 +444,7 @@ class SphereCollisionModel(CollisionModel):
 
     def extra_repr(self) -> str:
         s = self.fit.summary()
+        culled = int((self.self_pair_floor.isfinite()).sum()) if self.self_pairs.shape[0] else 0
         return (f"spheres={s['spheres']}, links={s['links']}, protrusion_mean={s['protrusion_mean']:.4f}, "
-                f"protrusion_max={s['protrusion_max']:.4f}")
+                f"protrusion_max={s['protrusion_max']:.4f}, self_pairs={self.self_pairs.shape[0]} "
+                f"({culled} with a certified floor)")
