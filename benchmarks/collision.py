@@ -1,18 +1,28 @@
-"""Collision benchmark: the time to produce all collision rows (values and Jacobian rows).
+"""Collision benchmark: one linearization (all rows within d_max with values and Jacobian rows)
+of the ``spheres`` backend, this tree's code against a baseline commit, side by side in one run.
 
-Workload: 64 trajectories x 24 waypoints of the Panda, each in its own MotionBenchMaker dev
-scene (about 9 problems from each of the 7 families), the straight line from start to goal
-(the usual SCO initialization, so many pairs are near or in contact); rows for every pair
-within ``d_max = d_safe + d_check`` (default 0.05 m), self-collision included. Each backend
-found (``spheres``; ``fcl`` when ``torchtraj.collision.fcl_backend`` imports) is timed
-discrete and continuous (swept segments t -> t + 1), median over repeats, interleaved.
-The spheres backend is also split into its kinematics share.
+Workload: B trajectories x T waypoints of the Panda, each in its own MotionBenchMaker dev
+scene (round robin over the 7 families), the straight line from start to goal (the usual SCO
+initialization, so many pairs are near or in contact); rows for every pair within
+``d_max = d_safe + d_check`` (0.05 m), self-collision included. Modes:
 
-Wall and process (CPU) times are both printed: on a shared machine the CPU time of one
-thread (``--threads 1``) is the steadier figure.
+- ``discrete``: ``rows(traj, continuous=False)``;
+- ``continuous``: ``rows(traj, continuous=True)`` (swept spheres, segments t -> t + 1);
+- ``planner``: what ``Collision.linearize`` asks with the Planner defaults: continuous rows
+  of the trajectory cut into 4 substeps per segment (``(T - 1) * 4 + 1`` waypoints) plus the
+  discrete rows of its two end poses.
 
-Usage: python benchmarks/collision.py [--repeats 10] [--threads 2] [--dtype float32]
-       [--json benchmarks/results/collision.json] [--device cpu]
+The baseline is the sphere backend as it was before the vectorization (files
+``torchtraj/collision/{shapes,sphere_self,spheres}.py`` of ``--baseline``, read with
+``git show`` and loaded as private modules; the rest of the package is this tree's). For every
+case both run on the same inputs, interleaved repeat by repeat; the table gives the median
+wall time of each, the ratio, the number of torch operations one call dispatches (counted
+with a ``TorchDispatchMode``), and the largest difference of the outputs (rows sorted; sd,
+normals, points, alpha, Jacobians) or the number of rows that differ.
+
+Usage: python -m benchmarks.collision [--quick] [--repeats 5] [--threads 1 2]
+       [--dtypes float32 float64] [--batches 1 10 64] [--waypoints 12 24]
+       [--modes discrete continuous planner] [--baseline REF] [--out FILE]
 """
 from __future__ import annotations
 
@@ -21,13 +31,50 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
+import types
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchtraj.collision import make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
+
+# the last commit before the vectorized backend (issue 11)
+BASELINE = "27cc31fa68e8bb5c9fa40a5b4912a82f832fbea0"
+_FILES = ("shapes", "sphere_self", "spheres")
+
+
+def load_baseline(ref: str):
+    """The baseline ``SphereCollisionModel`` class from commit ``ref`` (its three backend files)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    mods = {}
+    for name in _FILES:
+        src = subprocess.run(["git", "-C", root, "show", f"{ref}:torchtraj/collision/{name}.py"], check=True,
+                             capture_output=True, text=True).stdout
+        for other in _FILES:
+            src = src.replace(f"from torchtraj.collision.{other} import", f"from _baseline_{other} import")
+        mod = types.ModuleType(f"_baseline_{name}")
+        mod.__file__ = f"<{ref[:10]}:torchtraj/collision/{name}.py>"
+        sys.modules[mod.__name__] = mod
+        exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+        mods[name] = mod
+    return mods["spheres"].SphereCollisionModel
+
+
+class _Count(TorchDispatchMode):
+    """Counts the aten operations dispatched inside the context."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops += 1
+        return func(*args, **(kwargs or {}))
 
 
 def _problems(count: int, dtype):
@@ -41,74 +88,115 @@ def _problems(count: int, dtype):
     return picked
 
 
-def _timeit(fn, repeats: int, sync):
-    """Median and min wall time, min process (CPU) time, last output."""
-    out = fn()  # warm up
-    ts, cs = [], []
+def _fine(traj, k: int = 4):
+    """Each segment cut into k pieces, as ``Collision._fine``."""
+    B, T, n = traj.shape
+    s = torch.arange(k, dtype=traj.dtype) / k
+    fine = traj[:, :-1, None] * (1 - s)[:, None] + traj[:, 1:, None] * s[:, None]
+    return torch.cat([fine.reshape(B, (T - 1) * k, n), traj[:, -1:]], 1)
+
+
+def _call(model, mode: str, traj, world, d_max: float):
+    if mode == "discrete":
+        return [model.rows(traj, world, d_max)]
+    if mode == "continuous":
+        return [model.rows(traj, world, d_max, continuous=True)]
+    return [model.rows(_fine(traj), world, d_max, continuous=True), model.rows(traj[:, [0, -1]], world, d_max)]
+
+
+def _compare(a, b) -> str:
+    """Largest output difference of two row sets, or how many rows differ."""
+    out = []
+    for x, y in zip(a, b):
+        x, y = x.sort(), y.sort()
+        keys = ("batch", "time", "link", "other")
+        if x.num_rows != y.num_rows or not all(torch.equal(getattr(x, k), getattr(y, k)) for k in keys):
+            return f"rows differ ({x.num_rows} vs {y.num_rows})"
+        if x.num_rows:
+            out.append(max(float((getattr(x, f) - getattr(y, f)).abs().max())
+                           for f in ("sd", "normal", "point_robot", "point_other", "alpha", "jac")))
+    return f"{max(out, default=0.0):.1e}"
+
+
+def _time_pair(fns, repeats: int):
+    """Median wall time (s) of each function, interleaved repeat by repeat, after one warm-up."""
+    for f in fns:
+        f()
+    ts = [[] for _ in fns]
     for _ in range(repeats):
-        sync()
-        t0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
-        sync()
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    return statistics.median(ts), min(ts), min(cs), out
+        for i, f in enumerate(fns):
+            t0 = time.perf_counter()
+            f()
+            ts[i].append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in ts]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--waypoints", type=int, default=24)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="B = 1 and 10, T = 12, float32, 1 thread, 3 repeats")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 10, 64])
+    ap.add_argument("--waypoints", type=int, nargs="+", default=[12, 24])
+    ap.add_argument("--modes", nargs="+", default=["discrete", "continuous", "planner"],
+                    choices=["discrete", "continuous", "planner"])
     ap.add_argument("--d-max", type=float, default=0.05)
-    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--backends", nargs="+", default=["spheres", "fcl"])
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "collision.json"))
+    ap.add_argument("--baseline", default=BASELINE, help="git ref of the baseline backend files")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "collision.json"))
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    dtype = getattr(torch, args.dtype)
-    dev = torch.device(args.device)
-    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
-
-    world, start, goal = stack_problems(_problems(args.batch, dtype))
-    a = torch.linspace(0, 1, args.waypoints, dtype=dtype)[None, :, None]
-    traj = (start[:, None] + a * (goal - start)[:, None]).to(dev)  # (B, T, 7)
-    world = world.to(dev)
-    robot = panda().to(dtype).to(dev)
+    if args.quick:
+        args.batches, args.waypoints, args.dtypes, args.threads, args.repeats = [1, 10], [12], ["float32"], [1], 3
+    Old = load_baseline(args.baseline)
+    print(f"baseline {args.baseline[:10]} vs this tree; d_max={args.d_max}; load={os.getloadavg()[0]:.1f}; "
+          f"torch {torch.__version__}; {os.cpu_count()} cores")
+    print(f"{'thr':>3s} {'dtype':7s} {'B':>3s} {'T':>3s} {'mode':10s} {'rows':>6s} {'old ms':>8s} {'new ms':>8s} "
+          f"{'speedup':>7s} {'old ops':>7s} {'new ops':>7s}  max |diff|")
     results = []
-    print(f"B={args.batch} T={args.waypoints} d_max={args.d_max} {args.dtype} {dev} threads={args.threads} "
-          f"load={os.getloadavg()[0]:.1f}")
-    print(f"{'backend':8s} {'mode':10s} {'rows':>7s} {'median ms':>10s} {'min ms':>8s} {'min cpu ms':>11s}")
-    for name in args.backends:
-        try:
-            model = make_collision_model(robot, name)
-        except ImportError as err:
-            print(f"{name:8s} skipped: {err}")
-            continue
-        model = model.to(dev)
-        for cont in (False, True):
-            med, best, cpu, rows = _timeit(lambda: model.rows(traj, world, args.d_max, continuous=cont),
-                                           args.repeats if name == "spheres" else max(1, args.repeats // 5), sync)
-            mode = "continuous" if cont else "discrete"
-            print(f"{name:8s} {mode:10s} {rows.num_rows:7d} {med * 1e3:10.1f} {best * 1e3:8.1f} {cpu * 1e3:11.1f}")
-            results.append({"backend": name, "mode": mode, "rows": int(rows.num_rows),
-                            "self_rows": int(rows.is_self.sum()), "median_ms": med * 1e3, "min_ms": best * 1e3,
-                            "min_cpu_ms": cpu * 1e3})
-        if name == "spheres":
-            with torch.no_grad():
-                med, best, cpu, _ = _timeit(lambda: model._spheres(traj.reshape(-1, 7), jacobian=True), args.repeats,
-                                            sync)
-            print(f"{name:8s} {'(FK only)':10s} {'':7s} {med * 1e3:10.1f} {best * 1e3:8.1f} {cpu * 1e3:11.1f}")
-            results.append({"backend": name, "mode": "kinematics only", "median_ms": med * 1e3, "min_ms": best * 1e3,
-                            "min_cpu_ms": cpu * 1e3})
-            results.append({"backend": name, "fit": model.fit.summary()})
-    os.makedirs(os.path.dirname(args.json), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump({"batch": args.batch, "waypoints": args.waypoints, "d_max": args.d_max, "dtype": args.dtype,
-                   "device": str(dev), "threads": args.threads, "machine": platform.processor() or platform.machine(),
-                   "load_average": os.getloadavg()[0], "torch": torch.__version__, "results": results}, f, indent=1)
+    init = {}
+    for dname in args.dtypes:
+        dtype = getattr(torch, dname)
+        robot = panda().to(dtype)
+        t0 = time.perf_counter()
+        new = make_collision_model(robot, "spheres")
+        init[dname] = {"new_init_s": time.perf_counter() - t0}
+        t0 = time.perf_counter()
+        old = Old(robot)
+        init[dname]["old_init_s"] = time.perf_counter() - t0
+        for B in args.batches:
+            world, start, goal = stack_problems(_problems(B, dtype))
+            for T in args.waypoints:
+                a = torch.linspace(0, 1, T, dtype=dtype)[None, :, None]
+                traj = start[:, None] + a * (goal - start)[:, None]  # (B, T, 7)
+                for mode in args.modes:
+                    for th in args.threads:
+                        torch.set_num_threads(th)
+                        fo = (lambda: _call(old, mode, traj, world, args.d_max))
+                        fn = (lambda: _call(new, mode, traj, world, args.d_max))
+                        t_old, t_new = _time_pair([fo, fn], args.repeats)
+                        ops = []
+                        for f in (fo, fn):
+                            with _Count() as c:
+                                f()
+                            ops.append(c.ops)
+                        rows = fn()
+                        diff = _compare(rows, fo())
+                        nrows = sum(r.num_rows for r in rows)
+                        print(f"{th:3d} {dname:7s} {B:3d} {T:3d} {mode:10s} {nrows:6d} {t_old * 1e3:8.1f} "
+                              f"{t_new * 1e3:8.1f} {t_old / t_new:6.2f}x {ops[0]:7d} {ops[1]:7d}  {diff}", flush=True)
+                        results.append({"threads": th, "dtype": dname, "B": B, "T": T, "mode": mode, "rows": nrows,
+                                        "old_ms": t_old * 1e3, "new_ms": t_new * 1e3, "speedup": t_old / t_new,
+                                        "old_ops": ops[0], "new_ops": ops[1], "max_diff": diff})
+    for dname, v in init.items():
+        print(f"model construction {dname}: new {v['new_init_s']:.2f} s (incl. self-pair floors), "
+              f"old {v['old_init_s']:.2f} s")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"baseline": args.baseline, "d_max": args.d_max, "repeats": args.repeats,
+                   "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg(),
+                               "processor": platform.processor() or platform.machine(),
+                               "python": platform.python_version(), "torch": torch.__version__},
+                   "construction_s": init, "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":

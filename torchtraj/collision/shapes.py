@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 _BOX, _SPHERE, _CYLINDER, _CAPSULE, _MESH = 0, 1, 2, 3, 4
-_SEARCH_POINTS = 1 << 15  # points tested per round of `_dyadic_search` (see there)
+_SEARCH_POINTS = 1 << 12  # points tested per round of `_dyadic_search` (see there)
 
 
 def _norm(v: Tensor, tiny: float = 1e-30) -> Tensor:
@@ -208,7 +208,8 @@ def _big(dtype: torch.dtype) -> float:
 
 
 def sd_params(p: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor | None = None,
-              mesh: Tensor | None = None) -> tuple[Tensor, Tensor]:
+              mesh: Tensor | None = None, normal: bool = True,
+              cylinders: bool | None = None) -> tuple[Tensor, Tensor | None]:
     """Signed distance and local normal of local points, all kinds in one pass (`primitive_params`).
 
     Equal to `sd_box`/`sd_sphere`/`sd_cylinder`/`sd_capsule` up to rounding (the same
@@ -221,30 +222,43 @@ def sd_params(p: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor 
             scale), used where ``mesh`` is True; rows of other kinds must hold finite values
             (padding ``(0, 0, 0, d)``).
         mesh: ``(...)`` bool, the points of MESH slots (needed with planes).
+        normal: False returns ``(sd, None)`` (about half the arithmetic).
+        cylinders: whether any point is of a cylinder (None: ``cyl.any()``, one host sync);
+            False skips the reduced coordinates.
 
     Returns:
-        sd ``(...)`` and unit normal ``(..., 3)``.
+        sd ``(...)`` and unit normal ``(..., 3)`` (or None).
     """
-    x, y, z = p.unbind(-1)  # (...)
-    rho = torch.sqrt((x * x + y * y).clamp_min(1e-30))  # (...) cylinder radial coordinate
-    pr = torch.stack([torch.where(cyl, rho, x), torch.where(cyl, torch.zeros_like(y), y), z], -1)  # (..., 3)
-    s = _sign(pr)
+    if cylinders is None:
+        cylinders = bool(cyl.any())
+    if cylinders:
+        x, y, z = p.unbind(-1)  # (...)
+        rho = torch.sqrt((x * x + y * y).clamp_min(1e-30))  # (...) cylinder radial coordinate
+        pr = torch.stack([torch.where(cyl, rho, x), torch.where(cyl, 0.0, y).to(p.dtype), z], -1)  # (..., 3)
+    else:
+        pr = p
     q = pr.abs() - half  # (..., 3) per-axis excess
     qpos = q.clamp_min(0)
     out = _norm(qpos)  # (...)
     qmax, imax = q.max(-1)
     outside = qmax > 0
     sd = torch.where(outside, out, qmax) - rad
-    n_in = torch.nn.functional.one_hot(imax, 3).to(p.dtype)  # (..., 3)
-    n = s * torch.where(outside.unsqueeze(-1), qpos / out.unsqueeze(-1), n_in)  # (..., 3) reduced coordinates
-    n0 = n[..., 0]
-    n = torch.where(cyl.unsqueeze(-1), torch.stack([n0 * (x / rho), n0 * (y / rho), n[..., 2]], -1), n)
+    n = None
+    if normal:
+        n_in = torch.zeros_like(q).scatter_(-1, imax.unsqueeze(-1), 1.0)  # (..., 3) one-hot of the nearest face
+        # the sign of pr on a magnitude (_sign(0) = +1; only a -0.0 coordinate, whose component
+        # is 0 anyway, could tell copysign from _sign)
+        n = torch.copysign(torch.where(outside.unsqueeze(-1), qpos / out.unsqueeze(-1), n_in), pr)
+        if cylinders:  # the radial component back onto the xy direction
+            n0 = n[..., 0]
+            n = torch.where(cyl.unsqueeze(-1), torch.stack([n0 * (x / rho), n0 * (y / rho), n[..., 2]], -1), n)
     if planes is not None:
         if mesh is None:
             raise ValueError("mesh: expected a bool mask (...) of MESH points with planes, received None")
         sd_m, n_m = sd_convex(p, planes)
         sd = torch.where(mesh, sd_m, sd)
-        n = torch.where(mesh.unsqueeze(-1), n_m, n)
+        if normal:
+            n = torch.where(mesh.unsqueeze(-1), n_m, n)
     return sd, n
 
 
@@ -316,9 +330,12 @@ def _dyadic_search(up_at, a: Tensor, d: Tensor, iterations: int) -> Tensor:
 
 
 def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor | None = None,
-                      mesh: Tensor | None = None, iterations: int = 18) -> tuple[Tensor, Tensor, Tensor]:
+                      mesh: Tensor | None = None, iterations: int = 18,
+                      cylinders: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """`sd_segment` with the per-point parameters of `sd_params` (shapes ``(N, 3)``, ``(N,)``,
-    planes ``(N, F, 4)``)."""
+    planes ``(N, F, 4)``; ``cylinders`` as there)."""
+    if cylinders is None:
+        cylinders = bool(cyl.any())
     with torch.no_grad():
         d = b - a  # (N, 3)
         ex = (lambda t: t.unsqueeze(1))  # a column for the tested points of each segment
@@ -326,7 +343,7 @@ def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tens
         def up_at(mid):  # (N, G) -> (N, G) bool: sd increasing at a + mid d
             pts = ex(a) + mid.unsqueeze(-1) * ex(d)  # (N, G, 3)
             _, n = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
-                             None if mesh is None else ex(mesh))
+                             None if mesh is None else ex(mesh), cylinders=cylinders)
             return (n * ex(d)).sum(-1) > 0
 
         s = _dyadic_search(up_at, a, d, iterations)  # (N,)
@@ -334,9 +351,9 @@ def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tens
         cand = torch.stack([torch.zeros_like(s), s, torch.ones_like(s)], -1)  # (N, 3)
         pts = ex(a) + cand.unsqueeze(-1) * ex(d)  # (N, 3, 3)
         sdc, _ = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
-                           None if mesh is None else ex(mesh))
+                           None if mesh is None else ex(mesh), normal=False, cylinders=cylinders)
         s = torch.gather(cand, -1, sdc.argmin(-1, keepdim=True)).squeeze(-1)
-    sd, n = sd_params(a + s.unsqueeze(-1) * (b - a), half, rad, cyl, planes, mesh)
+    sd, n = sd_params(a + s.unsqueeze(-1) * (b - a), half, rad, cyl, planes, mesh, cylinders=cylinders)
     return sd, s, n
 
 

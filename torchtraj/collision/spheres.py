@@ -87,6 +87,7 @@ class ObstacleTable:
         mesh: ``(BK,)`` bool, MESH slots.
         planes: ``(BK, F, 4)`` scaled hull planes (padding elsewhere), or None without meshes.
         bound: ``(B, K)`` enclosing radius of each slot (``inf``-masked where empty).
+        cylinders: whether any slot is a cylinder (else `shapes.sd_params` skips that part).
     """
 
     rot: Tensor
@@ -97,6 +98,7 @@ class ObstacleTable:
     mesh: Tensor
     planes: Tensor | None
     bound: Tensor
+    cylinders: bool = True
 
     @classmethod
     def from_world(cls, world: World) -> "ObstacleTable":
@@ -117,7 +119,7 @@ class ObstacleTable:
             mf = mesh.reshape(BK)
             planes = scaled_planes(pl, torch.where(mf.unsqueeze(-1), size, torch.ones_like(size)))
         return cls(world.rotations().reshape(BK, 3, 3), world.position.reshape(BK, 3), half, rad, cyl,
-                   mesh.reshape(BK), planes, world.bounding_radius())
+                   mesh.reshape(BK), planes, world.bounding_radius(), bool(cyl.any()))
 
     def local(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
         """World points ``p (N, P, 3)`` of slots ``(N,)`` in the slot frames, and their rotations (N, 3, 3)."""
@@ -132,18 +134,19 @@ class ObstacleTable:
         mesh = None if self.planes is None else col(self.mesh)
         return col(self.half), col(self.rad), col(self.cyl), planes, mesh
 
-    def sd(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
-        """sd ``(N, P)`` and world normal ``(N, P, 3)`` of world points ``p (N, P, 3)`` to slots ``(N,)``."""
+    def sd(self, p: Tensor, slot: Tensor, normal: bool = True) -> tuple[Tensor, Tensor | None]:
+        """sd ``(N, P)`` and world normal ``(N, P, 3)`` (None without ``normal``) of world points
+        ``p (N, P, 3)`` to slots ``(N,)``."""
         loc, R = self.local(p, slot)
-        sd, n = sd_params(loc, *self.params(slot))
-        return sd, torch.bmm(n, R.transpose(1, 2))
+        sd, n = sd_params(loc, *self.params(slot), normal=normal, cylinders=self.cylinders)
+        return sd, (torch.bmm(n, R.transpose(1, 2)) if normal else None)
 
     def segment_sd(self, a: Tensor, e: Tensor, slot: Tensor, iterations: int):
         """Swept points ``a -> e (Q, 3)`` of slots ``(Q,)``: sd (Q,), s (Q,), world normal (Q, 3)."""
         la, R = self.local(a.unsqueeze(1), slot)
         le, _ = self.local(e.unsqueeze(1), slot)
         half, rad, cyl, planes, mesh = (None if x is None else x.squeeze(1) for x in self.params(slot))
-        sd, s, n = sd_segment_params(la[:, 0], le[:, 0], half, rad, cyl, planes, mesh, iterations)
+        sd, s, n = sd_segment_params(la[:, 0], le[:, 0], half, rad, cyl, planes, mesh, iterations, self.cylinders)
         return sd, s, torch.bmm(n.unsqueeze(1), R.transpose(1, 2))[:, 0]
 
 
@@ -318,7 +321,7 @@ class SphereCollisionModel(CollisionModel):
         bf = ball.reshape(-1, 3)
         ends = torch.stack([bt, bt + 1], 1) if continuous else bt.unsqueeze(1)  # (N, E)
         pb = bf.index_select(0, (ends * Lc + l.unsqueeze(1)).reshape(-1)).reshape(ends.shape + (3,))  # (N, E, 3)
-        sd_b, _ = W.sd(pb, slot)  # (N, E)
+        sd_b, _ = W.sd(pb, slot, normal=False)  # (N, E)
         lb = sd_b - br[l].unsqueeze(1)
         if continuous:
             lb = lb.min(1).values - (pb[:, 1] - pb[:, 0]).norm(dim=-1) / 2
@@ -334,8 +337,8 @@ class SphereCollisionModel(CollisionModel):
         r = self.sphere_radius[idx]  # (N, M)
         N, M = idx.shape
         ca = self.gather(c, bt, idx)  # (N, M, 3)
-        if not continuous:
-            sd_p, nrm = W.sd(ca, slot)  # (N, M), (N, M, 3)
+        if not continuous:  # normals below, for the winning spheres only
+            sd_p, nrm = W.sd(ca, slot, normal=False)  # (N, M)
             s = torch.zeros_like(sd_p)
             ce = ca
         else:
@@ -368,8 +371,9 @@ class SphereCollisionModel(CollisionModel):
             return None
         b, t, l, k, bt, m, best = (x.index_select(0, row) for x in (b, t, l, k, bt, m, best))
         sph = idx[row, m]  # (R,) sphere index
-        nrm, s = nrm[row, m], s[row, m]  # (R, 3), (R,)
         a0, e0 = ca[row, m], ce[row, m]  # (R, 3) the sphere's centre at t and t + 1
+        s = s[row, m]  # (R,)
+        nrm = W.sd(a0.unsqueeze(1), slot.index_select(0, row), normal=True)[1][:, 0] if nrm is None else nrm[row, m]
         ctr = a0 + s[:, None] * (e0 - a0)  # (R, 3) swept centre at s
         rad = self.sphere_radius[sph]
         link = self.link_ids[l]
@@ -423,7 +427,7 @@ class SphereCollisionModel(CollisionModel):
                                           slot.unsqueeze(1).expand(N, M).reshape(-1), self.iterations)
                 sd_p = sd_p.reshape(N, M)
             else:
-                sd_p, _ = W.sd(ca, slot)
+                sd_p, _ = W.sd(ca, slot, normal=False)
             sd = (sd_p - self.sphere_radius[idx]).masked_fill(~valid, float("inf"))
             out = out.index_put((i,), sd.min(1).values)
         if bool((~obst).any()):
