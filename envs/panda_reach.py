@@ -88,8 +88,7 @@ from envs._checks import (check_action, check_int, check_number, check_render_mo
                           vector_reset_seed, vector_seeds)
 from envs._render import draw_reach, new_figure
 from envs.reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
-from torchtraj import Planner, Robot, World, make_collision_model, robots
-from torchtraj.collision import COLLISION_BACKENDS
+from torchtraj import COLLISION_BACKENDS, Planner, Robot, World, make_collision_model, robots
 from torchtraj.data import MBMProblem, load_mbm_problems
 
 __all__ = ["PandaReachEnv", "PandaReachVectorEnv"]

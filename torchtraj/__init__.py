@@ -11,7 +11,7 @@ from torchtraj import control, data
 # gradients
 from torchtraj._backward.adjoint import AdjointSettings, GradientStatus
 from torchtraj._backward.gradcheck import GradCheckResult, check_gradients
-from torchtraj.collision.base import CollisionModel, CollisionRows, make_collision_model
+from torchtraj.collision.base import COLLISION_BACKENDS, CollisionModel, CollisionRows, make_collision_model
 from torchtraj.collision.validate import StateValidator, ValidationResult, validate, validate_states
 
 # worlds, collision, validation
@@ -46,6 +46,7 @@ __all__ = [
     "CollisionModel",
     "CollisionRows",
     "make_collision_model",
+    "COLLISION_BACKENDS",
     "validate",
     "validate_states",
     "ValidationResult",
