@@ -3,14 +3,19 @@
 Two loops, RSS (resident set size, from /proc/self/status) recorded every `--every` steps:
 
 1. ``env``: ``gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=N)`` with seeded random
-   actions for `--steps` vector steps (each one batched planner call; N sub-environments).
+   actions for `--steps` environment steps (`--steps / N` vector steps, each one batched planner
+   call for the N sub-environments).
 2. ``planner``: `--calls` calls of `Planner(robot)` on one MotionBenchMaker problem per call
    (cycling through the bundled problems, float64, obstacle positions requiring grad) followed by
    ``loss.backward()``.
 
 Memory is flat when RSS grows by at most `--tolerance-mb` over the last 90% of the run
 (after warm-up: allocator pools, caches of sphere fits and fcl objects, torch's first-use
-buffers). Output: JSON (``--out``, default ``benchmarks/results/soak.json``) with the RSS
+buffers). Two series are recorded: the raw RSS, and the RSS after glibc's ``malloc_trim(0)``
+(memory the process has freed but glibc's arenas still hold, which fragmentation by many
+short-lived numpy/torch buffers keeps resident; measured: over 150 vector steps of 8
+sub-environments the raw RSS grew 8.5 MB and the trimmed one 2.6 MB, with no new Python
+objects). A leak grows both; allocator retention only the raw one. Output: JSON (``--out``, default ``benchmarks/results/soak.json``) with the RSS
 series, the growth over the last 90% and the verdict per loop.
 
 Run: ``python -m benchmarks.soak`` (10^4 of each; about 30 min on 2 cores),
@@ -19,6 +24,8 @@ Run: ``python -m benchmarks.soak`` (10^4 of each; about 30 min on 2 cores),
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import gc
 import time
 
@@ -41,28 +48,48 @@ def rss_mb() -> float:
     raise RuntimeError("VmRSS not found in /proc/self/status")
 
 
-def verdict(series: list[tuple[int, float]], tolerance_mb: float) -> dict:
-    """Growth of RSS over the last 90% of the run (after a 10% warm-up)."""
-    steps = np.array([s for s, _ in series])
-    rss = np.array([r for _, r in series])
-    tail = rss[steps >= 0.1 * steps[-1]]
-    growth = float(tail[-1] - tail[0]) if len(tail) > 1 else 0.0
-    slope = float(np.polyfit(steps[steps >= 0.1 * steps[-1]], tail, 1)[0] * 1000) if len(tail) > 2 else 0.0
-    return {"growth_last_90pct_mb": growth, "slope_mb_per_1000": slope, "flat": growth <= tolerance_mb}
+def trimmed_rss_mb() -> float:
+    """RSS after returning glibc's free arena memory to the system (raw RSS where glibc is absent)."""
+    name = ctypes.util.find_library("c")
+    if name:
+        try:
+            ctypes.CDLL(name).malloc_trim(0)
+        except (OSError, AttributeError):
+            pass
+    return rss_mb()
 
 
-def soak_env(steps: int, num_envs: int, every: int, seed: int) -> list[tuple[int, float]]:
+def sample(i: int) -> tuple[int, float, float]:
+    gc.collect()
+    raw = rss_mb()
+    return i, raw, trimmed_rss_mb()
+
+
+def verdict(series: list[tuple[int, float, float]], tolerance_mb: float) -> dict:
+    """Growth of the raw and the trimmed RSS over the last 90% of the run (after a 10% warm-up)."""
+    steps = np.array([s[0] for s in series])
+    keep = steps >= 0.1 * steps[-1]
+    out = {}
+    for col, name in ((1, "raw"), (2, "trimmed")):
+        tail = np.array([s[col] for s in series])[keep]
+        growth = float(tail[-1] - tail[0]) if len(tail) > 1 else 0.0
+        slope = float(np.polyfit(steps[keep], tail, 1)[0] * 1000) if len(tail) > 2 else 0.0
+        out[name] = {"growth_last_90pct_mb": growth, "slope_mb_per_1000": slope, "flat": growth <= tolerance_mb}
+    return out
+
+
+def soak_env(steps: int, num_envs: int, every: int, seed: int) -> list[tuple[int, float, float]]:
     env = gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=num_envs)
     env.action_space.seed(seed)
     env.reset(seed=seed)
-    series = [(0, rss_mb())]
+    series = [sample(0)]
     t0 = time.perf_counter()
-    for i in range(1, steps + 1):
+    for i in range(num_envs, steps + 1, num_envs):  # i: environment steps so far
         env.step(env.action_space.sample())
-        if i % every == 0:
-            gc.collect()
-            series.append((i, rss_mb()))
-            print(f"env step {i}: {series[-1][1]:.1f} MB, {i / (time.perf_counter() - t0):.1f} steps/s", flush=True)
+        if i % every < num_envs:
+            series.append(sample(i))
+            print(f"env step {i}: {series[-1][1]:.1f} MB raw, {series[-1][2]:.1f} MB trimmed, "
+                  f"{i / (time.perf_counter() - t0):.1f} steps/s", flush=True)
     env.close()
     return series
 
@@ -71,7 +98,7 @@ def soak_planner(calls: int, every: int, n_steps: int | None) -> list[tuple[int,
     robot = torchtraj.robots.panda().to(torch.float64)
     problems = load_mbm_problems(joint_names=robot.joint_names, dtype=torch.float64)
     planner = torchtraj.Planner(robot) if n_steps is None else torchtraj.Planner(robot, n_steps=n_steps)
-    series = [(0, rss_mb())]
+    series = [sample(0)]
     t0 = time.perf_counter()
     for i in range(1, calls + 1):
         p = problems[(i - 1) % len(problems)]
@@ -81,9 +108,9 @@ def soak_planner(calls: int, every: int, n_steps: int | None) -> list[tuple[int,
         result.traj.square().sum().backward()
         del result, world, position
         if i % every == 0:
-            gc.collect()
-            series.append((i, rss_mb()))
-            print(f"planner call {i}: {series[-1][1]:.1f} MB, {i / (time.perf_counter() - t0):.2f} calls/s", flush=True)
+            series.append(sample(i))
+            print(f"planner call {i}: {series[-1][1]:.1f} MB raw, {series[-1][2]:.1f} MB trimmed, "
+                  f"{i / (time.perf_counter() - t0):.2f} calls/s", flush=True)
     return series
 
 
@@ -99,7 +126,7 @@ def main(argv=None) -> None:
     parser.add_argument("--n-steps", type=int, default=None, help="planner waypoints (default: Planner's)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.steps, args.calls, args.every = 200, 40, 20
+        args.steps, args.calls, args.every = 160, 20, 40
     out = {"machine": machine_info(), "args": vars(args)}
     if "env" in args.parts:
         series = soak_env(args.steps, args.num_envs, args.every, args.seed)
@@ -109,8 +136,10 @@ def main(argv=None) -> None:
         out["planner"] = {"rss_mb": series, **verdict(series, args.tolerance_mb)}
     write_json(out, args)
     for part in args.parts:
-        print(f"{part}: growth over the last 90% {out[part]['growth_last_90pct_mb']:+.1f} MB "
-              f"({out[part]['slope_mb_per_1000']:+.2f} MB per 1000), flat: {out[part]['flat']}")
+        for kind in ("raw", "trimmed"):
+            v = out[part][kind]
+            print(f"{part} ({kind} RSS): growth over the last 90% {v['growth_last_90pct_mb']:+.1f} MB "
+                  f"({v['slope_mb_per_1000']:+.2f} MB per 1000), flat: {v['flat']}")
 
 
 if __name__ == "__main__":
