@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import torch
 from torch import Tensor, nn
 
 from torchtraj.control._derivatives import grad_tensors, running_derivatives, terminal_derivatives
@@ -43,6 +44,10 @@ class Cost(nn.Module):
     def theta(self) -> list[Tensor]:
         """Tensors that gradients of a differentiable solve reach."""
         return grad_tensors(self)
+
+    def check_dimensions(self, n: int, m: int, B: int, T: int) -> None:
+        """Raise ``ValueError`` if the cost cannot take ``n`` states, ``m`` controls, ``B``
+        problems and ``T`` steps (called by the solvers before any work; no-op here)."""
 
 
 class FunctionCost(Cost):
@@ -92,10 +97,62 @@ class QuadraticCost(Cost):
     def __init__(self, Q: Tensor | None, R: Tensor, Q_T: Tensor | None = None, x_ref: Tensor | None = None,
                  u_ref: Tensor | None = None, x_goal: Tensor | None = None):
         super().__init__()
+        given = {}
         for name, v in (("Q", Q), ("R", R), ("Q_T", Q_T), ("x_ref", x_ref), ("u_ref", u_ref), ("x_goal", x_goal)):
-            if v is not None and not isinstance(v, Tensor):
-                raise TypeError(f"{name}: expected a torch.Tensor or None, received {type(v).__name__}")
+            if v is None and name == "R":
+                raise TypeError("R: expected a torch.Tensor (m, m), received None")
+            if v is not None:
+                if not isinstance(v, Tensor):
+                    raise TypeError(f"{name}: expected a torch.Tensor or None, received {type(v).__name__}")
+                if not v.is_floating_point():
+                    raise TypeError(f"{name}: expected a floating dtype, received {v.dtype}")
+                if not bool(torch.isfinite(v).all()):
+                    raise ValueError(f"{name}: expected finite values, received NaN/inf")
+                given[name] = v
             self.register_buffer(name, v)
+        dtypes = {v.dtype for v in given.values()}
+        if len(dtypes) > 1:
+            raise TypeError(f"{', '.join(given)}: expected one dtype, received "
+                            f"{', '.join(f'{k} {v.dtype}' for k, v in given.items())}")
+        for name, max_dim in (("Q", 4), ("R", 4), ("Q_T", 3)):
+            M = given.get(name)
+            if M is None:
+                continue
+            if M.dim() < 2 or M.dim() > max_dim or M.shape[-1] != M.shape[-2]:
+                raise ValueError(f"{name}: expected a square matrix (d, d) with at most {max_dim - 2} batch dims, "
+                                 f"received shape {tuple(M.shape)}")
+            # a QuadraticCost is convex: ½eᵀMe >= 0 needs the symmetric part of M PSD (with M
+            # indefinite the problem is unbounded or needs a general Cost subclass)
+            ev = torch.linalg.eigvalsh(0.5 * (M + M.transpose(-1, -2)))
+            if bool((ev.amin(-1) < -1e-10 * ev.abs().amax(-1).clamp_min(1.0)).any()):
+                raise ValueError(f"{name}: expected a positive semidefinite matrix (a convex QuadraticCost), "
+                                 f"received smallest eigenvalue {ev.min().item():.3g}; write a Cost subclass "
+                                 f"for a non-convex cost")
+        n = {k: given[k].shape[-1] for k in ("Q", "Q_T", "x_ref", "x_goal") if k in given}
+        if len(set(n.values())) > 1:
+            raise ValueError(f"{', '.join(n)}: expected one state size n, received {n}")
+        m = {k: given[k].shape[-1] for k in ("R", "u_ref") if k in given}
+        if len(set(m.values())) > 1:
+            raise ValueError(f"{', '.join(m)}: expected one control size m, received {m}")
+
+    def check_dimensions(self, n: int, m: int, B: int, T: int) -> None:
+        want = {"Q": ((B, T), (n, n)), "R": ((B, T), (m, m)), "Q_T": ((B,), (n, n)), "x_ref": ((B, T), (n,)),
+                "u_ref": ((B, T), (m,)), "x_goal": ((B,), (n,))}
+        for name, (batch, tail) in want.items():
+            v = getattr(self, name)
+            if v is None:
+                continue
+            lead = tuple(v.shape[: v.dim() - len(tail)])
+            ok = tuple(v.shape[-len(tail):]) == tail and len(lead) <= len(batch)
+            if ok:
+                try:
+                    ok = torch.broadcast_shapes(lead, batch) == batch
+                except RuntimeError:
+                    ok = False
+            if not ok:
+                dims = "(B, T)" if len(batch) == 2 else "(B,)"
+                raise ValueError(f"{name}: expected shape {tail} with leading dims broadcastable to {dims} = {batch} "
+                                 f"(n = {n} states, m = {m} controls), received {tuple(v.shape)}")
 
     def running(self, X: Tensor, U: Tensor) -> Tensor:
         ex = X if self.x_ref is None else X - self.x_ref  # (B, T, n)

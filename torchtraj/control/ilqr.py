@@ -10,9 +10,17 @@ second-order dynamics terms ``λ_{t+1}ᵀ f_zz`` with the costates of the nomina
 trajectory, i.e. the exact Newton step on ``J(U)`` (DDP-like, quadratic convergence).
 μ shrinks after a success and grows after a failure; past ``reg_max`` the problem stops
 with ``STALLED``. Finished problems keep their solution while the rest go on.
+
+Newton (DDP) globalization: far from a minimum the Newton model can be non-convex
+(``Q_uu`` indefinite); its box-QP step is then still a descent step of the model, but
+often a poor one. In an iteration where some ``Q_uu + μI`` of a problem is not positive
+definite, the Gauss-Newton gains are computed as well, both line searches run, and the
+step with the lower cost is taken (``ILQRResult.gn_steps`` counts those won by
+Gauss-Newton). Where the Newton model is convex, only Newton runs.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -20,7 +28,7 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
-from torchtraj.control._checks import check_controls, check_horizon, check_x0
+from torchtraj.control._checks import check_bound, check_controls, check_horizon, check_problem, check_x0
 from torchtraj.control._derivatives import lagrangian_hessian
 from torchtraj.control.costs import Cost
 from torchtraj.control.dynamics import Dynamics
@@ -34,7 +42,9 @@ class SolverStatus(IntEnum):
     """Per-problem outcome."""
 
     RUNNING = -1
-    CONVERGED = 0  #: gradient (projected on the box) or cost change below tolerance
+    #: ``max |∂J/∂u|`` projected on the box <= ``tol_grad``, or (only when ``tol_cost > 0``) an
+    #: iteration that changed ``J`` by at most ``tol_cost·(1+|J|)``
+    CONVERGED = 0
     MAX_ITER = 1  #: iteration limit reached first
     STALLED = 2  #: no descent step even with the largest regularization
     NONFINITE = 3  #: the initial rollout or cost was NaN/inf
@@ -82,8 +92,26 @@ class ILQRSettings:
     def __post_init__(self):
         if self.hessian not in ("gauss_newton", "newton"):
             raise ValueError(f"hessian: expected one of ['gauss_newton', 'newton'], received {self.hessian!r}")
+        for name in ("max_iter", "line_search_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"{name}: expected an int, received {type(v).__name__} {v!r}")
         if self.max_iter < 0 or self.line_search_steps < 1:
-            raise ValueError("max_iter >= 0 and line_search_steps >= 1 expected")
+            raise ValueError(f"max_iter, line_search_steps: expected >= 0 and >= 1, received {self.max_iter}, "
+                             f"{self.line_search_steps}")
+        for name in ("tol_grad", "tol_cost", "reg_init", "reg_min", "reg_max", "reg_factor", "armijo"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name}: expected a finite number >= 0, received {v!r}")
+        if not self.reg_min <= self.reg_init <= self.reg_max:
+            raise ValueError(f"reg_min, reg_init, reg_max: expected reg_min <= reg_init <= reg_max, received "
+                             f"{self.reg_min}, {self.reg_init}, {self.reg_max}")
+        if self.reg_factor <= 1:
+            raise ValueError(f"reg_factor: expected > 1, received {self.reg_factor}")
+        if self.reg_init <= 0 and self.reg_max <= 0:
+            raise ValueError("reg_max: expected > 0 (a failed step must be able to raise the regularization)")
+        if not 0 < self.armijo < 1:
+            raise ValueError(f"armijo: expected 0 < armijo < 1, received {self.armijo}")
 
 
 @dataclass
@@ -94,8 +122,12 @@ class ILQRResult:
         X ``(B,T+1,n)``, U ``(B,T,m)``, cost ``(B,)``, status ``(B,)`` (:class:`SolverStatus`),
         iterations ``(B,)``, grad_norm ``(B,)``, reg ``(B,)`` final μ,
         K ``(B,T,m,n)`` feedback gains of the last backward pass, lam ``(B,T+1,n)`` costates,
-        free ``(B,T,m)`` controls not at a limit, history ``(iters+1, B)`` cost per iteration,
-        times ``(iters+1,)`` seconds since the start at each entry of history.
+        free ``(B,T,m)`` controls not at a limit at the solution (a control with equal limits is
+        never free), history ``(iters+1, B)`` cost per iteration,
+        times ``(iters+1,)`` seconds since the start at each entry of history,
+        gn_steps ``(B,)`` (``hessian="newton"``) accepted steps taken from the Gauss-Newton
+        gains (see the module docstring), grad_ok ``(B,)`` (:class:`DifferentiableILQR` only)
+        False where the gradient of that problem is not defined (set to zero, see there).
     """
 
     X: Tensor
@@ -110,12 +142,16 @@ class ILQRResult:
     free: Tensor
     history: Tensor
     times: Tensor = field(repr=False, default=None)
+    gn_steps: Tensor = None
+    grad_ok: Tensor = None
 
 
 def broadcast_bounds(bound, B: int, T: int, m: int, like: Tensor, name: str) -> Tensor | None:
     """A float, ``(m,)``, ``(B,1,m)`` or ``(B,T,m)`` bound -> ``(B,T,m)`` (None stays None)."""
     if bound is None:
         return None
+    if isinstance(bound, Tensor) and bound.device != like.device:
+        raise TypeError(f"{name}: expected a tensor on {like.device} (as x0), received {bound.device}")
     b = torch.as_tensor(bound, dtype=like.dtype, device=like.device)
     try:
         return b.expand(B, T, m)
@@ -135,7 +171,7 @@ def _clip(U: Tensor, lo: Tensor | None, hi: Tensor | None) -> Tensor:
 def _select_gains(mask: Tensor, a, b):
     """Per problem: gains ``a`` where ``mask`` else ``b``."""
     out = {}
-    for name in ("K", "k", "V", "v", "dV", "ok", "free"):
+    for name in ("K", "k", "V", "v", "dV", "ok", "free", "convex"):
         ta, tb = getattr(a, name), getattr(b, name)
         out[name] = torch.where(mask.reshape(-1, *([1] * (ta.dim() - 1))), ta, tb)
     return type(a)(**out)
@@ -169,7 +205,15 @@ class ILQR:
         if not isinstance(settings, ILQRSettings):
             raise TypeError(f"settings: expected ILQRSettings, received {type(settings).__name__}")
         self.dynamics, self.cost, self.settings = dynamics, cost, settings
-        self.u_lower, self.u_upper = u_lower, u_upper
+        self.u_lower, self.u_upper = check_bound(u_lower, "u_lower"), check_bound(u_upper, "u_upper")
+        if u_lower is not None and u_upper is not None:
+            try:
+                bad = bool((torch.as_tensor(u_lower) > torch.as_tensor(u_upper)).any())
+            except RuntimeError:
+                bad = False  # shapes that do not broadcast here are reported at solve
+            if bad:
+                raise ValueError(f"u_lower, u_upper: expected u_lower <= u_upper everywhere, received {u_lower}, "
+                                 f"{u_upper}")
 
     def solve(self, x0: Tensor, U_init: Tensor | None = None, horizon: int | None = None) -> ILQRResult:
         """Solve from ``x0 (B, n)``; warm start with ``U_init (B, T, m)`` or give ``horizon`` (zeros)."""
@@ -189,6 +233,7 @@ class ILQR:
         hi = broadcast_bounds(self.u_upper, B, T, m, x0, "u_upper")
         if lo is not None and hi is not None and bool((lo > hi).any()):
             raise ValueError("u_lower, u_upper: expected u_lower <= u_upper everywhere")
+        check_problem(dyn, self.cost, x0, U)
         with torch.no_grad():
             return self._solve(x0.detach(), _clip(U, lo, hi), lo, hi)
 
@@ -202,6 +247,36 @@ class ILQR:
         Xn, Un = torch.stack(xs, 1), torch.stack(us, 1)
         return Xn, Un, self.cost.total(Xn, Un)
 
+    def _line_search(self, x0, X, U, J, gains, trying, lo, hi):
+        """Backtracking on ``α``; returns ``(X, U, J)`` (unchanged where not accepted),
+        ``accepted (B,)`` and the model's predicted decrease of the full step ``(B,)``."""
+        st = self.settings
+        accepted = torch.zeros_like(trying)
+        Xn, Un, Jn = X.clone(), U.clone(), J.clone()
+        alpha, full = 1.0, None
+        for _ in range(st.line_search_steps):
+            cand = trying & ~accepted
+            if not bool(cand.any()):
+                break
+            Xc, Uc, Jc = self._forward(x0, X, U, gains.K, gains.k, alpha, lo, hi)
+            if full is None:
+                full = (Xc, Uc, Jc)
+            model = alpha * gains.dV[:, 0] + alpha ** 2 * gains.dV[:, 1]  # (B,) predicted change (< 0)
+            take = cand & torch.isfinite(Jc) & (Jc < J) & (Jc - J <= st.armijo * model)
+            Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
+            accepted = accepted | take
+            alpha *= 0.5
+        model_full = -(gains.dV.sum(-1))  # (B,) predicted decrease of the full step
+        if full is not None and bool((trying & ~accepted).any()):
+            # roundoff regime: the model predicts a decrease below what J can resolve; a full
+            # step that does not raise J is taken (the gradient test decides convergence)
+            Xc, Uc, Jc = full
+            take = trying & ~accepted & (model_full <= 1e-10 * (1 + J.abs())) & torch.isfinite(Jc) \
+                & (Jc <= J + 1e-13 * (1 + J.abs()))
+            Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
+            accepted = accepted | take
+        return Xn, Un, Jn, accepted, model_full
+
     def _solve(self, x0, U, lo, hi) -> ILQRResult:
         dyn, cost, st = self.dynamics, self.cost, self.settings
         B, T, m = U.shape
@@ -212,66 +287,63 @@ class ILQR:
         status[~torch.isfinite(J) | ~torch.isfinite(X).flatten(1).all(-1)] = int(SolverStatus.NONFINITE)
         reg = torch.full((B,), st.reg_init, dtype=x0.dtype, device=x0.device)
         iters = torch.zeros(B, dtype=torch.long, device=x0.device)
+        gn_steps = torch.zeros(B, dtype=torch.long, device=x0.device)
         gnorm = torch.full((B,), torch.inf, dtype=x0.dtype, device=x0.device)
         K = x0.new_zeros(B, T, m, x0.shape[1])
-        free = torch.ones(B, T, m, dtype=torch.bool, device=x0.device)
         history, times = [J.clone()], [0.0]
         lam = None
+        no = torch.zeros(B, dtype=torch.bool, device=x0.device)
         for it in range(st.max_iter + 1):
             fx, fu = dyn.jacobians(X[:, :-1], U)  # (B,T,n,n), (B,T,n,m)
             lx, lu, lxx, luu, lux = cost.running_derivatives(X[:, :-1], U)
             qx, qxx = cost.terminal_derivatives(X[:, -1])
             lam, grad = costates(fx, fu, lx, lu, qx)  # (B,T+1,n), (B,T,m)
-            at_lo = (U <= lo) & (grad > 0) if lo is not None else torch.zeros_like(free)
-            at_hi = (U >= hi) & (grad < 0) if hi is not None else torch.zeros_like(free)
+            at_lo = (U <= lo) & (grad > 0) if lo is not None else torch.zeros_like(U, dtype=torch.bool)
+            at_hi = (U >= hi) & (grad < 0) if hi is not None else torch.zeros_like(U, dtype=torch.bool)
             gproj = torch.where(at_lo | at_hi, torch.zeros_like(grad), grad)
             gnorm = torch.where(status == SolverStatus.NONFINITE, gnorm, gproj.abs().flatten(1).amax(-1))
             if update_status(status, gnorm, st.tol_grad, it, st.max_iter):
                 break
             running = status == SolverStatus.RUNNING
             dlo, dhi = None if lo is None else lo - U, None if hi is None else hi - U
-            if st.hessian == "newton":  # exact Hessian; Gauss-Newton where it is not positive definite
+            try_gn = no
+            if st.hessian == "newton":  # exact Hessian of J(U) in the backward pass
                 hxx, huu, hux = lagrangian_hessian(dyn, cost, X[:, :-1], U, lam[:, 1:])
                 gains = lqr_backward(hxx, huu, hux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-                if not bool((gains.ok | ~running).all()):
-                    gn = lqr_backward(lxx, luu, lux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-                    gains = _select_gains(gains.ok, gains, gn)
+                try_gn = running & ~(gains.ok & gains.convex)  # non-convex Newton model: Gauss-Newton too
             else:
                 gains = lqr_backward(lxx, luu, lux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
             ok = gains.ok & running
+            Xn, Un, Jn, accepted, model_full = self._line_search(x0, X, U, J, gains, ok, lo, hi)
+            if bool(try_gn.any()):
+                gn = lqr_backward(lxx, luu, lux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
+                ok2 = gn.ok & try_gn
+                X2, U2, J2, acc2, mf2 = self._line_search(x0, X, U, J, gn, ok2, lo, hi)
+                use2 = acc2 & (~accepted | (J2 < Jn))  # the step with the lower cost
+                Xn, Un, Jn = torch.where(use2[:, None, None], X2, Xn), torch.where(use2[:, None, None], U2, Un), \
+                    torch.where(use2, J2, Jn)
+                model_full = torch.where(use2 | (~ok & ok2), mf2, model_full)
+                gains = _select_gains(use2 | (~ok & ok2), gn, gains)
+                gn_steps = gn_steps + use2.long()
+                ok, accepted = ok | ok2, accepted | acc2
             K = torch.where(ok[:, None, None, None], gains.K, K)
-            free = torch.where(ok[:, None, None], gains.free, free)
-            accepted = torch.zeros_like(ok)
-            Xn, Un, Jn = X.clone(), U.clone(), J.clone()
-            alpha = 1.0
-            for _ in range(st.line_search_steps):
-                trying = ok & ~accepted
-                if not bool(trying.any()):
-                    break
-                Xc, Uc, Jc = self._forward(x0, X, U, gains.K, gains.k, alpha, lo, hi)
-                if alpha == 1.0:
-                    full = (Xc, Uc, Jc)
-                model = alpha * gains.dV[:, 0] + alpha ** 2 * gains.dV[:, 1]  # (B,) predicted change (< 0)
-                take = trying & torch.isfinite(Jc) & (Jc < J) & (Jc - J <= st.armijo * model)
-                Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
-                accepted = accepted | take
-                alpha *= 0.5
-            model_full = -(gains.dV.sum(-1))  # (B,) predicted decrease of the full step
-            if bool((ok & ~accepted).any()):  # roundoff regime: a full step that does not raise J is taken
-                Xc, Uc, Jc = full
-                take = ok & ~accepted & (model_full <= 1e-10 * (1 + J.abs())) & torch.isfinite(Jc) \
-                    & (Jc <= J + 1e-13 * (1 + J.abs()))
-                Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
-                accepted = accepted | take
-            tiny = ok & ~accepted & (model_full <= st.tol_cost * (1 + J.abs())) & (reg <= 1.0)
-            small = accepted & (J - Jn <= st.tol_cost * (1 + J.abs()))
-            status[tiny | small] = int(SolverStatus.CONVERGED)
+            tiny = torch.zeros_like(ok)
+            if st.tol_cost > 0:  # cost-change test; with tol_cost = 0 only the gradient test converges
+                tiny = ok & ~accepted & (model_full <= st.tol_cost * (1 + J.abs())) & (reg <= 1.0)
+                small = accepted & (J - Jn <= st.tol_cost * (1 + J.abs()))
+                status[tiny | small] = int(SolverStatus.CONVERGED)
             X, U, J = Xn, Un, Jn
             reg = torch.where(accepted, torch.clamp(reg / st.reg_factor, min=st.reg_min), reg)
             failed = running & ~accepted & ~tiny
-            reg = torch.where(failed, reg * st.reg_factor, reg)
+            reg = torch.where(failed, torch.clamp(reg * st.reg_factor, min=st.reg_factor * 1e-12), reg)
             status[failed & (reg > st.reg_max)] = int(SolverStatus.STALLED)
             iters = iters + running.long()
             history.append(J.clone()), times.append(time.perf_counter() - t_start)
+        free = torch.ones_like(U, dtype=torch.bool)  # (B, T, m) not at a limit at the solution
+        if lo is not None:
+            free = free & (U > lo)
+        if hi is not None:
+            free = free & (U < hi)
         return ILQRResult(X=X, U=U, cost=J, status=status, iterations=iters, grad_norm=gnorm, reg=reg, K=K,
-                          lam=lam, free=free, history=torch.stack(history), times=torch.tensor(times))
+                          lam=lam, free=free, history=torch.stack(history), times=torch.tensor(times),
+                          gn_steps=gn_steps)

@@ -35,8 +35,13 @@ class LQRGains:
         K: feedback gains ``(B, T, m, n)``; k: feedforward ``(B, T, m)``.
         V, v: value function ``½xᵀV_t x + v_tᵀx`` ``(B, T+1, n, n)``, ``(B, T+1, n)``.
         dV: expected change of the model for a step ``α``: ``α dV[:,0] + α² dV[:,1]`` ``(B, 2)``.
-        ok: ``(B,)`` False where some ``Q_uu`` was not positive definite.
+        ok: ``(B,)`` False where some step had no solution: ``Q_uu`` not positive definite
+            (without bounds), or no box-QP local minimizer with ``Q_uu`` positive definite on
+            its free set (with bounds).
         free: ``(B, T, m)`` bool, controls not at a bound (all True without bounds).
+        convex: ``(B,)`` True where every ``Q_uu + reg·I`` was positive definite (the model
+            is convex; with bounds, ``ok`` may hold without it: negative curvature only along
+            clamped controls).
     """
 
     K: Tensor
@@ -46,6 +51,7 @@ class LQRGains:
     dV: Tensor
     ok: Tensor
     free: Tensor
+    convex: Tensor = None
 
 
 @dataclass
@@ -79,7 +85,7 @@ def lqr_backward(Q: Tensor, R: Tensor, S: Tensor, q: Tensor, r: Tensor, A: Tenso
     V, v = 0.5 * (Q_T + Q_T.transpose(-1, -2)), q_T  # (B, n, n), (B, n)
     Vs, vs, Ks, ks = [V], [v], [], []
     free_all = torch.ones(Bn, T, m, dtype=torch.bool, device=q.device)
-    oks, dVs = [], []
+    oks, convs, dVs = [], [], []
     # stacked per step, computed once for all t: F = [A B], H = [[Q Sᵀ] [S R]], h = [q; r]
     F = torch.cat([A, Bm], -1)  # (B, T, n, n+m)
     Ft = F.transpose(-1, -2)  # (B, T, n+m, n)
@@ -95,22 +101,29 @@ def lqr_backward(Q: Tensor, R: Tensor, S: Tensor, q: Tensor, r: Tensor, A: Tenso
         Quu_r = Quu + reg
         if m == 1:  # scalar fast path: no factorization
             h = Quu_r[:, 0, 0]  # (B,)
-            okt = h > 0
-            hs = torch.where(okt, h, torch.ones_like(h))
+            convex = h > 0
+            hs = torch.where(convex, h, torch.ones_like(h))
             k = -qu / hs[:, None]  # (B, 1)
+            okt = convex
             if lower is not None or upper is not None:
-                k = torch.clamp(k, min=None if lower is None else lower[:, t], max=None if upper is None else upper[:, t])
-                free = torch.ones_like(okt[:, None])
-                if lower is not None:
-                    free = free & (k > lower[:, t])
-                if upper is not None:
-                    free = free & (k < upper[:, t])
+                lo = lower[:, t] if lower is not None else torch.full_like(qu, -torch.inf)
+                hi = upper[:, t] if upper is not None else torch.full_like(qu, torch.inf)
+                k = torch.minimum(torch.maximum(k, lo), hi)
+                # h <= 0: the model k·q_u + ½h·k² is concave, its minimum over [lo, hi] is at
+                # the bound with the lower value (none if that bound is infinite: unbounded)
+                f_lo, f_hi = lo * qu + 0.5 * h[:, None] * lo * lo, hi * qu + 0.5 * h[:, None] * hi * hi
+                kc = torch.where(f_lo <= f_hi, lo, hi)  # (B, 1)
+                k = torch.where(convex[:, None], k, kc)
+                okt = convex | torch.isfinite(kc[:, 0])
+                k = torch.where(okt[:, None], k, torch.zeros_like(k))
+                free = (k > lo) & (k < hi) & convex[:, None]
                 free_all[:, t] = free
                 K = -Qux / hs[:, None, None] * free.unsqueeze(-1).to(q.dtype)  # (B, 1, n)
             else:
                 K = -Qux / hs[:, None, None]  # (B, 1, n)
         elif lower is None and upper is None:
             L, okt = cholesky_or_flag(Quu_r)
+            convex = okt
             k = -torch.cholesky_solve(qu.unsqueeze(-1), L).squeeze(-1)  # (B, m)
             K = -torch.cholesky_solve(Qux, L)  # (B, m, n)
         else:
@@ -118,9 +131,10 @@ def lqr_backward(Q: Tensor, R: Tensor, S: Tensor, q: Tensor, r: Tensor, A: Tenso
             hi = upper[:, t] if upper is not None else torch.full_like(qu, torch.inf)
             k0 = ks[-1] if ks else None  # warm start from the next step's feedforward
             k, free, L, okt = box_qp(Quu_r, qu, lo, hi, x0=k0)
+            convex = cholesky_or_flag(Quu_r)[1]
             K = -torch.cholesky_solve(Qux, L) * free.unsqueeze(-1).to(q.dtype)  # (B, m, n)
             free_all[:, t] = free
-        oks.append(okt)
+        oks.append(okt), convs.append(convex)
         Kt = K.transpose(-1, -2)  # (B, n, m)
         QuuK, Quuk = Quu @ K, _mv(Quu, k)  # (B, m, n), (B, m)
         W = Kt @ (QuuK + Qux)  # (B, n, n)
@@ -131,7 +145,7 @@ def lqr_backward(Q: Tensor, R: Tensor, S: Tensor, q: Tensor, r: Tensor, A: Tenso
         Vs.append(V), vs.append(v), Ks.append(K), ks.append(k)
     return LQRGains(K=torch.stack(Ks[::-1], 1), k=torch.stack(ks[::-1], 1), V=torch.stack(Vs[::-1], 1),
                     v=torch.stack(vs[::-1], 1), dV=torch.stack(dVs).sum(0), ok=torch.stack(oks).all(0),
-                    free=free_all)
+                    free=free_all, convex=torch.stack(convs).all(0))
 
 
 def lqr_rollout(A: Tensor, Bm: Tensor, c: Tensor | None, K: Tensor, k: Tensor, x0: Tensor) -> tuple[Tensor, Tensor]:
