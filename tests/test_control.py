@@ -399,3 +399,143 @@ def test_lqr_solve_shape_error():
     Q, R, S, q, r, A, Bm, x0, QT, qT, c = random_lqr(2, 4, 3, 1, gen)
     with pytest.raises(ValueError, match=r"R: expected shape \(2, 4, 1, 1\)"):
         lqr_solve(Q, R[:, :, :1, :1].expand(2, 4, 1, 1)[:1], S, q, r, A, Bm, x0, QT, qT)
+
+
+# ---------------------------------------------------------------- degenerate limits, indefinite box QPs, DDP near a bound
+def test_box_qp_indefinite_from_warm_start_just_inside_a_bound():
+    """The reported case: cold start solved, warm start 1e-7 inside the bound gave up."""
+    H = torch.tensor([[[-1.0, 0.0], [0.0, 1.0]]], dtype=F64)
+    g = torch.tensor([[-1.0, 0.0]], dtype=F64)
+    lo, hi = torch.tensor([[-1.0, -1.0]], dtype=F64), torch.tensor([[0.0, 1.0]], dtype=F64)
+    for x0 in (None, torch.tensor([[-1e-7, 0.0]], dtype=F64), torch.tensor([[-1.0, 0.7]], dtype=F64)):
+        x, free, _, ok = box_qp(H, g, lo, hi, x0=x0)
+        assert bool(ok.all()) and torch.allclose(x, torch.zeros(1, 2, dtype=F64), atol=1e-12), (x0, x)
+        assert free.tolist() == [[False, True]]
+
+
+@pytest.mark.parametrize("m", [1, 2, 4])
+def test_box_qp_indefinite_batch_is_a_local_minimum(m):
+    gen = torch.Generator().manual_seed(10 + m)
+    N = 300
+    M = torch.randn(N, m, m, generator=gen, dtype=F64)
+    H = 0.5 * (M + M.transpose(-1, -2))  # mostly indefinite
+    g = torch.randn(N, m, generator=gen, dtype=F64)
+    lo, hi = -torch.rand(N, m, generator=gen, dtype=F64), torch.rand(N, m, generator=gen, dtype=F64)
+    near = torch.where(torch.rand(N, m, generator=gen, dtype=F64) < 0.5, lo + 1e-9, hi - 1e-9)
+    for x0 in (None, near, lo + (hi - lo) * torch.rand(N, m, generator=gen, dtype=F64)):
+        x, free, L, ok = box_qp(H, g, lo, hi, x0=x0)
+        assert bool(ok.all())
+        grad = (H @ x.unsqueeze(-1)).squeeze(-1) + g
+        assert torch.where(free, grad, torch.zeros_like(grad)).abs().max() <= 1e-9  # stationary on the free set
+        assert bool((grad[~free & (x <= lo)] >= 0).all() and (grad[~free & (x >= hi)] <= 0).all())  # multipliers
+        ff = free.unsqueeze(-1) & free.unsqueeze(-2)
+        Hf = torch.where(ff, H, torch.eye(m, dtype=F64).expand_as(H))
+        assert bool((torch.linalg.eigvalsh(Hf)[:, 0] > 0).all())  # second order: a strict local minimum
+        assert torch.allclose(L @ L.transpose(-1, -2), Hf, atol=1e-10)
+
+
+def test_box_qp_unbounded_is_not_ok():
+    H = torch.tensor([[[-1.0]], [[2.0]]], dtype=F64)
+    g = torch.tensor([[0.5], [0.5]], dtype=F64)
+    x, free, _, ok = box_qp(H, g, torch.full((2, 1), -torch.inf, dtype=F64), torch.ones(2, 1, dtype=F64))
+    assert ok.tolist() == [False, True] and abs(x[1, 0].item() + 0.25) < 1e-12
+
+
+class Bicycle(Dynamics):
+    """Kinematic bicycle: state (x, y, heading, speed), controls (acceleration, steering angle)."""
+
+    def __init__(self, wheelbase=0.5, dt=0.1):
+        super().__init__(4, 2)
+        self.wheelbase = torch.nn.Parameter(torch.tensor(wheelbase, dtype=F64))
+        self.dt = dt
+
+    def step(self, x, u):
+        px, py, th, v = x.unbind(-1)
+        a, delta = u.unbind(-1)
+        return torch.stack([px + self.dt * v * torch.cos(th), py + self.dt * v * torch.sin(th),
+                            th + self.dt * v * torch.tan(delta) / self.wheelbase, v + self.dt * a], -1)
+
+
+def _bicycle_solver(hessian, max_iter):
+    goal = torch.tensor([-6.291, -0.227, 3.392, -0.333], dtype=F64)  # behind the car: turn around at the limits
+    cost = QuadraticCost(None, 0.1 * torch.eye(2, dtype=F64), Q_T=100 * torch.eye(4, dtype=F64), x_goal=goal)
+    lim = torch.tensor([1.0, 0.4], dtype=F64)
+    return ILQR(Bicycle(), cost, -lim, lim, ILQRSettings(hessian=hessian, tol_grad=1e-9, tol_cost=0.0,
+                                                           max_iter=max_iter))
+
+
+def test_ddp_keeps_newton_gains_and_beats_gauss_newton_near_a_bound():
+    """Before: each box QP failed from its warm start, DDP ran on Gauss-Newton gains and
+    crawled to MAX_ITER (248.49 after 100 iterations, gradient 61). Now it converges."""
+    x0 = torch.tensor([[0.310, -0.205, -0.463, -0.091]], dtype=F64)
+    ddp = _bicycle_solver("newton", 40).solve(x0, horizon=40)
+    assert ddp.status.item() == SolverStatus.CONVERGED and ddp.grad_norm.item() <= 1e-9
+    assert bool((~ddp.free).any())  # limits active at the solution
+    n_it = int(ddp.iterations.item())
+    assert n_it <= 30 and ddp.gn_steps.item() <= n_it // 4  # mostly Newton steps
+    gn = _bicycle_solver("gauss_newton", n_it).solve(x0, horizon=40)  # same iteration budget
+    assert gn.status.item() == SolverStatus.MAX_ITER and gn.cost.item() > ddp.cost.item() + 0.1
+
+
+@pytest.mark.slow
+def test_ddp_beats_gauss_newton_given_100_iterations():
+    x0 = torch.tensor([[0.310, -0.205, -0.463, -0.091]], dtype=F64)
+    ddp = _bicycle_solver("newton", 100).solve(x0, horizon=40)
+    gn = _bicycle_solver("gauss_newton", 100).solve(x0, horizon=40)
+    assert ddp.status.item() == SolverStatus.CONVERGED and ddp.cost.item() < gn.cost.item()
+
+
+@pytest.mark.parametrize("hessian", ["gauss_newton", "newton"])
+@pytest.mark.parametrize("tol_cost", [0.0, 1e-12])
+def test_converged_means_the_stated_tolerances_hold(hessian, tol_cost):
+    """Before: with tol_cost = 0 a step that did not lower J counted as converged (GN here:
+    CONVERGED with gradient 1.5e-13 against tol_grad 1e-15)."""
+    x0 = torch.tensor([[math.pi, 0.0], [0.5, 0.1], [2.0, -1.0]], dtype=F64)
+    st = ILQRSettings(hessian=hessian, tol_grad=1e-15, tol_cost=tol_cost, max_iter=40)
+    res = ILQR(Pendulum(k=1.0), swingup_cost(), -1.0, 1.0, settings=st).solve(x0, horizon=60)
+    for b in range(3):
+        if res.status[b] != SolverStatus.CONVERGED:
+            continue
+        it = int(res.iterations[b])
+        by_cost = tol_cost > 0 and it >= 1 and \
+            abs(res.history[it, b] - res.history[it - 1, b]) <= tol_cost * (1 + res.history[it, b].abs())
+        assert res.grad_norm[b] <= st.tol_grad or by_cost, (b, res.grad_norm[b])
+    if tol_cost == 0:
+        assert bool((res.status == SolverStatus.CONVERGED).any())  # reachable here, so it must be reached
+
+
+@pytest.mark.parametrize("limits", [(0.3, 0.3), (0.0, 0.0), (-0.05, 0.05), (-1.0, 1.0)],
+                         ids=["equal", "equal_zero", "one_bound_whole_horizon", "some_steps_clamped"])
+def test_differentiable_ilqr_degenerate_limits_match_finite_differences(limits):
+    """Equal limits gave zero gradients with status CONVERGED; the fixed-control map
+    (x0, k) -> X is still differentiable."""
+    T = 80
+    gen = torch.Generator().manual_seed(7)
+    w = torch.randn(1, T + 1, 2, generator=gen, dtype=F64)
+    x0 = torch.tensor([[0.5, 0.1]], dtype=F64)
+    k = torch.tensor(1.0, dtype=F64)
+    loss = lambda r: r.X[:, -1].pow(2).sum() + 1e-2 * (r.X * w).sum()  # noqa: E731
+    xl, kl = x0.clone().requires_grad_(True), k.clone().requires_grad_(True)
+    st = ILQRSettings(hessian="newton", tol_grad=1e-11, tol_cost=0.0)
+    res = DifferentiableILQR(Pendulum(k=kl), swingup_cost(), *limits, settings=st)(xl, horizon=T)
+    assert res.status.item() == SolverStatus.CONVERGED and bool(res.grad_ok.all())
+    n_clamped = int((~res.free).sum())
+    if limits[0] == limits[1]:
+        assert n_clamped == T
+    elif limits == (-0.05, 0.05):
+        assert n_clamped == T and bool((res.U == -0.05).all())  # the lower limit through the whole horizon
+    else:
+        assert 0 < n_clamped < T
+    gx, gk = torch.autograd.grad(loss(res), (xl, kl))
+
+    def L(x, kk):
+        with torch.no_grad():
+            r = DifferentiableILQR(Pendulum(k=kk), swingup_cost(), *limits, settings=st)(x, U_init=res.U.detach())
+            return loss(r).item()
+
+    h = 1e-6
+    fd_x = torch.tensor([(L(x0 + h * e, k) - L(x0 - h * e, k)) / (2 * h) for e in torch.eye(2, dtype=F64)[:, None]])
+    fd_k = (L(x0, k + h) - L(x0, k - h)) / (2 * h)
+    assert gx.abs().max() > 1e-2  # not the zero gradient
+    assert _rel_err(torch.cat([gx.flatten(), gk.reshape(1)]), torch.cat([fd_x, torch.tensor([fd_k], dtype=F64)])) <= 1e-5, \
+        (gx, fd_x, gk, fd_k)

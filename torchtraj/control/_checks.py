@@ -69,6 +69,8 @@ def check_bound(value, name: str):
     if isinstance(value, Tensor):
         if value.is_complex() or value.dtype == torch.bool:
             raise TypeError(f"{name}: expected a real tensor, received {value.dtype}")
+        if value.device.type == "meta":  # no values to check (its device is refused at solve)
+            return value
         bad = bool(torch.isnan(value).any()) if value.is_floating_point() else False
     else:
         bad = math.isnan(float(value))

@@ -10,6 +10,8 @@ grad (see :meth:`Dynamics.theta`). A tensor only captured in a closure is invisi
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Callable
 
 import torch
@@ -42,11 +44,34 @@ def _midpoint(fc: Callable, x: Tensor, u: Tensor, dt: float) -> Tensor:
 INTEGRATORS: dict[str, Callable] = {"euler": _euler, "midpoint": _midpoint, "rk4": _rk4}
 
 
+def _check_dt(dt, name: str = "dt") -> float:
+    """A time step: a finite real number > 0."""
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
+        raise TypeError(f"{name}: expected a float > 0, received {type(dt).__name__} {dt!r}")
+    if not (math.isfinite(float(dt)) and float(dt) > 0.0):
+        raise ValueError(f"{name}: expected a finite float > 0, received {dt}")
+    return float(dt)
+
+
+def _check_dim(v, name: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise TypeError(f"{name}: expected an int >= 1, received {type(v).__name__} {v!r}")
+    if v < 1:
+        raise ValueError(f"{name}: expected an int >= 1, received {v}")
+    return int(v)
+
+
 def _as_param(value, name: str) -> Tensor:
     """Float or tensor -> tensor (a tensor keeps its graph so gradients can reach it)."""
     if isinstance(value, Tensor):
+        if not value.is_floating_point():
+            raise TypeError(f"{name}: expected a floating tensor, received {value.dtype}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name}: expected finite values, received NaN/inf")
         return value
-    if isinstance(value, (int, float)):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, received {value}")
         return torch.tensor(float(value), dtype=torch.get_default_dtype())
     raise TypeError(f"{name}: expected a float or a torch.Tensor, received {type(value).__name__}")
 
@@ -60,9 +85,7 @@ class Dynamics(nn.Module):
 
     def __init__(self, n_state: int, n_control: int):
         super().__init__()
-        if int(n_state) < 1 or int(n_control) < 1:
-            raise ValueError(f"n_state, n_control: expected >= 1, received {n_state}, {n_control}")
-        self.n_state, self.n_control = int(n_state), int(n_control)
+        self.n_state, self.n_control = _check_dim(n_state, "n_state"), _check_dim(n_control, "n_control")
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:  # pragma: no cover - abstract
         """Next state ``(..., n)`` from ``x (..., n)`` and ``u (..., m)``."""
@@ -89,11 +112,9 @@ class ContinuousDynamics(Dynamics):
 
     def __init__(self, n_state: int, n_control: int, dt: float, method: str = "rk4"):
         super().__init__(n_state, n_control)
-        if method not in INTEGRATORS:
+        if not isinstance(method, str) or method not in INTEGRATORS:
             raise ValueError(f"method: expected one of {sorted(INTEGRATORS)}, received {method!r}")
-        if not float(dt) > 0.0:
-            raise ValueError(f"dt: expected > 0, received {dt}")
-        self.dt, self.method = float(dt), method
+        self.dt, self.method = _check_dt(dt), method
 
     def derivative(self, x: Tensor, u: Tensor) -> Tensor:  # pragma: no cover - abstract
         """Time derivative ``ẋ (..., n)``."""
@@ -181,8 +202,9 @@ class DoubleIntegrator(Dynamics):
     """
 
     def __init__(self, dim: int = 1, dt: float = 0.1):
+        dim = _check_dim(dim, "dim")
         super().__init__(2 * dim, dim)
-        self.dim, self.dt = int(dim), float(dt)
+        self.dim, self.dt = dim, _check_dt(dt)
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         p, v = x[..., : self.dim], x[..., self.dim:]
@@ -201,8 +223,8 @@ class KinematicIntegrator(Dynamics):
     """The planner's kinematic model ``q[t+1] = q[t] + dt·u[t]`` in ``dim`` joints."""
 
     def __init__(self, dim: int, dt: float = 1.0):
-        super().__init__(dim, dim)
-        self.dt = float(dt)
+        super().__init__(_check_dim(dim, "dim"), dim)
+        self.dt = _check_dt(dt)
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         return x + self.dt * u

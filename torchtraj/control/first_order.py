@@ -8,18 +8,19 @@ not a descent direction or every ``restart`` iterations.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from torchtraj.control._checks import check_controls, check_x0
+from torchtraj.control._checks import check_controls, check_problem, check_x0
 from torchtraj.control.costs import Cost
 from torchtraj.control.dynamics import Dynamics
 from torchtraj.control.ilqr import SolverStatus, update_status
 from torchtraj.control.param import ControlParametrization
-from torchtraj.control.pmp import costate_gradient, rollout
+from torchtraj.control.pmp import rollout, unchecked_costate_gradient
 
 __all__ = ["FirstOrderSettings", "FirstOrderResult", "steepest_descent", "conjugate_gradient"]
 
@@ -46,6 +47,21 @@ class FirstOrderSettings:
     restart: int | None = None
     expand: bool = False
 
+    def __post_init__(self):
+        for name in ("max_iter", "ls_steps") + (("restart",) if self.restart is not None else ()):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"{name}: expected an int, received {type(v).__name__} {v!r}")
+        if self.max_iter < 0 or self.ls_steps < 1 or (self.restart is not None and self.restart < 1):
+            raise ValueError(f"max_iter, ls_steps, restart: expected >= 0, >= 1, >= 1 (or None), received "
+                             f"{self.max_iter}, {self.ls_steps}, {self.restart}")
+        for name, ok, want in (("tol_grad", lambda v: v >= 0, ">= 0"), ("step_init", lambda v: v > 0, "> 0"),
+                               ("grow", lambda v: v >= 1, ">= 1"), ("shrink", lambda v: 0 < v < 1, "in (0, 1)"),
+                               ("armijo", lambda v: 0 < v < 1, "in (0, 1)")):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
+                raise ValueError(f"{name}: expected a finite number {want}, received {v!r}")
+
 
 @dataclass
 class FirstOrderResult:
@@ -64,8 +80,14 @@ class FirstOrderResult:
 
 def _run(method: str, dynamics: Dynamics, cost: Cost, x0: Tensor, w0: Tensor,
          param: ControlParametrization | None, st: FirstOrderSettings) -> FirstOrderResult:
-    if not isinstance(dynamics, Dynamics) or not isinstance(cost, Cost):
-        raise TypeError("dynamics, cost: expected torchtraj.control Dynamics and Cost")
+    if not isinstance(dynamics, Dynamics):
+        raise TypeError(f"dynamics: expected a torchtraj.control.Dynamics, received {type(dynamics).__name__}")
+    if not isinstance(cost, Cost):
+        raise TypeError(f"cost: expected a torchtraj.control.Cost, received {type(cost).__name__}")
+    if param is not None and not isinstance(param, ControlParametrization):
+        raise TypeError(f"parametrization: expected a ControlParametrization, received {type(param).__name__}")
+    if not isinstance(st, FirstOrderSettings):
+        raise TypeError(f"settings: expected FirstOrderSettings, received {type(st).__name__}")
     check_x0(x0, dynamics.n_state)
     B, m = x0.shape[0], dynamics.n_control
     if param is None:
@@ -74,7 +96,10 @@ def _run(method: str, dynamics: Dynamics, cost: Cost, x0: Tensor, w0: Tensor,
     else:
         param = param.to(x0.dtype)
         to_U, to_w = param, param.grad
+        if not isinstance(w0, Tensor):
+            raise TypeError(f"w0: expected a torch.Tensor (B, K, m), received {type(w0).__name__}")
         check_controls(to_U(w0), B, m, "w0", like=x0)
+    check_problem(dynamics, cost, x0, to_U(w0))
     t0 = time.perf_counter()
     w = w0.detach().clone()  # (B, K, m)
 
@@ -84,7 +109,7 @@ def _run(method: str, dynamics: Dynamics, cost: Cost, x0: Tensor, w0: Tensor,
             return cost.total(rollout(dynamics, x0, U_), U_)  # (B,)
 
     def value_grad(w_):
-        cg = costate_gradient(dynamics, cost, x0, to_U(w_))
+        cg = unchecked_costate_gradient(dynamics, cost, x0, to_U(w_))
         return cg.cost, to_w(cg.grad)
 
     J, g = value_grad(w)
@@ -93,7 +118,7 @@ def _run(method: str, dynamics: Dynamics, cost: Cost, x0: Tensor, w0: Tensor,
     status = torch.full((B,), int(SolverStatus.RUNNING), dtype=torch.long, device=x0.device)
     status[~torch.isfinite(J)] = int(SolverStatus.NONFINITE)
     iters = torch.zeros(B, dtype=torch.long, device=x0.device)
-    restart = st.restart or w[0].numel()
+    restart = st.restart or w.shape[1] * w.shape[2]
     history, times = [J.clone()], [0.0]
     for it in range(st.max_iter + 1):
         gnorm = g.abs().flatten(1).amax(-1)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchtraj.control._checks import check_controls, check_x0
+from torchtraj.control._checks import check_controls, check_problem, check_x0
 from torchtraj.control.costs import Cost
 from torchtraj.control.dynamics import Dynamics
 
@@ -78,6 +78,12 @@ def costate_gradient(dynamics: Dynamics, cost: Cost, x0: Tensor, U: Tensor) -> C
         raise TypeError(f"cost: expected a torchtraj.control.Cost, received {type(cost).__name__}")
     check_x0(x0, dynamics.n_state)
     check_controls(U, x0.shape[0], dynamics.n_control, like=x0)
+    check_problem(dynamics, cost, x0, U.detach())
+    return unchecked_costate_gradient(dynamics, cost, x0, U)
+
+
+def unchecked_costate_gradient(dynamics: Dynamics, cost: Cost, x0: Tensor, U: Tensor) -> CostateGradient:
+    """:func:`costate_gradient` without the input checks (for solvers that checked once)."""
     with torch.no_grad():
         U = U.detach()
         X = rollout(dynamics, x0.detach(), U)  # (B, T+1, n)
