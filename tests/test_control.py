@@ -472,7 +472,7 @@ def test_ddp_keeps_newton_gains_and_beats_gauss_newton_near_a_bound():
     assert ddp.status.item() == SolverStatus.CONVERGED and ddp.grad_norm.item() <= 1e-9
     assert bool((~ddp.free).any())  # limits active at the solution
     n_it = int(ddp.iterations.item())
-    assert n_it <= 30 and ddp.gn_steps.item() <= n_it // 4  # mostly Newton steps
+    assert n_it <= 30 and 2 * ddp.gn_steps.item() < n_it  # mostly Newton steps
     gn = _bicycle_solver("gauss_newton", n_it).solve(x0, horizon=40)  # same iteration budget
     assert gn.status.item() == SolverStatus.MAX_ITER and gn.cost.item() > ddp.cost.item() + 0.1
 

@@ -14,9 +14,11 @@ with ``STALLED``. Finished problems keep their solution while the rest go on.
 Newton (DDP) globalization: far from a minimum the Newton model can be non-convex
 (``Q_uu`` indefinite); its box-QP step is then still a descent step of the model, but
 often a poor one. In an iteration where some ``Q_uu + μI`` of a problem is not positive
-definite, the Gauss-Newton gains are computed as well, both line searches run, and the
-step with the lower cost is taken (``ILQRResult.gn_steps`` counts those won by
-Gauss-Newton). Where the Newton model is convex, only Newton runs.
+definite and the full Newton step is not accepted, the Gauss-Newton gains are computed as
+well and join the line search: at the largest ``α`` where either meets the Armijo
+condition, the one with the lower cost is taken (``ILQRResult.gn_steps`` counts the steps
+won by Gauss-Newton). Where the Newton model is convex, or its full step is accepted,
+only Newton runs.
 """
 from __future__ import annotations
 
@@ -71,7 +73,8 @@ class ILQRSettings:
     Attributes:
         max_iter: iterations at most.
         tol_grad: converged when ``max |∂J/∂u|`` (projected on the box) is below it.
-        tol_cost: converged when an accepted step lowers ``J`` by less than ``tol_cost·(1+|J|)``.
+        tol_cost: converged when an iteration lowers ``J`` by at most ``tol_cost·(1+|J|)``;
+            ``0`` disables this test (then CONVERGED always means the gradient test held).
         reg_init, reg_min, reg_max, reg_factor: the ``μ`` schedule of ``Q_uu + μI``.
         line_search_steps: tries ``α = 1, ½, …`` per iteration.
         armijo: accept when ``J_new - J <= armijo · model decrease``.
@@ -186,6 +189,12 @@ class ILQR:
         u_lower, u_upper: control limits (float, ``(m,)`` or ``(B,T,m)``), or None.
         settings: :class:`ILQRSettings`.
 
+    :meth:`solve` checks its inputs once, before any work (``ValueError``/``TypeError`` naming
+    the argument): ``x0``, the horizon, the limits (no NaN, ``u_lower <= u_upper``), the
+    dtype/device of the dynamics' and cost's tensors against ``x0`` (no silent casting;
+    0-dim tensors exempt), and one evaluation of the dynamics and the cost to check the
+    shapes and dtypes they return (see :func:`torchtraj.control._checks.check_problem`).
+
     Example:
         >>> from torchtraj.control import ILQR, Pendulum, QuadraticCost
         >>> import torch
@@ -247,35 +256,62 @@ class ILQR:
         Xn, Un = torch.stack(xs, 1), torch.stack(us, 1)
         return Xn, Un, self.cost.total(Xn, Un)
 
-    def _line_search(self, x0, X, U, J, gains, trying, lo, hi):
-        """Backtracking on ``α``; returns ``(X, U, J)`` (unchanged where not accepted),
-        ``accepted (B,)`` and the model's predicted decrease of the full step ``(B,)``."""
+    def _line_search(self, x0, X, U, J, cands, lo, hi, second=None):
+        """Backtracking on ``α`` over one or two candidate gains at once.
+
+        At each ``α = 1, ½, …`` every candidate still open is tried; a problem takes the
+        candidate with the lower cost among those meeting the Armijo condition, at the
+        largest such ``α``. ``second()``, called after the full step of the first candidate,
+        may return a second candidate ``(gains, trying)`` (or None): it joins from ``α = 1``.
+
+        Returns ``(X, U, J)`` (unchanged where not accepted), ``won (B,)`` the index of the
+        accepted candidate (-1: none) and the list of candidates.
+        """
         st = self.settings
-        accepted = torch.zeros_like(trying)
         Xn, Un, Jn = X.clone(), U.clone(), J.clone()
-        alpha, full = 1.0, None
-        for _ in range(st.line_search_steps):
-            cand = trying & ~accepted
-            if not bool(cand.any()):
-                break
+        won = torch.full_like(J, -1, dtype=torch.long)
+        fulls = {}
+
+        def trial(i, alpha, open_, best):
+            gains, trying = cands[i]
+            act = trying & open_
+            if not bool(act.any()):
+                return best
             Xc, Uc, Jc = self._forward(x0, X, U, gains.K, gains.k, alpha, lo, hi)
-            if full is None:
-                full = (Xc, Uc, Jc)
+            if alpha == 1.0:
+                fulls[i] = (Xc, Uc, Jc)
             model = alpha * gains.dV[:, 0] + alpha ** 2 * gains.dV[:, 1]  # (B,) predicted change (< 0)
-            take = cand & torch.isfinite(Jc) & (Jc < J) & (Jc - J <= st.armijo * model)
+            take = act & torch.isfinite(Jc) & (Jc < J) & (Jc - J <= st.armijo * model) & (Jc < best)
             Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
-            accepted = accepted | take
+            won[take] = i
+            return torch.where(take, Jc, best)
+
+        alpha = 1.0
+        for step in range(st.line_search_steps):
+            open_ = won < 0
+            if not any(bool((tr & open_).any()) for _, tr in cands):
+                break
+            best = torch.full_like(J, torch.inf)
+            for i in range(len(cands)):
+                best = trial(i, alpha, open_, best)
+            if step == 0 and second is not None:
+                extra = second(won)
+                if extra is not None:
+                    cands.append(extra)
+                    best = trial(len(cands) - 1, alpha, open_, best)
             alpha *= 0.5
-        model_full = -(gains.dV.sum(-1))  # (B,) predicted decrease of the full step
-        if full is not None and bool((trying & ~accepted).any()):
+        for i, (gains, trying) in enumerate(cands):
             # roundoff regime: the model predicts a decrease below what J can resolve; a full
             # step that does not raise J is taken (the gradient test decides convergence)
-            Xc, Uc, Jc = full
-            take = trying & ~accepted & (model_full <= 1e-10 * (1 + J.abs())) & torch.isfinite(Jc) \
+            if i not in fulls:
+                continue
+            Xc, Uc, Jc = fulls[i]
+            model_full = -(gains.dV.sum(-1))
+            take = trying & (won < 0) & (model_full <= 1e-10 * (1 + J.abs())) & torch.isfinite(Jc) \
                 & (Jc <= J + 1e-13 * (1 + J.abs()))
             Xn[take], Un[take], Jn[take] = Xc[take], Uc[take], Jc[take]
-            accepted = accepted | take
-        return Xn, Un, Jn, accepted, model_full
+            won[take] = i
+        return Xn, Un, Jn, won, cands
 
     def _solve(self, x0, U, lo, hi) -> ILQRResult:
         dyn, cost, st = self.dynamics, self.cost, self.settings
@@ -292,7 +328,6 @@ class ILQR:
         K = x0.new_zeros(B, T, m, x0.shape[1])
         history, times = [J.clone()], [0.0]
         lam = None
-        no = torch.zeros(B, dtype=torch.bool, device=x0.device)
         for it in range(st.max_iter + 1):
             fx, fu = dyn.jacobians(X[:, :-1], U)  # (B,T,n,n), (B,T,n,m)
             lx, lu, lxx, luu, lux = cost.running_derivatives(X[:, :-1], U)
@@ -306,26 +341,32 @@ class ILQR:
                 break
             running = status == SolverStatus.RUNNING
             dlo, dhi = None if lo is None else lo - U, None if hi is None else hi - U
-            try_gn = no
+            gn_args = (lxx, luu, lux, lx, lu, fx, fu, qxx, qx)
+            second = None
             if st.hessian == "newton":  # exact Hessian of J(U) in the backward pass
                 hxx, huu, hux = lagrangian_hessian(dyn, cost, X[:, :-1], U, lam[:, 1:])
                 gains = lqr_backward(hxx, huu, hux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-                try_gn = running & ~(gains.ok & gains.convex)  # non-convex Newton model: Gauss-Newton too
+                nonconvex = running & ~(gains.ok & gains.convex)
+
+                def second(won, nonconvex=nonconvex, dlo=dlo, dhi=dhi, reg=reg, gn_args=gn_args):
+                    # a non-convex Newton model whose full step was not accepted: Gauss-Newton too
+                    want = nonconvex & (won != 0)
+                    if not bool(want.any()):
+                        return None
+                    gn = lqr_backward(*gn_args, reg=reg, lower=dlo, upper=dhi)
+                    return gn, gn.ok & want
             else:
-                gains = lqr_backward(lxx, luu, lux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-            ok = gains.ok & running
-            Xn, Un, Jn, accepted, model_full = self._line_search(x0, X, U, J, gains, ok, lo, hi)
-            if bool(try_gn.any()):
-                gn = lqr_backward(lxx, luu, lux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-                ok2 = gn.ok & try_gn
-                X2, U2, J2, acc2, mf2 = self._line_search(x0, X, U, J, gn, ok2, lo, hi)
-                use2 = acc2 & (~accepted | (J2 < Jn))  # the step with the lower cost
-                Xn, Un, Jn = torch.where(use2[:, None, None], X2, Xn), torch.where(use2[:, None, None], U2, Un), \
-                    torch.where(use2, J2, Jn)
-                model_full = torch.where(use2 | (~ok & ok2), mf2, model_full)
-                gains = _select_gains(use2 | (~ok & ok2), gn, gains)
-                gn_steps = gn_steps + use2.long()
-                ok, accepted = ok | ok2, accepted | acc2
+                gains = lqr_backward(*gn_args, reg=reg, lower=dlo, upper=dhi)
+            Xn, Un, Jn, won, cands = self._line_search(x0, X, U, J, [(gains, gains.ok & running)], lo, hi, second)
+            accepted = won >= 0
+            ok = cands[0][1]
+            if len(cands) > 1:  # the gains of the step taken (Newton where none was)
+                gn, ok2 = cands[1]
+                use2 = (won == 1) | (~accepted & ~ok & ok2)
+                gains = _select_gains(use2, gn, gains)
+                gn_steps = gn_steps + (won == 1).long()
+                ok = ok | ok2
+            model_full = -(gains.dV.sum(-1))  # (B,) predicted decrease of the full step
             K = torch.where(ok[:, None, None, None], gains.K, K)
             tiny = torch.zeros_like(ok)
             if st.tol_cost > 0:  # cost-change test; with tol_cost = 0 only the gradient test converges
