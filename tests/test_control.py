@@ -539,3 +539,23 @@ def test_differentiable_ilqr_degenerate_limits_match_finite_differences(limits):
     assert gx.abs().max() > 1e-2  # not the zero gradient
     assert _rel_err(torch.cat([gx.flatten(), gk.reshape(1)]), torch.cat([fd_x, torch.tensor([fd_k], dtype=F64)])) <= 1e-5, \
         (gx, fd_x, gk, fd_k)
+
+
+def test_ddp_takes_gauss_newton_steps_where_its_model_is_not_convex():
+    """Hanging pendulum: the first Newton model is not convex (Q_uu < 0 at some step); the
+    Gauss-Newton candidate must be taken there instead of only raising the regularization."""
+    x0 = torch.tensor([[math.pi, 0.0]], dtype=F64)
+    res = ILQR(Pendulum(k=1.0, dt=0.05), swingup_cost(), settings=ILQRSettings(hessian="newton", tol_grad=1e-9,
+                                                                                tol_cost=0.0)).solve(x0, horizon=80)
+    assert res.status.item() == SolverStatus.CONVERGED and res.gn_steps.item() >= 1 and res.iterations.item() <= 8
+
+
+@pytest.mark.slow
+def test_ddp_cartpole_swing_up_unconstrained():
+    dyn = CartPole(mass_pole=0.1, dt=0.05).to(F64)
+    cost = QuadraticCost(torch.diag(torch.tensor([0.1, 0.1, 0.01, 0.01], dtype=F64)), 0.01 * torch.eye(1, dtype=F64),
+                         Q_T=100 * torch.eye(4, dtype=F64))
+    res = ILQR(dyn, cost, settings=ILQRSettings(hessian="newton", max_iter=200, tol_grad=1e-11, tol_cost=0.0)).solve(
+        torch.tensor([[0.0, math.pi, 0.0, 0.0]], dtype=F64), horizon=60)
+    assert res.status.item() == SolverStatus.CONVERGED and res.iterations.item() <= 100
+    assert abs(res.cost.item() - 21.377115) < 1e-5

@@ -289,8 +289,6 @@ class ILQR:
         alpha = 1.0
         for step in range(st.line_search_steps):
             open_ = won < 0
-            if not any(bool((tr & open_).any()) for _, tr in cands):
-                break
             best = torch.full_like(J, torch.inf)
             for i in range(len(cands)):
                 best = trial(i, alpha, open_, best)
@@ -299,6 +297,8 @@ class ILQR:
                 if extra is not None:
                     cands.append(extra)
                     best = trial(len(cands) - 1, alpha, open_, best)
+            if not any(bool((tr & (won < 0)).any()) for _, tr in cands):
+                break
             alpha *= 0.5
         for i, (gains, trying) in enumerate(cands):
             # roundoff regime: the model predicts a decrease below what J can resolve; a full
