@@ -6,9 +6,9 @@ message names the argument, raised before any solver work, or a per-problem resu
 deep inside (``expected scalar type Double``, a ``torch.stack`` or ``bmm`` error), a late
 NONFINITE, or a 5 s MAX_ITER.
 """
-import math
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -18,7 +18,6 @@ from torchtraj.control import (
     CartPole,
     ChebyshevControl,
     ControlParametrization,
-    Cost,
     DifferentiableILQR,
     DoubleIntegrator,
     Dynamics,
@@ -158,8 +157,7 @@ RAISES = [
     # dtype / device of the modules (defect: float32 x0 with a float64 cost -> "expected scalar type Double")
     ("x0_float32_cost_float64", lambda: solve(x=x0(F32)), TypeError, "cost: tensor 'R' is torch.float64 but x0 is torch.float32"),
     ("x0_float64_cost_float32", lambda: solve(c=cost(F32)), TypeError, "cost: tensor 'R' is torch.float32 but x0 is torch.float64"),
-    ("dynamics_float64_x0_float32", lambda: solve(dyn=DoubleIntegrator(1).double(), x=x0(F32), c=cost(F32)) if False else
-     solve(dyn=FunctionDynamics(lambda x, u: x + 0.1 * torch.cat([x[..., 1:], u], -1), 2, 1,
+    ("dynamics_float64_x0_float32", lambda: solve(dyn=FunctionDynamics(lambda x, u: x + 0.1 * torch.cat([x[..., 1:], u], -1), 2, 1,
                                 params=[torch.ones(2, dtype=F64)]), x=x0(F32), c=cost(F32)),
      TypeError, "dynamics: tensor 'p0' is torch.float64 but x0 is torch.float32"),
     ("cost_on_other_device", lambda: solve(c=meta_cost()), TypeError, "cost: tensor 'R' is on meta but x0 is on cpu"),
@@ -382,7 +380,6 @@ def _pendulum_float_k_runs_in_float32_and_float64():
 
 
 def _integral_horizon_types():
-    import numpy as np
     res = solve(horizon=np.int64(4))
     assert res.U.shape == (1, 4, 1)
 

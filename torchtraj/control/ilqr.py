@@ -22,6 +22,7 @@ only Newton runs.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -169,6 +170,16 @@ def _clip(U: Tensor, lo: Tensor | None, hi: Tensor | None) -> Tensor:
     if hi is not None:
         U = torch.minimum(U, hi)
     return U
+
+
+def _gauss_newton_candidate(nonconvex, gn_args, reg, dlo, dhi, won):
+    """Gauss-Newton gains for the problems whose Newton model is not convex and whose full
+    Newton step was not accepted (``won != 0``), or None when there are none."""
+    want = nonconvex & (won != 0)
+    if not bool(want.any()):
+        return None
+    gn = lqr_backward(*gn_args, reg=reg, lower=dlo, upper=dhi)
+    return gn, gn.ok & want
 
 
 def _select_gains(mask: Tensor, a, b):
@@ -342,22 +353,15 @@ class ILQR:
             running = status == SolverStatus.RUNNING
             dlo, dhi = None if lo is None else lo - U, None if hi is None else hi - U
             gn_args = (lxx, luu, lux, lx, lu, fx, fu, qxx, qx)
-            second = None
+            offer_gn = None
             if st.hessian == "newton":  # exact Hessian of J(U) in the backward pass
                 hxx, huu, hux = lagrangian_hessian(dyn, cost, X[:, :-1], U, lam[:, 1:])
                 gains = lqr_backward(hxx, huu, hux, lx, lu, fx, fu, qxx, qx, reg=reg, lower=dlo, upper=dhi)
-                nonconvex = running & ~(gains.ok & gains.convex)
-
-                def second(won, nonconvex=nonconvex, dlo=dlo, dhi=dhi, reg=reg, gn_args=gn_args):
-                    # a non-convex Newton model whose full step was not accepted: Gauss-Newton too
-                    want = nonconvex & (won != 0)
-                    if not bool(want.any()):
-                        return None
-                    gn = lqr_backward(*gn_args, reg=reg, lower=dlo, upper=dhi)
-                    return gn, gn.ok & want
+                nonconvex = running & ~(gains.ok & gains.convex)  # then Gauss-Newton may join the search
+                offer_gn = functools.partial(_gauss_newton_candidate, nonconvex, gn_args, reg, dlo, dhi)
             else:
                 gains = lqr_backward(*gn_args, reg=reg, lower=dlo, upper=dhi)
-            Xn, Un, Jn, won, cands = self._line_search(x0, X, U, J, [(gains, gains.ok & running)], lo, hi, second)
+            Xn, Un, Jn, won, cands = self._line_search(x0, X, U, J, [(gains, gains.ok & running)], lo, hi, offer_gn)
             accepted = won >= 0
             ok = cands[0][1]
             if len(cands) > 1:  # the gains of the step taken (Newton where none was)
