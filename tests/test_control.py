@@ -504,11 +504,11 @@ def test_converged_means_the_stated_tolerances_hold(hessian, tol_cost):
         assert bool((res.status == SolverStatus.CONVERGED).any())  # reachable here, so it must be reached
 
 
-@pytest.mark.parametrize("limits", [(0.3, 0.3), (0.0, 0.0), (-0.05, 0.05), (-1.0, 1.0)],
-                         ids=["equal", "equal_zero", "one_bound_whole_horizon", "some_steps_clamped"])
+@pytest.mark.parametrize("limits", [(1.0, 1.0), (0.3, 0.3), (0.0, 0.0), (-0.05, 0.05), (-1.0, 1.0)],
+                         ids=["equal_reported", "equal", "equal_zero", "one_bound_whole_horizon", "some_steps_clamped"])
 def test_differentiable_ilqr_degenerate_limits_match_finite_differences(limits):
-    """Equal limits gave zero gradients with status CONVERGED; the fixed-control map
-    (x0, k) -> X is still differentiable."""
+    """Equal limits gave zero gradients with status CONVERGED (reported: u = 1, adjoint [0, 0]
+    and 0); the fixed-control map (x0, k) -> X is still differentiable."""
     T = 80
     gen = torch.Generator().manual_seed(7)
     w = torch.randn(1, T + 1, 2, generator=gen, dtype=F64)
@@ -526,6 +526,9 @@ def test_differentiable_ilqr_degenerate_limits_match_finite_differences(limits):
         assert n_clamped == T and bool((res.U == -0.05).all())  # the lower limit through the whole horizon
     else:
         assert 0 < n_clamped < T
+    if limits == (1.0, 1.0):  # the reported case (loss X[:, -1]²): finite differences [38.0, 77.2] and 57.3
+        g0 = torch.autograd.grad(res.X[:, -1].pow(2).sum(), (xl, kl), retain_graph=True)
+        assert [round(v, 1) for v in g0[0].flatten().tolist()] == [38.0, 77.2] and round(g0[1].item(), 1) == 57.3
     gx, gk = torch.autograd.grad(loss(res), (xl, kl))
 
     def L(x, kk):
