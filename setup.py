@@ -37,5 +37,7 @@ setup(
         # also: pip install --no-deps mpc==0.0.6 (it pins numpy<2 but runs on numpy 2)
         "bench": ["matplotlib>=3.7", "tqdm>=4.60", "osqp>=1.0", "ompl==2.0.1", "tesseract-robotics==0.5.1"],
         "examples": ["matplotlib>=3.7", "tqdm>=4.60", "stable-baselines3>=2.3"],
+        # planning problem sets on a Ray cluster (torchtraj.distributed)
+        "distributed": ["ray>=2.9,<3", "tqdm>=4.60"],
     },
 )
