@@ -292,3 +292,20 @@ def test_a_worker_killed_mid_batch_loses_and_duplicates_nothing(ray_local, tmp_p
         assert int(shard["pid"]) != victim  # batch 1 came from the retry, on another worker process
     assert len(glob.glob(str(tmp_path / "run" / "shard-*.npz"))) == 4
     assert not glob.glob(str(tmp_path / "run" / ".*.tmp"))
+
+
+def test_cli_plans_a_problem_shard_and_resumes(ray_local, tmp_path, capsys):
+    from torchtraj.distributed.__main__ import main
+
+    _free_problems(4, seed=3).save(tmp_path / "problems.npz")
+    argv = [str(tmp_path / "problems.npz"), str(tmp_path / "run"), "--batch-size", "2", "--no-progress",
+            "--set", "n_steps=6", "--set", "collision=null", "--set", "settings.max_iter=4"]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert "4/4 problems" in first and "problems/s" in first and "success" in first
+    assert main(argv) == 0
+    assert "(4 resumed from earlier shards)" in capsys.readouterr().out
+    res = load_results(tmp_path / "run")
+    assert res["ids"].tolist() == [f"free/{i:03d}" for i in range(4)] and res["traj"].shape == (4, 6, 7)
+    with pytest.raises(ManifestMismatch):
+        main(argv[:-1] + ["settings.max_iter=5"])

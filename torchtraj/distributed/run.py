@@ -117,7 +117,8 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
         batch_size: problems per task (one `Planner` call each).
         address: None to start a local Ray (or use the one this process already started), else a
             cluster's address (``"auto"``, ``"ray://head:10001"``).
-        num_workers: batches in flight at once (default: the cluster's CPUs / threads).
+        num_workers: batches planned at once (default: as many as the cluster's CPUs / threads
+            allow, with as many more queued).
         num_cpus: CPUs of a local Ray started here (default: all).
         max_retries: Ray retries of a task whose worker died.
         progress: show a tqdm bar (if tqdm is installed).
@@ -158,13 +159,17 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
         try:
             threads = cfg["threads"]
             workers = num_workers or max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
+            # given num_workers: exactly that many batches at once; by default twice the cluster's
+            # slots, so a worker finds its next batch queued while the driver writes the last one
+            # (Ray runs no more at once than the CPUs allow)
+            in_flight = num_workers or 2 * workers
             task = ray.remote(num_cpus=threads, max_retries=max_retries, retry_exceptions=False)(plan_batch)
             cfg_ref = ray.put(cfg)
             bar = _progress(progress, N, skipped)
             t0 = time.perf_counter()
             pending, queue = {}, list(todo)
             while queue or pending:
-                while queue and len(pending) < workers:
+                while queue and len(pending) < in_flight:
                     b = queue.pop(0)
                     ref = task.remote(cfg_ref, pset.select(batches[b]), b, on_batch_start)
                     pending[ref] = b

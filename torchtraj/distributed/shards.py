@@ -10,7 +10,7 @@ problem-set order): ``ids``, ``index`` (positions in the set), ``traj (b, T, n)`
 ``status`` (`torchtraj.Status` values, or ``ERROR_STATUS = -1`` where planning raised, then
 ``error`` holds the message and ``traj`` NaN), ``iterations``, ``qp_solves``, ``merit``,
 ``violation``, ``valid_start``, ``valid_goal``, the planner's ``time_*`` of the batch and the
-task's ``wall``, ``pid``, ``host``. Each is written once, atomically (a temporary name then
+task's ``wall``, ``cpu`` (seconds), ``pid``, ``host``. Each is written once, atomically (a temporary name then
 ``os.replace``): a shard that exists is complete, and a batch is planned again only while its
 shard is missing or unreadable.
 """

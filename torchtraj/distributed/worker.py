@@ -88,10 +88,11 @@ def plan_batch(config: dict, batch: ProblemSet, batch_index: int, on_start=None)
     Returns:
         dict of numpy arrays: ``ids``, ``traj (b, T, n)``, ``success``, ``status``, ``iterations``,
         ``qp_solves``, ``merit``, ``violation``, ``valid_start``, ``valid_goal``, ``error``,
-        ``time_*`` (the planner's timings of the batch, s), ``wall`` (s, this call), ``pid``,
+        ``time_*`` (the planner's timings of the batch, s), ``wall`` and ``cpu`` (s, this call's
+        wall-clock and this process's CPU time), ``pid``,
         ``host``, ``batch``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if on_start is not None:
         on_start(batch_index, os.getpid())
     planner = get_planner(config)
@@ -109,5 +110,6 @@ def plan_batch(config: dict, batch: ProblemSet, batch_index: int, on_start=None)
                 parts.append(_failed(one, planner.n_steps, last[:500]))
         out = _concat(parts)
     out.update(ids=np.array(batch.ids, dtype=str), wall=np.array(time.perf_counter() - t0),
+               cpu=np.array(time.process_time() - c0),
                pid=np.array(os.getpid()), host=np.array(socket.gethostname()), batch=np.array(int(batch_index)))
     return out
