@@ -152,6 +152,21 @@ def test_a_problem_that_raises_gets_an_error_status_and_the_batch_goes_on():
     assert out["error"][0] == "" and out["status"][0] >= 0
 
 
+def test_problems_of_another_robot_are_refused_before_planning(tmp_path):
+    from torchtraj.distributed import plan_many
+
+    ps = _free_problems(2)
+    six = ProblemSet(ps.ids, ps.start[:, :6], ps.goal[:, :6])
+    with pytest.raises(ValueError, match="7 joints"):
+        plan_many(six, FREE_CONFIG, tmp_path / "run", progress=False)
+    renamed = ProblemSet(ps.ids, ps.start, ps.goal, joint_names=[f"j{i}" for i in range(7)])
+    with pytest.raises(ValueError, match="robot's order"):
+        plan_many(renamed, FREE_CONFIG, tmp_path / "run", progress=False)
+    assert not os.path.exists(tmp_path / "run")  # refused before anything was written
+    with pytest.raises(ValueError, match="batch_size"):
+        plan_many(ps, FREE_CONFIG, tmp_path / "run", batch_size=0)
+
+
 # ---------------------------------------------------------------------- with a local Ray
 @pytest.fixture(scope="module")
 def ray_local():
@@ -309,3 +324,24 @@ def test_cli_plans_a_problem_shard_and_resumes(ray_local, tmp_path, capsys):
     assert res["ids"].tolist() == [f"free/{i:03d}" for i in range(4)] and res["traj"].shape == (4, 6, 7)
     with pytest.raises(ManifestMismatch):
         main(argv[:-1] + ["settings.max_iter=5"])
+
+
+def test_a_batch_that_fails_is_reported_without_a_shard_and_a_rerun_completes_it(ray_local, tmp_path):
+    ps = _free_problems(6, seed=4)
+    flag = str(tmp_path / "failed-once")
+
+    def fail_batch_1_once(batch, pid):
+        # an exception outside the planner (not a worker death): not retried by Ray
+        import os
+
+        if batch == 1 and not os.path.exists(flag):
+            open(flag, "w").close()
+            raise RuntimeError("injected failure")
+
+    out = tmp_path / "run"
+    first = _plan_many(ps, FREE_CONFIG, out, batch_size=2, on_batch_start=fail_batch_1_once)
+    assert [b for b, _ in first.failed_batches] == [1] and "injected failure" in first.failed_batches[0][1]
+    assert first.done == first.planned == 4 and not os.path.exists(shard_path(str(out), 1))
+    assert load_results(out)["missing"].tolist() == [2, 3]
+    second = _plan_many(ps, FREE_CONFIG, out, batch_size=2, on_batch_start=fail_batch_1_once)
+    assert second.planned == 2 and second.skipped == 4 and not second.failed_batches and second.done == 6

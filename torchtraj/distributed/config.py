@@ -130,12 +130,16 @@ def config_key(config: dict) -> str:
     return json.dumps(config, sort_keys=True, allow_nan=True)
 
 
-def build_robot(config: dict) -> Robot:
+def build_robot(config: dict, load_geometry: bool = True) -> Robot:
+    """The config's robot (float32; ``load_geometry=False``: kinematics only, for its joint names)."""
     spec = config["robot"]
     if isinstance(spec, str):
-        return getattr(robots, spec)()
+        loader = getattr(robots, spec)
+        if not load_geometry and "load_geometry" in inspect.signature(loader).parameters:
+            return loader(load_geometry=False)
+        return loader()
     return Robot.from_urdf(spec["urdf"], srdf=spec.get("srdf"), joint_names=spec.get("joint_names"),
-                           fixed_positions=spec.get("fixed_positions"))
+                           fixed_positions=spec.get("fixed_positions"), load_geometry=load_geometry)
 
 
 def build_planner(config: dict) -> Planner:

@@ -91,11 +91,19 @@ class RunSummary:
 def _joint_names(config: dict, problems) -> list[str] | None:
     """The robot's joint order, for sources read by joint name (YAML folders)."""
     if isinstance(problems, (str, os.PathLike)) and os.path.isdir(os.fspath(problems)):
-        spec = config["robot"]
-        if isinstance(spec, dict) and spec.get("joint_names"):
-            return list(spec["joint_names"])
-        return list(build_robot(config).joint_names)
+        return list(build_robot(config, load_geometry=False).joint_names)
     return None
+
+
+def _check_against_robot(config: dict, pset: ProblemSet) -> None:
+    """Problems of another robot are refused here, not turned into N error rows by the workers."""
+    robot = build_robot(config, load_geometry=False)
+    if pset.start.shape[1] != robot.n:
+        raise ValueError(f"problems: expected start and goal of {robot.n} joints ({robot.joint_names}) for the "
+                         f"config's robot, received {pset.start.shape[1]}")
+    if pset.joint_names is not None and list(pset.joint_names) != list(robot.joint_names):
+        raise ValueError(f"problems: expected joints in the robot's order {list(robot.joint_names)}, "
+                         f"received {pset.joint_names}")
 
 
 def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_size: int = 32,
@@ -138,6 +146,7 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
         raise ValueError(f"max_retries: expected an int >= 0, received {max_retries!r}")
     cfg = normalize_config(planner_config)
     pset: ProblemSet = load_problems(problems, joint_names=_joint_names(cfg, problems))
+    _check_against_robot(cfg, pset)
     out_dir = os.fspath(out_dir)
     N = len(pset)
     batches = [list(range(s, min(s + batch_size, N))) for s in range(0, N, batch_size)]
@@ -180,7 +189,7 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
                     try:
                         arrays = ray.get(ref)
                     except ray.exceptions.RayError as err:  # retries exhausted: no shard, a rerun plans it
-                        failed.append((b, f"{type(err).__name__}: {str(err).splitlines()[0][:300]}"))
+                        failed.append((b, _message(err)))
                         continue
                     if arrays["ids"].tolist() != ids:  # never write a shard under the wrong name
                         failed.append((b, "the task returned other problem ids"))
@@ -203,6 +212,15 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
                       success=int(res["success"].sum()) if done else 0,
                       errors=int((res["status"] == ERROR_STATUS).sum()) if done else 0,
                       failed_batches=failed, wall_s=wall, workers=workers)
+
+
+def _message(err: Exception) -> str:
+    """A Ray error in one line: the worker's own exception where there is one."""
+    cause = getattr(err, "cause", None)
+    if isinstance(cause, BaseException):
+        return f"{type(cause).__name__}: {cause}"[:500]
+    lines = [ln for ln in str(err).splitlines() if ln.strip()]
+    return f"{type(err).__name__}: {lines[-1] if lines else ''}"[:500]
 
 
 def _progress(enabled: bool, total: int, initial: int):
