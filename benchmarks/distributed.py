@@ -14,7 +14,7 @@ Measured in one run, on the same problems, batches and planner config:
    gives the whole cost a batch pays for being distributed (serialization, scheduling, the result's
    transfer, the driver's shard write); and the shard write alone.
 
-From 3 and the loop's seconds per problem t_p, the batch size that keeps the overhead under 5%
+From 3 and the loop's CPU seconds per problem t_p, the batch size that keeps the overhead under 5%
 is B = c / (0.05 t_p), with c the per-batch overhead.
 
     python benchmarks/distributed.py --quick        # 4 problems per family (28), batch 4
@@ -223,7 +223,8 @@ def main(argv=None) -> dict:
     results["load_avg_end"] = os.getloadavg()
 
     loop = results["loop"]["problems_per_s"]
-    t_p = 1.0 / loop
+    # t_p: CPU seconds per problem of the loop: a core's cost, not inflated by the other jobs' load
+    t_p = results["loop"]["cpu_s_per_problem"]
     # per-batch overhead: the larger of the measured end-to-end difference (plan_many against the
     # in-process loop, one batch in flight, fixed costs of the call spread over its batches) and
     # the echo round trip of a 16-problem batch plus the driver's shard write
@@ -252,7 +253,7 @@ def main(argv=None) -> dict:
     for B, v in echo.items():
         print(f"| task round trip carrying {B} MBM problems and their results, no planning | {v * 1e3:.2f} ms |")
     print(f"| shard write, batch of {batch_size} (T = {args.n_steps}) | {tk['shard_write_s'] * 1e3:.2f} ms |")
-    print(f"\nloop: {t_p:.3f} s per problem; overhead per batch c = {c * 1e3:.1f} ms; "
+    print(f"\nloop: {1 / loop:.3f} s per problem wall, {t_p:.3f} CPU s per problem; overhead per batch c = {c * 1e3:.1f} ms; "
           f"batch size for overhead < 5%: {results['batch_size_for_5pct']}")
     path = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                     "distributed_quick.json" if args.quick else "distributed.json")

@@ -31,9 +31,9 @@ from torchtraj.distributed import (
     normalize_config,
     plan_batch,
 )
-from torchtraj.distributed.config import build_planner
 from torchtraj.distributed.run import import_ray
 from torchtraj.distributed.shards import shard_path
+from torchtraj.distributed.worker import get_planner
 
 FREE_CONFIG = {"robot": "panda", "planner": {"n_steps": 6, "collision": None, "settings": {"max_iter": 4}}}
 
@@ -185,7 +185,7 @@ def _plan_many(*args, **kwargs):
 
 def _one_process(config, ps: ProblemSet, batch_size: int) -> list[dict]:
     """The plain loop: the same batches planned one after another by one Planner in this process."""
-    planner = build_planner(normalize_config(config))
+    planner = get_planner(normalize_config(config))  # a plain Planner, built once per config in this process
     out = []
     for s in range(0, len(ps), batch_size):
         b = ps.select(range(s, min(s + batch_size, len(ps))))

@@ -142,9 +142,13 @@ def build_robot(config: dict, load_geometry: bool = True) -> Robot:
                            fixed_positions=spec.get("fixed_positions"), load_geometry=load_geometry)
 
 
-def build_planner(config: dict) -> Planner:
-    """The `Planner` of a normalized config, its robot in the config's dtype, with no backward pass."""
-    robot = build_robot(config).to(_DTYPES[config["dtype"]])
+def build_planner(config: dict, robot: Robot | None = None) -> Planner:
+    """The `Planner` of a normalized config, its robot in the config's dtype, with no backward pass.
+
+    Args:
+        robot: the config's robot already built (and in its dtype), to share it between planners.
+    """
+    robot = build_robot(config).to(_DTYPES[config["dtype"]]) if robot is None else robot
     kwargs = dict(config["planner"])
     kwargs["settings"] = _settings(kwargs.get("settings", {}))
     kwargs["backward"] = "none"

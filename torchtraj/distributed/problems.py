@@ -174,13 +174,13 @@ class ProblemSet:
         return cls(ids, start, goal, world, joints, f"shard:{os.path.abspath(path)}")
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the set as a tensor shard (module doc), atomically (temporary file, then rename)."""
+        """Write the set as a tensor shard (module doc; zip-compressed), atomically (temporary file, then rename)."""
         arrays = {"start": self.start.numpy(), "goal": self.goal.numpy(), "ids": np.array(self.ids, dtype=str)}
         if self.joint_names is not None:
             arrays["joint_names"] = np.array(self.joint_names, dtype=str)
         if self.world is not None:
             arrays.update(_world_arrays(self.world))
-        atomic_savez(os.fspath(path), arrays)
+        atomic_savez(os.fspath(path), arrays, compress=True)
 
     # ------------------------------------------------------------------ identity
     def fingerprint(self) -> str:
@@ -231,8 +231,8 @@ def load_problems(problems, joint_names: Sequence[str] | None = None) -> Problem
 
 
 # ---------------------------------------------------------------------- helpers
-def atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> None:
-    """``np.savez`` to ``path`` through a temporary file in the same folder and ``os.replace``.
+def atomic_savez(path: str, arrays: Mapping[str, np.ndarray], compress: bool = False) -> None:
+    """``np.savez`` (``np.savez_compressed`` with ``compress``) to ``path`` through a temporary file in the same folder and ``os.replace``.
 
     A reader sees either no file or the complete one: ``os.replace`` is atomic on POSIX within
     one file system, and the data is flushed to disk before it. A crash leaves at most a
@@ -243,7 +243,7 @@ def atomic_savez(path: str, arrays: Mapping[str, np.ndarray]) -> None:
     tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{os.urandom(4).hex()}.tmp")
     try:
         with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -16,7 +16,7 @@ import traceback
 import numpy as np
 import torch
 
-from torchtraj.distributed.config import build_planner, config_key, dtype_of
+from torchtraj.distributed.config import build_planner, build_robot, config_key, dtype_of
 from torchtraj.distributed.problems import ProblemSet
 
 __all__ = ["plan_batch", "ERROR_STATUS", "get_planner"]
@@ -25,6 +25,7 @@ __all__ = ["plan_batch", "ERROR_STATUS", "get_planner"]
 ERROR_STATUS = -1
 
 _PLANNERS: dict = {}
+_ROBOTS: dict = {}  # robots outlive configs: a sweep of planner settings loads the URDF once
 
 
 def get_planner(config: dict):
@@ -32,7 +33,10 @@ def get_planner(config: dict):
     key = config_key(config)
     if key not in _PLANNERS:
         torch.set_num_threads(config["threads"])
-        _PLANNERS[key] = build_planner(config)
+        rkey = config_key({"robot": config["robot"], "dtype": config["dtype"]})
+        if rkey not in _ROBOTS:
+            _ROBOTS[rkey] = build_robot(config).to(dtype_of(config))
+        _PLANNERS[key] = build_planner(config, robot=_ROBOTS[rkey])
     return _PLANNERS[key]
 
 
