@@ -117,15 +117,19 @@ def test_problem_set_rejects_bad_input(tmp_path):
         load_problems(str(tmp_path / "nothing.txt"))
 
 
-def test_yaml_folder_reads_like_the_bundled_archive(tmp_path, mbm6):
-    # write three bundled problems out as MotionBenchMaker YAML files, then read the folder
+def _write_mbm_yaml(folder, numbers=("0001", "0003", "0005")):
+    """Three bundled box problems written out as MotionBenchMaker YAML files under folder/box."""
     archive = resources.files("torchtraj.data").joinpath("mbm_panda", "problems_dev.tar.bz2")
     with archive.open("rb") as raw, tarfile.open(fileobj=io.BytesIO(raw.read()), mode="r:bz2") as tar:
         for m in tar.getmembers():
             base = os.path.basename(m.name)
-            if m.name.startswith("problems/box_panda/") and base[-9:-5] in ("0001", "0003", "0005"):
-                (tmp_path / "box").mkdir(exist_ok=True)
-                (tmp_path / "box" / base).write_bytes(tar.extractfile(m).read())
+            if m.name.startswith("problems/box_panda/") and base[-9:-5] in numbers:
+                (folder / "box").mkdir(parents=True, exist_ok=True)
+                (folder / "box" / base).write_bytes(tar.extractfile(m).read())
+
+
+def test_yaml_folder_reads_like_the_bundled_archive(tmp_path, mbm6):
+    _write_mbm_yaml(tmp_path)
     robot_joints = [f"panda_joint{i}" for i in range(1, 8)]
     ps = load_problems(str(tmp_path), joint_names=robot_joints)
     assert ps.ids == ["box/0001", "box/0003", "box/0005"]
@@ -345,3 +349,14 @@ def test_a_batch_that_fails_is_reported_without_a_shard_and_a_rerun_completes_it
     assert load_results(out)["missing"].tolist() == [2, 3]
     second = _plan_many(ps, FREE_CONFIG, out, batch_size=2, on_batch_start=fail_batch_1_once)
     assert second.planned == 2 and second.skipped == 4 and not second.failed_batches and second.done == 6
+
+
+def test_plan_many_plans_a_folder_of_yaml_problems(ray_local, tmp_path, mbm6):
+    _write_mbm_yaml(tmp_path / "yaml", ("0001", "0003"))
+    config = {"robot": "panda", "planner": {"n_steps": 6, "settings": {"max_iter": 4, "qp": {"backend": "clarabel"}}}}
+    summary = _plan_many(str(tmp_path / "yaml"), config, tmp_path / "run", batch_size=2)
+    assert summary.done == 2 and not summary.failed_batches
+    res = load_results(tmp_path / "run")
+    assert res["ids"].tolist() == ["box/0001", "box/0003"]
+    ref = _one_process(config, mbm6.select([0, 1]), 2)[0]  # the same problems from the bundled archive
+    np.testing.assert_array_equal(res["traj"], ref.traj.numpy())
