@@ -13,6 +13,7 @@ worker turns into per-problem ``ERROR_STATUS`` rows), on any live worker; an act
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 import time
@@ -176,10 +177,10 @@ def plan_many(problems, planner_config: dict, out_dir: str | os.PathLike, batch_
             cfg_ref = ray.put(cfg)
             bar = _progress(progress, N, skipped)
             t0 = time.perf_counter()
-            pending, queue = {}, list(todo)
+            pending, queue = {}, collections.deque(todo)
             while queue or pending:
                 while queue and len(pending) < in_flight:
-                    b = queue.pop(0)
+                    b = queue.popleft()
                     ref = task.remote(cfg_ref, pset.select(batches[b]), b, on_batch_start)
                     pending[ref] = b
                 ready, _ = ray.wait(list(pending), num_returns=1)
