@@ -33,7 +33,8 @@ setup(
         "gymnasium>=1.0,<2",
     ],
     extras_require={
-        "test": ["pytest>=8", "matplotlib>=3.7", "tqdm>=4.60", "stable-baselines3>=2.3"],
+        # ray: the distributed tests run in the default suite (about 30 s, a local Ray)
+        "test": ["pytest>=8", "matplotlib>=3.7", "tqdm>=4.60", "stable-baselines3>=2.3", "ray>=2.9,<3"],
         # also: pip install --no-deps mpc==0.0.6 (it pins numpy<2 but runs on numpy 2)
         "bench": ["matplotlib>=3.7", "tqdm>=4.60", "osqp>=1.0", "ompl==2.0.1", "tesseract-robotics==0.5.1"],
         "examples": ["matplotlib>=3.7", "tqdm>=4.60", "stable-baselines3>=2.3"],
