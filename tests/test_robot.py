@@ -148,7 +148,7 @@ def test_missing_files(tmp_path):
         Robot.from_urdf(path)
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link name='a'/>")
-    with pytest.raises(ValueError, match="could not be parsed"):
+    with pytest.raises(ValueError, match="not valid XML"):
         Robot.from_urdf(str(bad))
 
 
@@ -166,3 +166,63 @@ def test_joint_frames_give_the_point_jacobians(name):
     col = torch.where(robot.revolute[:, None], torch.linalg.cross(zz, lever, dim=-1), zz)
     J = (col * robot.moved_by[links][..., None]).transpose(-1, -2)  # (3, P, 3, n)
     torch.testing.assert_close(J, robot.point_jacobians(q, links, points), atol=1e-14, rtol=0)
+
+
+# ---------------------------------------------------------------- nn.Module conventions (issue 10)
+def test_load_state_dict_then_to_keeps_the_loaded_values():
+    robot = Robot.from_urdf(PANDA_URDF, load_geometry=False)
+    state = robot.state_dict()
+    state["upper"] = state["upper"].clone()
+    state["upper"][0] = 2.4671
+    fresh = Robot.from_urdf(PANDA_URDF, load_geometry=False)
+    fresh.load_state_dict(state)
+    assert abs(fresh.upper[0].item() - 2.4671) < 1e-6
+    fresh.to(torch.float64)
+    assert fresh.upper[0].item() == pytest.approx(2.4671, abs=1e-6)  # was 2.9671: the URDF's value back
+    fresh.to(torch.float32).to(torch.float64)
+    assert fresh.upper[0].item() == pytest.approx(2.4671, abs=1e-6)
+
+
+def test_in_place_edits_survive_to():
+    robot = Robot.from_urdf(PANDA_URDF, load_geometry=False)
+    robot.lower.mul_(0.5)
+    expect = robot.lower.clone()
+    robot.to(torch.float64)
+    torch.testing.assert_close(robot.lower, expect.double())
+    assert robot.within_limits(expect.double()[None]).item()  # the limit test uses the edit
+    assert not robot.within_limits(expect.double()[None] - 1e-3).item()
+
+
+def test_float_round_trip_is_lossless_and_state_dict_has_no_duplicates():
+    r64 = Robot.from_urdf(PANDA_URDF, load_geometry=False).to(torch.float64)
+    ref = r64.lower.clone(), r64._offset.clone()
+    r64.to(torch.float32).to(torch.float64)
+    assert torch.equal(r64.lower, ref[0]) and torch.equal(r64._offset, ref[1])
+    keys = list(r64.state_dict())
+    assert not [k for k in keys if k.endswith("_f64")], keys
+    assert "self_collision_pairs" in dict(r64.named_buffers())
+    assert len(keys) == len(set(keys))
+
+
+def test_self_collision_pairs_is_a_buffer():
+    robot = make_robot("panda")
+    assert any(b is robot.self_collision_pairs for b in robot.buffers())
+    assert robot.self_collision_pairs.dtype == torch.long and robot.self_collision_pairs.shape[1] == 2
+
+
+# ---------------------------------------------------------------- joint limits: one tolerance
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_limit_tolerance_accepts_mbm_goals(dtype):
+    """MotionBenchMaker's -pi against a URDF limit of -3.14159 (2.65e-6 outside) is within LIMIT_TOL."""
+    from torchtraj.kinematics import LIMIT_TOL
+    from torchtraj.kinematics.robots import UR5_SRDF, UR5_URDF
+
+    ur5 = Robot.from_urdf(UR5_URDF, srdf=UR5_SRDF, group="manipulator", load_geometry=False).to(dtype)
+    q = torch.zeros(2, 6, dtype=dtype)
+    q[0, 0] = -math.pi
+    q[1, 0] = -3.14159265 - 3 * LIMIT_TOL
+    assert ur5.within_limits(q).tolist() == [True, False]
+    assert ur5.within_limits(q, tol=0.0).tolist() == [False, False]
+    c = ur5.clamp_to_limits(q)
+    assert ur5.within_limits(c, tol=0.0).all()  # inside the float64 limits, even from float32
+    assert c.dtype == dtype and (c[:, 1:] == 0).all()

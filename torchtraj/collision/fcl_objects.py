@@ -44,22 +44,34 @@ class RobotHulls:
     """
 
     def __init__(self, robot) -> None:
-        self.link, self.vertices, self.objects, self.geometries, lo, hi = [], [], [], [], [], []
+        link, vertices, faces = [], [], []
         for li in robot.collision_links:
             for shape in robot.collision_shapes[li]:
-                v = np.asarray(shape.vertices, dtype=np.float64)  # (V, 3)
-                self.link.append(li)
-                self.vertices.append(v)
-                self.geometries.append(convex(v, shape.faces))
-                self.objects.append(fcl.CollisionObject(self.geometries[-1], fcl.Transform()))
-                lo.append(v.min(0))
-                hi.append(v.max(0))
-        self.link = np.asarray(self.link, dtype=np.int64)
-        lo, hi = np.asarray(lo).reshape(-1, 3), np.asarray(hi).reshape(-1, 3)
+                link.append(li)
+                vertices.append(np.asarray(shape.vertices, dtype=np.float64))  # (V, 3)
+                faces.append(np.asarray(shape.faces, dtype=np.int64))
+        self._build(link, vertices, faces)
+
+    def _build(self, link, vertices, faces) -> None:
+        self.link = np.asarray(link, dtype=np.int64)
+        self.vertices, self.faces = list(vertices), list(faces)
+        self.geometries = [convex(v, f) for v, f in zip(self.vertices, self.faces)]
+        self.objects = [fcl.CollisionObject(g, fcl.Transform()) for g in self.geometries]
+        lo = np.asarray([v.min(0) for v in self.vertices]).reshape(-1, 3)
+        hi = np.asarray([v.max(0) for v in self.vertices]).reshape(-1, 3)
         self.center, self.half = (lo + hi) / 2, (hi - lo) / 2  # (S, 3)
         self.shapes_of = {}
         for s, li in enumerate(self.link.tolist()):
             self.shapes_of.setdefault(li, []).append(s)
+
+    # fcl objects cannot be pickled or deep-copied (``no default __reduce__ due to non-trivial
+    # __cinit__``): a copy keeps the float64 arrays and builds fresh fcl objects from them. fcl works
+    # in float64 whatever the robot's dtype, so one set of arrays serves every dtype.
+    def __getstate__(self):
+        return {"link": self.link, "vertices": self.vertices, "faces": self.faces}
+
+    def __setstate__(self, state) -> None:
+        self._build(state["link"], state["vertices"], state["faces"])
 
     def aabbs(self, shape_poses: np.ndarray, shapes=None):
         """World AABBs ``lo, hi (..., S, 3)`` (a cover) of the shapes (all, or the indices

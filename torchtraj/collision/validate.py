@@ -38,6 +38,7 @@ from torchtraj.collision.fcl_objects import (
     obstacle_obbs,
 )
 from torchtraj.collision.world import World
+from torchtraj.kinematics.robot import LIMIT_TOL
 
 __all__ = ["ValidationResult", "validate", "validate_states", "StateValidator"]
 
@@ -109,8 +110,8 @@ class StateValidator:
         self.self_pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self._second = RobotHulls(robot) if len(pairs) else None  # self pairs place two shapes at once
         self._single = {}  # world index -> SingleStateChecker, made on first use
-        self._lower = robot.lower.detach().cpu().double().numpy()
-        self._upper = robot.upper.detach().cpu().double().numpy()
+        self._lower = robot.lower_f64.detach().cpu().numpy()  # the URDF's float64 limits, whatever the robot's dtype
+        self._upper = robot.upper_f64.detach().cpu().numpy()
 
     def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray):
         """First collision of each group of configurations.
@@ -174,7 +175,7 @@ class StateValidator:
         qa = np.asarray(q.detach().cpu() if isinstance(q, Tensor) else q, dtype=np.float64).reshape(-1)
         if qa.shape[0] != self.robot.n or not np.isfinite(qa).all():
             raise ValueError(f"q: expected {self.robot.n} finite values, received {qa.tolist()}")
-        if self.check_limits and ((qa < self._lower).any() or (qa > self._upper).any()):
+        if self.check_limits and ((qa < self._lower - LIMIT_TOL).any() or (qa > self._upper + LIMIT_TOL).any()):
             return False
         checker = self._single.get(b)
         if checker is None:
@@ -219,7 +220,7 @@ def validate_states(robot, world: World, q: Tensor, allowed=None, self_collision
 
 
 def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allowed=None,
-             self_collision: bool = True, limit_tol: float = 1e-6,
+             self_collision: bool = True, limit_tol: float = LIMIT_TOL,
              max_checks_per_piece: int = 20000) -> ValidationResult:
     """Exact check of trajectories: joint limits, collisions between waypoints too, self-collision.
 
@@ -231,7 +232,8 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
         allowed: optional name pairs ``(a, b)`` never checked (links or obstacles), or a MoveIt
             allowed-collision matrix ``(entry_names, bool matrix)`` (``MBMProblem.allowed_collision``).
         self_collision: check the robot's `self_collision_pairs`.
-        limit_tol: slack (rad or m) on the joint limits.
+        limit_tol: slack (rad or m) on the joint limits (default `torchtraj.kinematics.LIMIT_TOL`, the
+            slack of the planner's start/goal checks too).
         max_checks_per_piece: segments are cut into pieces of at most 0.1 rad of total joint
             motion; a piece that needs more checks is capped and its problem reported invalid.
 
@@ -292,8 +294,9 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
                                         "(not fully checked)")
         if not in_limits[b]:
             t = int((~lim[b]).nonzero()[0])
-            bad = ((q[b, t] < robot.lower - limit_tol) | (q[b, t] > robot.upper + limit_tol)).nonzero()[0]
-            j = int(bad[0])
+            qt = q[b, t].double()  # the test of `Robot.within_limits`: float64 against the float64 limits
+            lo, hi = robot.lower_f64.to(qt.device), robot.upper_f64.to(qt.device)
+            j = int(((qt < lo - limit_tol) | (qt > hi + limit_tol)).nonzero()[0, 0])
             reasons[b] = (f"joint limits: {robot.joint_names[j]} = {q[b, t, j].item():.4f} at waypoint {t} "
                           f"outside [{robot.lower[j].item():.4f}, {robot.upper[j].item():.4f}]"
                           + (f"; {reasons[b]}" if reasons[b] else ""))

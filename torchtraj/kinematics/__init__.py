@@ -3,6 +3,6 @@
 Imports nothing else of torchtraj.
 """
 from torchtraj.kinematics import robots
-from torchtraj.kinematics.robot import CollisionShape, Robot
+from torchtraj.kinematics.robot import LIMIT_TOL, CollisionShape, Robot
 
-__all__ = ["Robot", "CollisionShape", "robots"]
+__all__ = ["Robot", "CollisionShape", "LIMIT_TOL", "robots"]

@@ -17,11 +17,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchtraj.kinematics.urdf import CollisionShape, RobotDescription, parse_srdf, parse_urdf
+from torchtraj.kinematics.urdf import CollisionShape, RobotDescription, group_joints, parse_srdf, parse_urdf
 
-__all__ = ["Robot", "CollisionShape"]
+__all__ = ["Robot", "CollisionShape", "LIMIT_TOL"]
 
 _KIND = {"fixed": 0, "revolute": 1, "prismatic": 2}
+
+# Slack (rad or m) on the joint limits, the one value used by every limit test: the start/goal
+# checks (`Robot.within_limits`, `validate_states`), the exact validator (`validate`) and
+# `Robot.clamp_to_limits`. Why 1e-5: MotionBenchMaker writes goals of -pi against URDF limits of
+# -3.14159 (2.65e-6 outside); a float32 robot rounds a limit by up to 1.2e-7 * |limit| (4e-7 at pi);
+# 1e-5 rad is 0.01 mm at a 1 m lever, far below the collision margins.
+LIMIT_TOL = 1e-5
+
+# buffers in the robot's dtype that keep a float64 copy, so `.to(float32).to(float64)` is lossless
+_MASTERED = ("_offset", "_axis", "_hold", "lower", "upper")
 
 
 class Robot(nn.Module):
@@ -45,19 +55,40 @@ class Robot(nn.Module):
     def __init__(self, desc: RobotDescription, joint_names=None, fixed_positions=None, disabled_pairs=None):
         super().__init__()
         self.name = desc.name
+        self.group = None  # the SRDF planning group, when `from_urdf(group=...)` chose the joints
         frames = desc.frames
         movable = desc.movable
         if joint_names is None:
             joint_names = list(movable)
         else:
+            if isinstance(joint_names, str) or not all(isinstance(j, str) for j in joint_names):
+                raise TypeError(f"joint_names: expected a list of joint names (str), received {joint_names!r}")
             joint_names = list(joint_names)
             unknown = [j for j in joint_names if j not in movable]
             if unknown:
                 raise ValueError(f"joint_names: {unknown} are not movable joints of the urdf; movable joints: {movable}")
+            dup = sorted({j for j in joint_names if joint_names.count(j) > 1})
+            if dup:
+                raise ValueError(f"joint_names: {dup} listed more than once; expected each joint once")
+        if fixed_positions is not None and not isinstance(fixed_positions, dict):
+            raise TypeError(f"fixed_positions: expected a dict joint name -> value, received {type(fixed_positions).__name__}")
         fixed_positions = dict(fixed_positions or {})
-        for j in fixed_positions:
+        spec = {f.name: f for f in frames if f.kind != "fixed"}
+        for j, v in fixed_positions.items():
             if j not in movable:
                 raise ValueError(f"fixed_positions: {j!r} is not a movable joint; movable joints: {movable}")
+            if j in joint_names:
+                raise ValueError(f"fixed_positions: {j!r} is a planned joint (in joint_names); only joints not "
+                                 "planned can be held at a value")
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise TypeError(f"fixed_positions[{j!r}]: expected a number, received {v!r}") from None
+            if not math.isfinite(v):
+                raise ValueError(f"fixed_positions[{j!r}]: expected a finite value, received {v}")
+            if not spec[j].lower - LIMIT_TOL <= v <= spec[j].upper + LIMIT_TOL:
+                raise ValueError(f"fixed_positions[{j!r}] = {v} is outside the joint's limits "
+                                 f"[{spec[j].lower}, {spec[j].upper}]")
         self.joint_names = joint_names
         self.n = len(joint_names)
         if self.n == 0:
@@ -78,9 +109,8 @@ class Robot(nn.Module):
                 hold.append(0.0)
             else:
                 qidx.append(-1)
-                v = float(fixed_positions.get(f.name, 0.0))
-                if f.kind != "fixed" and not (f.lower <= v <= f.upper):
-                    v = min(max(v, f.lower), f.upper) if f.name not in fixed_positions else v
+                # held joints: the given value (checked above), else 0 moved into the limits
+                v = float(fixed_positions.get(f.name, min(max(0.0, f.lower), f.upper)))
                 hold.append(v if f.kind != "fixed" else 0.0)
         self._parent = parent
         self._frame_of_q = [0] * self.n  # frame index of each planned joint
@@ -122,46 +152,90 @@ class Robot(nn.Module):
                 if frozenset((self.link_names[a], self.link_names[b])) not in self.disabled_pairs:
                     if not (anc[perm[a]] == anc[perm[b]]).all():  # rigidly attached links cannot collide
                         pairs.append((a, b))
-        self.self_collision_pairs = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2)
-        # float64 masters of the float buffers: `.to(float32).to(float64)` must not lose precision
-        self._masters = {k: self._buffers[k].clone() for k in ("_offset", "_axis", "_hold", "lower", "upper")}
+        self.register_buffer("self_collision_pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2),
+                             persistent=False)  # (S, 2)
+        # float64 copies of the float buffers (non-persistent: the state_dict holds each value once)
+        for k in _MASTERED:
+            self.register_buffer(k + "_f64", self._buffers[k].clone(), persistent=False)
         self.to(torch.float32)
 
+    # nn.Module conventions. The float buffers live in the robot's dtype; each keeps a float64
+    # copy ("<name>_f64") so that `.to(float32).to(float64)` gives back the URDF's float64 values.
+    # The working buffer is the truth: before any conversion, a buffer that no longer equals its
+    # copy rounded to its dtype (edited in place, or loaded by `load_state_dict`) overwrites the copy.
+    def _sync_f64(self) -> None:
+        for k in _MASTERED:
+            work, copy = self._buffers[k], self._buffers[k + "_f64"]
+            if work.shape != copy.shape or not torch.equal(work, copy.to(device=work.device, dtype=work.dtype)):
+                self._buffers[k + "_f64"] = work.detach().to(torch.float64).clone()
+
     def _apply(self, fn, recurse=True):
+        self._sync_f64()
+        copies = {k: self._buffers[k + "_f64"] for k in _MASTERED}
         super()._apply(fn, recurse)
         ref = self._buffers["_offset"]
-        for k, master in self._masters.items():
-            self._buffers[k] = master.to(device=ref.device, dtype=ref.dtype)
+        for k, c in copies.items():
+            c = c.to(device=ref.device)  # float64 kept whatever fn did to the dtype
+            self._buffers[k + "_f64"] = c
+            self._buffers[k] = c.to(dtype=ref.dtype)
         return self
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        for k in _MASTERED:  # the loaded values at their own precision (a float64 state into a float32 robot)
+            v = state_dict.get(prefix + k)
+            if isinstance(v, torch.Tensor) and v.shape == self._buffers[k].shape:
+                self._buffers[k + "_f64"] = v.detach().to(device=self._buffers[k].device, dtype=torch.float64).clone()
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_urdf(cls, path, srdf=None, joint_names=None, fixed_positions=None, package_dirs=None, load_geometry=True):
+    def from_urdf(cls, path, srdf=None, joint_names=None, fixed_positions=None, package_dirs=None, load_geometry=True,
+                  group=None, decompose=True):
         """Load a robot from a URDF file (meshes resolved relative to it, `package://` included).
 
         Args:
             path: URDF file.
             srdf: optional SRDF file; its `disable_collisions` pairs are never checked for
-                self-collision. Without one, directly connected links are not checked.
-            joint_names: the joints to plan for, in this order (default: all movable joints in
-                URDF order). Other movable joints are held at `fixed_positions` (default 0).
-            fixed_positions: mapping joint name -> value for joints not planned.
+                self-collision (entries naming links the URDF lacks: a warning, skipped). Without
+                one, directly connected links are not checked.
+            joint_names: the joints to plan for, in this order (default: the SRDF `group`'s
+                joints, else all movable joints in URDF order). Other movable joints are held at
+                `fixed_positions` (default 0, moved into their limits).
+            fixed_positions: mapping joint name -> value for joints not planned (finite, within
+                the joint's limits, not a planned joint).
             package_dirs: mapping package name -> folder for `package://` URIs.
             load_geometry: load collision meshes (False: kinematics only).
+            group: an SRDF planning group (e.g. ``"manipulator"``): its joints are planned, in the
+                group's order (needs `srdf`; exclusive with `joint_names`).
+            decompose: concave closed meshes become their convex pieces (CoACD, cached on disk;
+                see `torchtraj.kinematics.convex`); False: one convex hull per mesh.
 
         Returns:
             a float32 `Robot` on the CPU; use `.to(...)` for other dtypes and devices.
+
+        Raises:
+            FileNotFoundError: a missing URDF, SRDF or mesh.
+            ValueError: a URDF that is not a tree of supported joints with finite origins and
+                valid limits, an unknown group, bad joint_names or fixed_positions.
         """
-        desc = parse_urdf(str(path), package_dirs=package_dirs, load_geometry=load_geometry)
+        if group is not None and srdf is None:
+            raise ValueError(f"group: {group!r} needs the srdf that defines it (srdf=None)")
+        if group is not None and joint_names is not None:
+            raise ValueError("group and joint_names: pass one of them, not both")
+        desc = parse_urdf(str(path), package_dirs=package_dirs, load_geometry=load_geometry, decompose=decompose)
         disabled = None
         if srdf is not None:
-            disabled = parse_srdf(str(srdf), [f.child for f in desc.frames])
-        return cls(desc, joint_names=joint_names, fixed_positions=fixed_positions, disabled_pairs=disabled)
+            info = parse_srdf(str(srdf), [f.child for f in desc.frames], [f.name for f in desc.frames if f.name])
+            disabled = info.disabled_pairs
+            if group is not None:
+                joint_names = group_joints(info, desc, group)
+        robot = cls(desc, joint_names=joint_names, fixed_positions=fixed_positions, disabled_pairs=disabled)
+        robot.group = group
+        return robot
 
     def _adjacent_pairs(self) -> set:
         """Pairs of collision links connected through one joint (the nearest collision ancestor)."""
         out = set()
-        frame_of_link = {name: i for i, name in enumerate(self.link_names)}
         child_frames = self._perm.tolist()
         link_of_frame = {f: i for i, f in enumerate(child_frames)}
         has_geom = set(self.collision_links)
@@ -171,7 +245,6 @@ class Robot(nn.Module):
                 f = self._parent[f]
             if f >= 0:
                 out.add(frozenset((self.link_names[li], self.link_names[link_of_frame[f]])))
-        del frame_of_link
         return out
 
     # ------------------------------------------------------------------ properties
@@ -350,6 +423,8 @@ class Robot(nn.Module):
             raise TypeError(f"points must match q's dtype/device ({q.dtype}, {q.device}), got ({points.dtype}, {points.device})")
         if points.dim() < 2 or points.shape[-1] != 3 or points.shape[-2] != links.shape[0]:
             raise ValueError(f"points must have shape (P, 3) with P = len(links) = {links.shape[0]}, got {tuple(points.shape)}")
+        if not bool(torch.isfinite(points).all()):
+            raise ValueError("points contains NaN or Inf; expected finite points in the link frames")
         return points
 
     def point_jacobians(self, q: torch.Tensor, links, points: torch.Tensor) -> torch.Tensor:
@@ -378,10 +453,34 @@ class Robot(nn.Module):
         ang = (z * rev[:, None].to(q.dtype)).transpose(-1, -2)  # (..., 3, n)
         return torch.cat([lin, ang], dim=-2)
 
-    def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
-        """(...,) bool: every joint within [lower - tol, upper + tol]."""
+    def within_limits(self, q: torch.Tensor, tol: float = LIMIT_TOL) -> torch.Tensor:
+        """(...,) bool: every joint within [lower - tol, upper + tol] (the float64 limits).
+
+        The test every limit check of torchtraj uses (start/goal checks, the validator), with the
+        one tolerance `LIMIT_TOL` by default. The comparison is made in float64 against the
+        URDF's float64 limits, so a float32 robot and a float64 robot agree.
+        """
         q = self.check_q(q)
-        return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(-1)
+        self._sync_f64()
+        if not float(tol) >= 0:
+            raise ValueError(f"tol: expected a number >= 0, received {tol}")
+        qd = q.detach().to(torch.float64)
+        return ((qd >= self.lower_f64 - tol) & (qd <= self.upper_f64 + tol)).all(-1)
+
+    def clamp_to_limits(self, q: torch.Tensor) -> torch.Tensor:
+        """``q (..., n)`` moved into the joint limits, in q's dtype.
+
+        The result passes `within_limits(q, tol=0)` in the robot's dtype: each limit is rounded
+        toward the inside of the range when converted to q's dtype (a float32 -3.14159 rounds
+        down, outside the float64 limit; its next float32 toward zero is used instead).
+        """
+        q = self.check_q(q)
+        self._sync_f64()
+        lo = self.lower_f64.to(q.dtype)
+        hi = self.upper_f64.to(q.dtype)
+        lo = torch.where(lo.double() < self.lower_f64, torch.nextafter(lo, torch.full_like(lo, math.inf)), lo)
+        hi = torch.where(hi.double() > self.upper_f64, torch.nextafter(hi, torch.full_like(hi, -math.inf)), hi)
+        return torch.minimum(torch.maximum(q, lo), hi)
 
     def random_configurations(self, count: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """(count, n) uniform samples within the joint limits (continuous joints in [-pi, pi])."""

@@ -13,15 +13,18 @@ turns that data into tensors. Nothing here touches torch autograd.
 from __future__ import annotations
 
 import contextlib
-import io
+import warnings
 import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-__all__ = ["CollisionShape", "JointSpec", "RobotDescription", "parse_urdf", "parse_srdf", "resolve_mesh_path", "pk_chain_float64"]
+from torchtraj.kinematics.convex import convex_pieces
+
+__all__ = ["CollisionShape", "JointSpec", "RobotDescription", "parse_urdf", "parse_srdf", "resolve_mesh_path", "pk_chain_float64", "quiet_parse", "check_urdf_structure", "SRDF"]
 
 SHAPE_KINDS = ("mesh", "box", "sphere", "cylinder")
 
@@ -74,16 +77,27 @@ class RobotDescription:
     disabled_pairs: set = field(default_factory=set)
 
 
+@contextlib.contextmanager
+def quiet_parse():
+    """Silence pytorch-kinematics' URDF reader around a parse call, at the source.
+
+    Its ``xml_reflection`` layer reports every tag it does not model (``Unknown tag "material"``,
+    a dozen per load of the Panda) through the module-level ``on_error`` hook, which writes to
+    stderr; the hook is swapped for a no-op only while the block runs (nothing else is hidden).
+    """
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    saved = core.on_error
+    core.on_error = lambda message: None
+    try:
+        yield
+    finally:
+        core.on_error = saved
+
+
 def _rpy_matrix(rpy) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    """URDF's roll-pitch-yaw: fixed axes, R = Rz(yaw) Ry(pitch) Rx(roll) (scipy's extrinsic "xyz")."""
+    return Rotation.from_euler("xyz", np.asarray(rpy, dtype=np.float64)).as_matrix()
 
 
 def _origin_matrix(origin) -> np.ndarray:
@@ -156,29 +170,165 @@ def _primitive(kind: str, geom, origin: np.ndarray) -> CollisionShape:
     return CollisionShape(kind, origin, size, verts, np.asarray(mesh.faces), "")
 
 
-def _mesh(geom, origin: np.ndarray, urdf_dir: str, package_dirs, link: str) -> CollisionShape:
+def _mesh(geom, origin: np.ndarray, urdf_dir: str, package_dirs, link: str, decompose: bool) -> list[CollisionShape]:
+    """A mesh element as convex shapes: its hull, or its convex pieces when it is concave."""
     import trimesh
 
     try:
         path = resolve_mesh_path(geom.filename, urdf_dir, package_dirs)
     except FileNotFoundError as e:
         raise FileNotFoundError(f"link {link!r}: {e}") from None
-    mesh = trimesh.load(path, force="mesh", process=False)
+    try:
+        mesh = trimesh.load(path, force="mesh")  # processed: vertices merged, so closedness is testable
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise ValueError(f"link {link!r}: collision mesh {path!r} could not be read: {e}") from e
     scale = np.asarray(geom.scale if geom.scale is not None else (1.0, 1.0, 1.0), dtype=float)
     if scale.size == 1:
         scale = np.repeat(scale, 3)
-    hull = trimesh.Trimesh(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces)).convex_hull
-    verts = np.asarray(hull.vertices) @ origin[:3, :3].T + origin[:3, 3]
-    return CollisionShape("mesh", origin, scale, verts, np.asarray(hull.faces), path)
+    if not np.all(np.isfinite(scale)) or np.any(scale == 0):
+        raise ValueError(f"link {link!r}: mesh scale must be finite and nonzero, got {scale.tolist()}")
+    if len(mesh.faces) == 0 or len(mesh.vertices) < 4:
+        raise ValueError(f"link {link!r}: collision mesh {path!r} has no triangles")
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces))
+    pieces = None
+    if decompose and mesh.is_watertight:  # an open mesh has no inside to decompose
+        pieces = convex_pieces(mesh.vertices, mesh.faces, name=f"{link}: {os.path.basename(path)}")
+    out = []
+    for k, v in enumerate(pieces if pieces is not None else [mesh.vertices]):
+        hull = trimesh.Trimesh(np.asarray(v), process=False).convex_hull
+        verts = np.asarray(hull.vertices) @ origin[:3, :3].T + origin[:3, 3]
+        source = path if pieces is None else f"{path}#{k}"
+        out.append(CollisionShape("mesh", origin, scale, verts, np.asarray(hull.faces), source))
+    return out
 
 
-def parse_urdf(path: str, package_dirs: dict | None = None, load_geometry: bool = True) -> RobotDescription:
+_SUPPORTED = ("revolute", "continuous", "prismatic", "fixed")
+
+
+def _floats(text, count: int, what: str, where: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in (text or "").split()], dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"{where}: {what}={text!r} is not {count} numbers") from None
+    if v.shape != (count,):
+        raise ValueError(f"{where}: {what}={text!r} must hold {count} numbers, got {v.size}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: {what}={text!r} must be finite (NaN or Inf found)")
+    return v
+
+
+def _check_origin(el, where: str) -> None:
+    o = el.find("origin")
+    if o is not None:
+        for attr in ("xyz", "rpy"):
+            if o.get(attr) is not None:
+                _floats(o.get(attr), 3, f"<origin {attr}>", where)
+
+
+def check_urdf_structure(data: bytes, path: str = "<string>") -> None:
+    """Refuse, with a message naming the element, URDFs that parsers load silently wrong.
+
+    Checked: XML well-formed with a ``<robot>`` root; links named and unique; joints named,
+    unique, of a supported type, naming known parent and child links; every link with at most
+    one parent joint (a tree, no loops) and exactly one root link; finite origins and axes;
+    revolute and prismatic joints with a ``<limit>`` whose lower <= upper, both finite; at least
+    one joint.
+
+    Raises:
+        ValueError: the first problem found.
+    """
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as e:
+        raise ValueError(f"urdf {path!r} is not valid XML: {e}") from None
+    if root.tag != "robot":
+        raise ValueError(f"urdf {path!r}: the root element is <{root.tag}>, expected <robot>")
+    links = {}
+    for el in root.findall("link"):
+        name = el.get("name")
+        if not name:
+            raise ValueError(f"urdf {path!r}: a <link> has no name attribute")
+        if name in links:
+            raise ValueError(f"urdf {path!r}: duplicate link name {name!r}; link names must be unique")
+        links[name] = el
+        for c in el.findall("collision"):
+            _check_origin(c, f"urdf {path!r}: link {name!r} <collision>")
+    if not links:
+        raise ValueError(f"urdf {path!r}: the robot has no <link>")
+    joints, parent_of = set(), {}
+    for el in root.findall("joint"):
+        name, kind = el.get("name"), el.get("type")
+        if not name:
+            raise ValueError(f"urdf {path!r}: a <joint> has no name attribute")
+        if name in joints:
+            raise ValueError(f"urdf {path!r}: duplicate joint name {name!r}; joint names must be unique")
+        joints.add(name)
+        where = f"urdf {path!r}: joint {name!r}"
+        if kind not in _SUPPORTED:
+            raise ValueError(f"{where} has unsupported joint type {kind!r}; supported: {', '.join(_SUPPORTED)}")
+        ends = {}
+        for tag in ("parent", "child"):
+            e = el.find(tag)
+            ends[tag] = e.get("link") if e is not None else None
+            if ends[tag] is None:
+                raise ValueError(f"{where} has no <{tag} link=...>")
+            if ends[tag] not in links:
+                raise ValueError(f"{where} names unknown {tag} link {ends[tag]!r}; links: {sorted(links)}")
+        child = ends["child"]
+        if child in parent_of:
+            raise ValueError(f"urdf {path!r}: link {child!r} has two parent joints, {parent_of[child]!r} and {name!r} "
+                             "(a kinematic loop); a URDF must be a tree")
+        parent_of[child] = name
+        _check_origin(el, where)
+        if kind != "fixed":
+            ax = el.find("axis")
+            if ax is not None and ax.get("xyz") is not None:
+                v = _floats(ax.get("xyz"), 3, "<axis xyz>", where)
+                if np.linalg.norm(v) == 0:
+                    raise ValueError(f"{where}: <axis xyz> is zero; expected a nonzero direction")
+        if kind in ("revolute", "prismatic"):
+            lim = el.find("limit")
+            if lim is None:
+                raise ValueError(f"{where} ({kind}) has no <limit>; the URDF format requires one (lower, upper)"
+                                 + (', or use type="continuous" for an unlimited revolute joint' if kind == "revolute" else ""))
+            lo = _floats(lim.get("lower", "0"), 1, "<limit lower>", where)[0]
+            hi = _floats(lim.get("upper", "0"), 1, "<limit upper>", where)[0]
+            if lo > hi:
+                raise ValueError(f"{where}: <limit> lower={lo} > upper={hi}; expected lower <= upper")
+    roots = [n for n in links if n not in parent_of]
+    if not joints:
+        raise ValueError(f"urdf {path!r}: the robot has {len(links)} link(s) and no joints; a Robot needs at least "
+                         "one movable joint")
+    if len(roots) != 1:
+        if not roots:
+            raise ValueError(f"urdf {path!r}: every link has a parent joint (a kinematic loop); expected one root link")
+        geom = [n for n in roots if links[n].find("collision") is not None]
+        raise ValueError(f"urdf {path!r}: {len(roots)} root links {roots} (links without a parent joint); expected one "
+                         "tree" + (f" (the roots {geom} carry collision geometry that would be dropped)" if geom else ""))
+    # one root and at most one parent per link: every link reaches the root unless it sits on a loop
+    children = {}
+    for el in root.findall("joint"):
+        children.setdefault(el.find("parent").get("link"), []).append(el.find("child").get("link"))
+    seen, stack = set(), [roots[0]]
+    while stack:
+        n = stack.pop()
+        seen.add(n)
+        stack += [c for c in children.get(n, []) if c not in seen]
+    if len(seen) != len(links):
+        raise ValueError(f"urdf {path!r}: links {sorted(set(links) - seen)} are not reachable from the root "
+                         f"{roots[0]!r} (a kinematic loop); a URDF must be a tree")
+
+
+def parse_urdf(path: str, package_dirs: dict | None = None, load_geometry: bool = True,
+               decompose: bool = True) -> RobotDescription:
     """Parse a URDF file with pytorch-kinematics into a `RobotDescription`.
 
     Args:
         path: the URDF file.
         package_dirs: optional mapping package name -> folder for `package://` mesh URIs.
         load_geometry: load collision meshes (set False for kinematics only).
+        decompose: replace concave closed meshes by their convex pieces (`torchtraj.kinematics.convex`);
+            False: one convex hull per mesh.
 
     Raises:
         FileNotFoundError: the URDF or a collision mesh is missing.
@@ -191,17 +341,15 @@ def parse_urdf(path: str, package_dirs: dict | None = None, load_geometry: bool 
         raise FileNotFoundError(f"urdf path {path!r} does not exist")
     with open(path, "rb") as f:
         data = f.read()
-    quiet = io.StringIO()
+    check_urdf_structure(data, path)
     try:
-        with contextlib.redirect_stderr(quiet), contextlib.redirect_stdout(quiet):
+        with quiet_parse():
             chain = pk.build_chain_from_urdf(data)
             model = urdf_parser.URDF.from_xml_string(data)
     except Exception as e:  # the parsers raise a zoo of types
         raise ValueError(f"urdf {path!r} could not be parsed: {e}") from e
 
     for j in model.joints:
-        if j.type not in ("revolute", "continuous", "prismatic", "fixed"):
-            raise ValueError(f"urdf {path!r}: joint {j.name!r} has type {j.type!r}; supported: revolute, continuous, prismatic, fixed")
         if j.mimic is not None and j.type != "fixed":
             raise ValueError(f"urdf {path!r}: joint {j.name!r} is a mimic joint; mimic joints are not supported")
     joint_by_name = {j.name: j for j in model.joints}
@@ -259,7 +407,7 @@ def parse_urdf(path: str, package_dirs: dict | None = None, load_geometry: bool 
                 origin = _origin_matrix(c.origin)
                 g = c.geometry
                 if isinstance(g, urdf_parser.Mesh):
-                    shapes.append(_mesh(g, origin, urdf_dir, package_dirs, link.name))
+                    shapes += _mesh(g, origin, urdf_dir, package_dirs, link.name, decompose)
                 elif isinstance(g, urdf_parser.Box):
                     shapes.append(_primitive("box", g, origin))
                 elif isinstance(g, urdf_parser.Sphere):
@@ -272,12 +420,39 @@ def parse_urdf(path: str, package_dirs: dict | None = None, load_geometry: bool 
     return desc
 
 
-def parse_srdf(path: str, link_names) -> set:
-    """The `disable_collisions` pairs of an SRDF as a set of frozensets of link names.
+@dataclass
+class SRDF:
+    """What torchtraj reads from an SRDF.
+
+    Attributes:
+        disabled_pairs: set of frozenset link-name pairs never checked for self-collision.
+        groups: planning group name -> its entries in file order, each ``("joint", name)``,
+            ``("link", name)``, ``("chain", (base, tip))`` or ``("group", name)``.
+        group_states: ``(group, state)`` -> {joint: value} (e.g. ``("manipulator", "home")``).
+        skipped: entries dropped because they name links or joints the URDF lacks.
+    """
+
+    disabled_pairs: set = field(default_factory=set)
+    groups: dict = field(default_factory=dict)
+    group_states: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
+
+
+def parse_srdf(path: str, link_names, joint_names=()) -> SRDF:
+    """Read an SRDF: disabled self-collision pairs, planning groups, group states.
+
+    Entries that name a link or joint the URDF does not have are skipped with one
+    `warnings.warn` listing them (as MoveIt does: SRDFs are often shared between variants of a
+    robot, e.g. Fetch's names the bellows links its collision URDF omits).
+
+    Args:
+        path: the SRDF file.
+        link_names: the URDF's links.
+        joint_names: the URDF's joints (all types); empty: joints are not checked.
 
     Raises:
         FileNotFoundError: the file is missing.
-        ValueError: the XML is malformed or names a link the robot does not have.
+        ValueError: the XML is malformed, its root is not ``<robot>``, or an entry lacks a name.
     """
     if not os.path.isfile(path):
         raise FileNotFoundError(f"srdf path {path!r} does not exist")
@@ -285,15 +460,105 @@ def parse_srdf(path: str, link_names) -> set:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
         raise ValueError(f"srdf {path!r} is not valid XML: {e}") from e
-    known = set(link_names)
-    pairs = set()
+    if root.tag != "robot":
+        raise ValueError(f"srdf {path!r}: the root element is <{root.tag}>, expected <robot>")
+    known, known_j = set(link_names), set(joint_names)
+    out = SRDF()
     for el in root.iter("disable_collisions"):
         a, b = el.get("link1"), el.get("link2")
-        for name in (a, b):
-            if name not in known:
-                raise ValueError(f"srdf {path!r}: disable_collisions names link {name!r}, which the urdf does not have")
-        pairs.add(frozenset((a, b)))
-    return pairs
+        if a is None or b is None:
+            raise ValueError(f"srdf {path!r}: a <disable_collisions> lacks link1 or link2")
+        missing = [x for x in (a, b) if x not in known]
+        if missing:
+            out.skipped.append(f"disable_collisions {a}/{b} (unknown link {missing[0]!r})")
+            continue
+        out.disabled_pairs.add(frozenset((a, b)))
+    for g in root.findall("group"):
+        name = g.get("name")
+        if not name:
+            raise ValueError(f"srdf {path!r}: a <group> has no name")
+        entries = []
+        for el in g:
+            if el.tag == "joint":
+                if known_j and el.get("name") not in known_j:
+                    out.skipped.append(f"group {name}: joint {el.get('name')!r}")
+                    continue
+                entries.append(("joint", el.get("name")))
+            elif el.tag == "link":
+                if el.get("name") not in known:
+                    out.skipped.append(f"group {name}: link {el.get('name')!r}")
+                    continue
+                entries.append(("link", el.get("name")))
+            elif el.tag == "chain":
+                base, tip = el.get("base_link"), el.get("tip_link")
+                if base not in known or tip not in known:
+                    out.skipped.append(f"group {name}: chain {base}->{tip}")
+                    continue
+                entries.append(("chain", (base, tip)))
+            elif el.tag == "group":
+                entries.append(("group", el.get("name")))
+        out.groups[name] = entries
+    for st in root.findall("group_state"):
+        values = {}
+        for j in st.findall("joint"):
+            try:
+                values[j.get("name")] = float(j.get("value", "nan").split()[0])
+            except (ValueError, IndexError):
+                raise ValueError(f"srdf {path!r}: group_state {st.get('name')!r} joint {j.get('name')!r} has "
+                                 f"value {j.get('value')!r}, expected a number") from None
+        out.group_states[(st.get("group"), st.get("name"))] = values
+    if out.skipped:
+        warnings.warn(f"srdf {path!r}: skipped {len(out.skipped)} entries naming links or joints the urdf does not have: "
+                      + "; ".join(out.skipped[:8]) + (" ..." if len(out.skipped) > 8 else ""), stacklevel=2)
+    return out
+
+
+def group_joints(srdf: SRDF, desc: RobotDescription, group: str) -> list[str]:
+    """The movable joints of SRDF planning group ``group``, in the group's order (MoveIt's rules:
+    a ``<joint>`` entry; a ``<link>`` entry adds the joint whose child it is; a ``<chain>`` the
+    joints from base_link to tip_link; a ``<group>`` its subgroup's joints).
+
+    Raises:
+        ValueError: unknown group (listing the known ones), a chain whose tip does not descend
+            from its base, or a group without movable joints.
+    """
+    if group not in srdf.groups:
+        raise ValueError(f"group: {group!r} is not a planning group of the srdf; groups: {sorted(srdf.groups)}")
+    by_child = {f.child: f for f in desc.frames}
+    movable = set(desc.movable)
+    out: list[str] = []
+
+    def add(name):
+        if name in movable and name not in out:
+            out.append(name)
+
+    def visit(g, seen):
+        if g in seen:
+            raise ValueError(f"group: srdf group {g!r} includes itself")
+        for kind, value in srdf.groups.get(g, []):
+            if kind == "joint":
+                add(value)
+            elif kind == "link":
+                add(by_child[value].name if value in by_child else "")
+            elif kind == "chain":
+                base, tip = value
+                path, f = [], by_child.get(tip)
+                while f is not None and f.child != base:
+                    path.append(f.name)
+                    f = desc.frames[f.parent] if f.parent >= 0 else None
+                if f is None:
+                    raise ValueError(f"group {g!r}: chain tip {tip!r} does not descend from base {base!r}")
+                for j in reversed(path):
+                    add(j)
+            elif kind == "group":
+                if value not in srdf.groups:
+                    raise ValueError(f"group {g!r} includes unknown group {value!r}; groups: {sorted(srdf.groups)}")
+                visit(value, seen | {g})
+
+    visit(group, set())
+    if not out:
+        raise ValueError(f"group: srdf group {group!r} has no movable joints")
+    return out
 
 
 def pk_chain_float64(urdf_path: str):
@@ -345,5 +610,5 @@ def pk_chain_float64(urdf_path: str):
     ), mock.patch.object(pk_urdf, "tf", TF64()), mock.patch.object(
         pk_urdf.chain, "Chain", Chain64
     ):
-        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        with quiet_parse():
             return pk.build_chain_from_urdf(data).to(dtype=torch.float64)
