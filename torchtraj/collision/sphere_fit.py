@@ -27,6 +27,7 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from torchtraj.collision.shapes import closest_point_triangle, hull_planes
 
@@ -201,7 +202,8 @@ def _cache_path(cache_dir: str, key: str) -> str:
 
 
 def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24, resolution: float = 0.015,
-                     seed: int = 0, cache_dir: str | None = None, cache: bool = True) -> SphereFit:
+                     seed: int = 0, cache_dir: str | None = None, cache: bool = True,
+                     progress: bool | None = None) -> SphereFit:
     """Fit (or load from the cache) spheres for every collision link of ``robot``.
 
     Args:
@@ -215,6 +217,11 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
         cache_dir: folder of the cache (default ``$TORCHTRAJ_CACHE_DIR`` or
             ``~/.cache/torchtraj``).
         cache: read and write the cache.
+        progress: show a tqdm progress bar over the shapes while fitting (None: only on a
+            terminal; a cached fit shows nothing).
+
+    Each convex piece of a decomposed link mesh (`torchtraj.kinematics.convex`) is covered on
+    its own, so the spheres follow the decomposition rather than the link's single hull.
     """
     if not max_protrusion > 0:
         raise ValueError(f"max_protrusion: expected > 0, received {max_protrusion}")
@@ -239,7 +246,9 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is refitted below
     parts = []
-    for li, sh in shapes:
+    bar = tqdm(shapes, desc=f"sphere fit of {getattr(robot, 'name', 'robot')} (cached after)", unit="shape",
+               disable=None if progress is None else not progress, leave=False)
+    for li, sh in bar:
         if sh.kind == "sphere":
             o = np.asarray(sh.origin, float)
             c, r = o[None, :3, 3], np.asarray(sh.size, float).ravel()[:1]

@@ -442,16 +442,21 @@ class Robot(nn.Module):
 
     def link_jacobian(self, q: torch.Tensor, link) -> torch.Tensor:
         """Geometric Jacobian `(..., 6, n)` of a link frame: rows [linear velocity; angular velocity]."""
+        return self.link_pose_and_jacobian(q, link)[1]
+
+    def link_pose_and_jacobian(self, q: torch.Tensor, link):
+        """World pose `(..., 4, 4)` and geometric Jacobian `(..., 6, n)` of one link, from one FK
+        (the inner loop of `torchtraj.optim.ik`)."""
         q = self.check_q(q)
         li = self.link_index(link)
         frames = self._frame_poses(q)
-        poses = frames[..., self._perm, :, :]
+        T = frames[..., int(self._perm[li]), :, :]  # (..., 4, 4)
         z, o = self._joint_axes(frames)
-        p = poses[..., li : li + 1, :3, 3]  # (..., 1, 3)
+        p = T[..., None, :3, 3]  # (..., 1, 3)
         lin = self._point_jac(z, o, p, torch.tensor([li], device=q.device))[..., 0, :, :]  # (..., 3, n)
         rev = self._revolute_q & self._anc_links[li]  # (n,)
         ang = (z * rev[:, None].to(q.dtype)).transpose(-1, -2)  # (..., 3, n)
-        return torch.cat([lin, ang], dim=-2)
+        return T, torch.cat([lin, ang], dim=-2)
 
     def within_limits(self, q: torch.Tensor, tol: float = LIMIT_TOL) -> torch.Tensor:
         """(...,) bool: every joint within [lower - tol, upper + tol] (the float64 limits).

@@ -291,6 +291,10 @@ def check_urdf_structure(data: bytes, path: str = "<string>") -> None:
             if lim is None:
                 raise ValueError(f"{where} ({kind}) has no <limit>; the URDF format requires one (lower, upper)"
                                  + (', or use type="continuous" for an unlimited revolute joint' if kind == "revolute" else ""))
+            missing = [a for a in ("effort", "velocity") if lim.get(a) is None]
+            if missing:
+                raise ValueError(f"{where}: <limit> lacks the attribute(s) {missing} the URDF format requires "
+                                 f'(e.g. effort="100" velocity="1")')
             lo = _floats(lim.get("lower", "0"), 1, "<limit lower>", where)[0]
             hi = _floats(lim.get("upper", "0"), 1, "<limit upper>", where)[0]
             if lo > hi:

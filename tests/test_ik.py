@@ -1,0 +1,166 @@
+"""Batched IK (torchtraj.optim.ik) and the named errors of PoseTarget."""
+import math
+
+import pytest
+import torch
+from pytorch_kinematics.transforms import matrix_to_quaternion
+
+import torchtraj
+from torchtraj.collision.validate import validate_states
+from torchtraj.collision.world import World
+from torchtraj.optim.ik import solve_ik
+from torchtraj.optim.problem import PoseTarget, Problem
+
+HAND = {"panda": "panda_hand", "ur5": "ee_link", "fetch": "gripper_link"}
+
+
+@pytest.fixture(scope="module", params=["panda", "ur5", "fetch"])
+def robot64(request):
+    r = getattr(torchtraj.robots, request.param)(load_geometry=request.param == "panda").to(torch.float64)
+    r.hand = HAND[request.param]
+    return r
+
+
+def _targets(robot, count, seed, orientation, tol=1e-5):
+    q = robot.random_configurations(count, generator=torch.Generator().manual_seed(seed))
+    T = robot.link_poses(q)[:, robot.link_index(robot.hand)]
+    quat = matrix_to_quaternion(T[:, :3, :3]) if orientation else None
+    return q, PoseTarget(robot.hand, T[:, :3, 3], quat, position_tolerance=tol, orientation_tolerance=1e-4)
+
+
+@pytest.mark.parametrize("orientation", [False, True])
+def test_ik_reaches_fk_targets_within_limits(robot64, orientation):
+    _, target = _targets(robot64, 8, seed=3, orientation=orientation)
+    res = solve_ik(robot64, target, num_solutions=2, restarts=16, generator=torch.Generator().manual_seed(0))
+    assert res.success.all(), res.position_error
+    assert res.q.shape == (8, 2, robot64.n) and res.valid[:, 0].all()
+    best = res.best
+    T = robot64.link_poses(best)[:, robot64.link_index(robot64.hand)]
+    assert float((T[:, :3, 3] - target.position).norm(dim=-1).max()) <= 1e-5  # measured, not reported
+    pos, rot = target.errors(robot64, best)
+    assert float(pos.max()) <= 1e-5 and (not orientation or float(rot.max()) <= 1e-4)
+    assert robot64.within_limits(res.q[res.valid], tol=0.0).all()
+    # distinct solutions really are distinct
+    two = res.valid.all(1)
+    if two.any():
+        assert float((res.q[two, 0] - res.q[two, 1]).norm(dim=-1).min()) > 1e-2
+
+
+def test_ik_is_deterministic_with_a_generator(robot64):
+    _, target = _targets(robot64, 4, seed=5, orientation=True)
+    a = solve_ik(robot64, target, generator=torch.Generator().manual_seed(7))
+    b = solve_ik(robot64, target, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a.q, b.q) and torch.equal(a.valid, b.valid)
+
+
+def test_ik_seed_configuration_is_returned_first():
+    r = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
+    r.hand = "panda_hand"
+    q, target = _targets(r, 3, seed=9, orientation=True)
+    res = solve_ik(r, target, seed_q=q, restarts=4, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(res.best, q, atol=1e-9, rtol=0)  # the seed already solves it: kept, nearest
+
+
+def test_ik_unreachable_target_is_a_per_target_failure():
+    r = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
+    pos = torch.tensor([[0.5, 0.0, 0.5], [5.0, 0.0, 0.5]], dtype=torch.float64)  # 5 m: out of reach
+    res = solve_ik(r, PoseTarget("panda_hand", pos), restarts=8, generator=torch.Generator().manual_seed(0))
+    assert res.success.tolist() == [True, False]
+    assert res.count[1] == 0 and not res.valid[1].any()
+    assert torch.isfinite(res.q).all()
+
+
+def test_ik_rejects_solutions_in_collision():
+    r = torchtraj.robots.panda().to(torch.float64)
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]], dtype=torch.float64)
+    p = r.link_poses(q)[:, r.link_index("panda_hand"), :3, 3]
+    target = PoseTarget("panda_hand", p)
+    free = solve_ik(r, target, num_solutions=8, restarts=32, generator=torch.Generator().manual_seed(0))
+    assert free.count.item() >= 2
+    # a box around the upper arm of the first free solution: that solution must be rejected
+    elbow = r.link_poses(free.best)[0, r.link_index("panda_link4"), :3, 3]
+    world = World.from_obstacles([{"kind": "box", "position": elbow.tolist(), "size": [0.05, 0.05, 0.05]}],
+                                 dtype=torch.float64)
+    blocked = solve_ik(r, target, num_solutions=8, restarts=32, world=world, generator=torch.Generator().manual_seed(0))
+    assert not validate_states(r, world, free.best).item()
+    got = blocked.q[0, blocked.valid[0]]
+    assert 1 <= len(got) < free.count.item()  # measured: 8 free, 5 left beside the box
+    assert validate_states(r, world.expand(len(got)), got).all()
+    assert float((got - free.best).norm(dim=-1).min()) > 1e-3  # the colliding one is gone
+
+
+IK_BAD = [
+    (dict(target="x"), TypeError, r"target: expected a PoseTarget"),
+    (dict(num_solutions=0), ValueError, r"num_solutions: expected an int >= 1"),
+    (dict(restarts=1.5), ValueError, r"restarts: expected an int >= 1"),
+    (dict(damping=-1.0), ValueError, r"damping: expected a finite number > 0"),
+    (dict(seed_q=torch.zeros(2, 7, dtype=torch.float64)), ValueError, r"seed_q: expected shape \(1, 7\)"),
+    (dict(seed_q=torch.zeros(1, 7)), TypeError, r"seed_q has dtype torch.float32"),
+    (dict(world="box"), TypeError, r"world: expected a torchtraj World"),
+]
+
+
+@pytest.mark.parametrize("kwargs,exc,pattern", IK_BAD)
+def test_ik_bad_arguments(kwargs, exc, pattern):
+    r = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
+    args = dict(target=PoseTarget("panda_hand", torch.tensor([[0.5, 0.0, 0.5]], dtype=torch.float64)))
+    args.update(kwargs)
+    with pytest.raises(exc, match=pattern):
+        solve_ik(r, **args)
+
+
+# ---------------------------------------------------------------- PoseTarget: named errors
+P = torch.tensor([[0.5, 0.0, 0.5]])
+POSE_BAD = [
+    (lambda: PoseTarget("panda_hand", [0.5, 0, 0.5]), TypeError, r"PoseTarget.position: expected a floating-point"),
+    (lambda: PoseTarget("panda_hand", torch.zeros(1, 3, dtype=torch.long)), TypeError, r"PoseTarget.position"),
+    (lambda: PoseTarget("panda_hand", torch.zeros(3)), ValueError, r"PoseTarget.position: expected shape \(B, 3\)"),
+    (lambda: PoseTarget("panda_hand", torch.tensor([[math.nan, 0, 0]])), ValueError, r"PoseTarget.position: contains NaN"),
+    (lambda: PoseTarget("panda_hand", P, torch.zeros(1, 4)), ValueError, r"PoseTarget.quaternion: rows \[0\] are zero"),
+    (lambda: PoseTarget("panda_hand", P, torch.tensor([[math.nan, 0, 0, 1.0]])), ValueError, r"quaternion: contains NaN"),
+    (lambda: PoseTarget("panda_hand", P, torch.tensor([[math.inf, 0, 0, 1.0]])), ValueError, r"quaternion: contains NaN or Inf"),
+    (lambda: PoseTarget("panda_hand", P, torch.ones(2, 4)), ValueError, r"quaternion: expected shape \(B, 4\) = \(1, 4\)"),
+    (lambda: PoseTarget("panda_hand", P, torch.ones(1, 4, dtype=torch.float64)), TypeError, r"like position"),
+    (lambda: PoseTarget("panda_hand", P, position_tolerance=-1e-3), ValueError, r"position_tolerance: expected a finite number >= 0"),
+    (lambda: PoseTarget("panda_hand", P, orientation_tolerance=-0.1), ValueError, r"orientation_tolerance: expected"),
+    (lambda: PoseTarget("panda_hand", P, position_tolerance=math.nan), ValueError, r"position_tolerance"),
+    (lambda: PoseTarget("panda_hand", P, position_tolerance="1cm"), ValueError, r"position_tolerance"),
+]
+
+
+@pytest.mark.parametrize("make,exc,pattern", POSE_BAD)
+def test_pose_target_bad_input(make, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        make()
+
+
+@pytest.fixture(scope="module")
+def panda32():
+    return torchtraj.robots.panda(load_geometry=False)
+
+
+def test_pose_target_on_a_link_no_joint_moves(panda32):
+    """Was CONVERGED with violation 0 while the link stayed 0.71 m from the target."""
+    start = torch.zeros(1, 7)
+    with pytest.raises(ValueError, match=r"PoseTarget.link: 'panda_link0' is not moved by any planned joint"):
+        Problem(panda32, start, None, PoseTarget("panda_link0", P), None, 8)
+    with pytest.raises(ValueError, match=r"link 'nope' is not a link"):
+        Problem(panda32, start, None, PoseTarget("nope", P), None, 8)
+    with pytest.raises(ValueError, match=r"expected B = 2 rows, received 1"):
+        Problem(panda32, torch.zeros(2, 7), None, PoseTarget("panda_hand", P), None, 8)
+
+
+def test_planner_refuses_bad_pose_targets(panda32):
+    planner = torchtraj.Planner(panda32, collision=None, n_steps=6, n_starts=1)
+    with pytest.raises(ValueError, match=r"not moved by any planned joint"):
+        planner(torch.zeros(1, 7), PoseTarget("panda_link0", P), None)
+
+
+def test_pose_target_reached_uses_its_tolerances(panda32):
+    q = torch.zeros(1, 7)
+    T = panda32.link_poses(q)[:, panda32.link_index("panda_hand")]
+    t = PoseTarget("panda_hand", T[:, :3, 3] + torch.tensor([[0.004, 0.0, 0.0]]), matrix_to_quaternion(T[:, :3, :3]))
+    assert t.reached(panda32, q).item()
+    t2 = PoseTarget("panda_hand", t.position, t.quaternion, position_tolerance=0.003)
+    assert not t2.reached(panda32, q).item()
+    assert t.select(torch.tensor([0])).position_tolerance == t.position_tolerance

@@ -1,0 +1,209 @@
+"""Batched inverse kinematics: Levenberg-Marquardt on the batched geometric Jacobian.
+
+Notation: B targets, R restarts per target, M = B * R seeds, n joints, m = 3 (position) or 6
+(position and orientation) task rows.
+
+For every seed at once (one FK and one link Jacobian per iteration for all M):
+
+    e  = [p* - p ;  w * log(R* R^T)]                 (M, m)  world-frame task error
+    J  = [J_v ; w * J_w]                             (M, m, n) rows of `Robot.link_jacobian`
+    dq = J^T (J J^T + lam I)^-1 e                    damped least squares (Wampler 1986; LM's step)
+    q' = clamp(q + dq, lower, upper)                 joint limits by projection
+
+With the world-frame rotation error log(R* R^T), d/dq of it is the angular Jacobian J_w to first
+order, so the same step serves both parts (Buss, "Introduction to inverse kinematics with
+Jacobian transpose, pseudoinverse and damped least squares methods", 2004). Levenberg-Marquardt's
+rule sets the damping per seed: a step that lowers |e| is kept and lam shrinks (x 0.5); one
+that does not is dropped and lam grows (x 4), so far seeds take gradient-like steps and near ones
+Gauss-Newton steps (quadratic convergence near a solution, as a plain pseudoinverse would not be
+near singularities).
+
+Seeds: the given seed configuration (e.g. the start) first, then uniform samples within the
+joint limits drawn from ``generator`` (deterministic for a seeded generator). Solutions within the
+target's tolerances, within the limits, and (with ``world``) collision-free by the exact
+validator are kept; distinct ones (joint distance > ``distinct``) are returned per target, those
+converged to machine precision first, each group nearest to the seed configuration first.
+Iterations stop when every target has ``num_solutions`` converged seeds or no seed still moving.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
+from torch import Tensor
+
+from torchtraj.collision.validate import validate_states
+from torchtraj.collision.world import World
+from torchtraj.optim.problem import PoseTarget
+
+__all__ = ["IKResult", "solve_ik"]
+
+
+@dataclass
+class IKResult:
+    """Solutions of a batch of IK targets (batch first).
+
+    Attributes:
+        q: ``(B, S, n)`` solutions per target, best first (rows past ``count`` repeat the best
+            attempt, flagged False in ``valid``).
+        valid: ``(B, S)`` bool: that solution reaches the target within its tolerances, lies in the
+            joint limits and (with a world) is collision-free.
+        position_error: ``(B, S)`` m.   orientation_error: ``(B, S)`` rad.
+        success: ``(B,)`` bool: at least one valid solution.
+        count: ``(B,)`` long: number of valid distinct solutions.
+        iterations: LM iterations run.
+    """
+
+    q: Tensor
+    valid: Tensor
+    position_error: Tensor
+    orientation_error: Tensor
+    success: Tensor
+    count: Tensor
+    iterations: int
+
+    @property
+    def best(self) -> Tensor:
+        """``(B, n)``: the first solution of each target."""
+        return self.q[:, 0]
+
+
+def _rotation_log(R: Tensor) -> Tensor:
+    """``(..., 3)`` rotation vector of ``R (..., 3, 3)`` through its unit quaternion: angle
+    2 atan2(|v|, w) with w >= 0, robust at 0 and pi (pk 0.10's matrix_to_axis_angle was found 2 pi
+    off on 21% of random rotations above 1.6 rad; matrix_to_quaternion round-trips to 1e-15)."""
+    q = matrix_to_quaternion(R)  # (..., 4) w, x, y, z
+    q = torch.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = v.norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(s, q[..., :1])
+    scale = torch.where(s > 1e-12, angle / s.clamp(min=1e-12), torch.full_like(s, 2.0))
+    return v * scale
+
+
+def _errors(robot, li: int, q: Tensor, pos: Tensor, Rg: Tensor | None, w: float):
+    """Task error ``(M, m)``, Jacobian ``(M, m, n)``, position and angle errors ``(M,)``."""
+    T, J = robot.link_pose_and_jacobian(q, li)  # (M, 4, 4), (M, 6, n)
+    e_p = pos - T[:, :3, 3]  # (M, 3)
+    if Rg is None:
+        return e_p, J[:, :3], e_p.norm(dim=-1), torch.zeros_like(e_p[:, 0])
+    e_r = _rotation_log(Rg @ T[:, :3, :3].transpose(-1, -2))  # (M, 3) world frame
+    return torch.cat([e_p, w * e_r], -1), torch.cat([J[:, :3], w * J[:, 3:]], 1), e_p.norm(dim=-1), e_r.norm(dim=-1)
+
+
+def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 16, seed_q: Tensor | None = None,
+             world: World | None = None, generator: torch.Generator | None = None, max_iters: int = 200,
+             damping: float = 1e-3, rot_weight: float = 0.5, distinct: float = 1e-2) -> IKResult:
+    """Several IK solutions per target, by LM from seeded random restarts (see the module doc).
+
+    Args:
+        robot: a `torchtraj.Robot`; the computation runs in its dtype and device.
+        target: a `PoseTarget` (B targets; its tolerances decide success).
+        num_solutions: S, solutions returned per target.
+        restarts: R, seeds per target (>= 1; the first is ``seed_q`` when given).
+        seed_q: optional ``(B, n)`` configuration to start from and to rank by (e.g. the start).
+        world: optional `World` (batch 1 or B): solutions must be collision-free (obstacles and
+            self-collision, the exact fcl validator); colliding ones are rejected.
+        generator: a `torch.Generator` for the random seeds (CPU); results are deterministic
+            for a seeded generator.
+        max_iters: LM iterations.
+        damping: initial LM damping lam (m^2).
+        rot_weight: metres per radian in the task error.
+        distinct: joint-space distance below which two solutions count as one.
+
+    Returns:
+        an `IKResult`.
+
+    Raises:
+        TypeError / ValueError: bad arguments (named).
+    """
+    if not isinstance(target, PoseTarget):
+        raise TypeError(f"target: expected a PoseTarget, received {type(target).__name__}")
+    for name, v, lo in (("num_solutions", num_solutions, 1), ("restarts", restarts, 1), ("max_iters", max_iters, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{name}: expected an int >= {lo}, received {v!r}")
+    for name, v in (("damping", damping), ("rot_weight", rot_weight), ("distinct", distinct)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected a finite number > 0, received {v!r}")
+    li = target.check(robot)
+    B, n, R = target.batch_size, robot.n, restarts
+    dt, dev = robot.dtype, robot.device
+    if seed_q is not None:
+        seed_q = robot.check_q(seed_q, "seed_q")
+        if seed_q.shape != (B, n):
+            raise ValueError(f"seed_q: expected shape ({B}, {n}), received {tuple(seed_q.shape)}")
+    if world is not None:
+        if not isinstance(world, World):
+            raise TypeError(f"world: expected a torchtraj World or None, received {type(world).__name__}")
+        if world.batch_size not in (1, B):
+            raise ValueError(f"world: expected batch_size 1 or B = {B}, received {world.batch_size}")
+    pos = target.position.to(dtype=dt, device=dev).repeat_interleave(R, 0)  # (M, 3)
+    Rg = None if target.quaternion is None else quaternion_to_matrix(target.quaternion.to(dtype=dt, device=dev)).repeat_interleave(R, 0)
+    q = robot.random_configurations(B * R, generator=generator).to(dev)  # (M, n)
+    if seed_q is not None:
+        q = q.reshape(B, R, n)
+        q[:, 0] = seed_q.detach()
+        q = q.reshape(B * R, n)
+    q = robot.clamp_to_limits(q)
+    lam = torch.full((B * R,), float(damping), dtype=dt, device=dev)  # (M,)
+    eye = torch.eye(6 if Rg is not None else 3, dtype=dt, device=dev)
+    it = 0
+    with torch.no_grad():
+        e, J, ep, er = _errors(robot, li, q, pos, Rg, rot_weight)
+        cost = (e * e).sum(-1)  # (M,)
+        for it in range(1, max_iters + 1):
+            A = J @ J.transpose(-1, -2) + lam[:, None, None] * eye  # (M, m, m)
+            dq = (J.transpose(-1, -2) @ torch.linalg.solve(A, e[..., None]))[..., 0]  # (M, n)
+            q_new = robot.clamp_to_limits(q + dq)
+            e2, J2, ep2, er2 = _errors(robot, li, q_new, pos, Rg, rot_weight)
+            cost2 = (e2 * e2).sum(-1)
+            better = cost2 < cost  # (M,)
+            b = better[:, None]
+            q, e, ep, er, cost = torch.where(b, q_new, q), torch.where(b, e2, e), torch.where(better, ep2, ep), \
+                torch.where(better, er2, er), torch.where(better, cost2, cost)
+            J = torch.where(better[:, None, None], J2, J)
+            lam = torch.where(better, lam * 0.5, lam * 4.0).clamp(1e-12, 1e6)
+            # stop once every target has S seeds converged to machine level, or has no seed left
+            # that is still moving (LM damping at its cap: stuck at a limit or a local minimum)
+            conv = ((ep < 1e-10) & (er < 1e-9)).reshape(B, R)
+            moving = (~conv & (lam < 1e6).reshape(B, R)).any(1)
+            if bool(((conv.sum(1) >= num_solutions) | ~moving).all()):
+                break
+        ok = (ep <= target.position_tolerance) & (er <= target.orientation_tolerance) & robot.within_limits(q)
+        if world is not None and bool(ok.any()):
+            w = world.to(dtype=dt, device=dev)
+            w = w.expand(B) if w.batch_size == 1 and B > 1 else w
+            w = w[torch.arange(B, device=dev).repeat_interleave(R)]
+            ok = ok & validate_states(robot, w, q).to(ok.device)
+    # per target: valid solutions first (nearest to the seed configuration), then distinct ones
+    q3, ok3 = q.reshape(B, R, n), ok.reshape(B, R)
+    ep3, er3 = ep.reshape(B, R), er.reshape(B, R)
+    ref = seed_q if seed_q is not None else q3[:, 0]
+    dist = (q3 - ref[:, None]).norm(dim=-1)  # (B, R)
+    conv3 = ((ep3 < 1e-10) & (er3 < 1e-9))
+    # valid and converged to machine level first, then valid within tolerance, each nearest to the
+    # seed configuration first; invalid ones ranked by their error
+    score = torch.where(ok3, dist + 1e3 * (~conv3).to(dist.dtype), 1e6 + ep3 + er3)
+    order = score.argsort(dim=1, stable=True)
+    S = num_solutions
+    out_q = torch.empty(B, S, n, dtype=dt, device=dev)
+    out_ok = torch.zeros(B, S, dtype=torch.bool, device=dev)
+    out_ep = torch.empty(B, S, dtype=dt, device=dev)
+    out_er = torch.empty(B, S, dtype=dt, device=dev)
+    count = torch.zeros(B, dtype=torch.long)
+    for b in range(B):
+        kept = []
+        for r in order[b].tolist():
+            if not ok3[b, r]:
+                break
+            if all(float((q3[b, r] - q3[b, k]).norm()) > distinct for k in kept):
+                kept.append(r)
+            if len(kept) == S:
+                break
+        count[b] = len(kept)
+        fill = kept + [int(order[b, 0])] * (S - len(kept))
+        out_q[b], out_ep[b], out_er[b] = q3[b, fill], ep3[b, fill], er3[b, fill]
+        out_ok[b, : len(kept)] = True
+    return IKResult(out_q, out_ok, out_ep, out_er, count.to(dev) > 0, count.to(dev), it)
