@@ -22,7 +22,7 @@ import time
 import torch
 
 from torchtraj.kinematics.robots import PANDA_URDF, panda
-from torchtraj.kinematics.urdf import pk_chain_float64
+from torchtraj.kinematics.urdf import pk_chain_float64, quiet_parse
 
 
 def _time_pair(fa, fb, repeats: int):
@@ -51,7 +51,7 @@ def main() -> None:
 
     base = panda(load_geometry=False)
     chain64 = pk_chain_float64(PANDA_URDF)
-    with open(PANDA_URDF, "rb") as f:
+    with open(PANDA_URDF, "rb") as f, quiet_parse():  # no `Unknown tag "material"` noise
         chain32 = pk.build_chain_from_urdf(f.read())
     rows = []
     print(f"{'dtype':8s} {'B':>5s} {'torchtraj ms':>13s} {'pk ms':>9s} {'speedup':>8s} {'max |diff|':>11s}")

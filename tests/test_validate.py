@@ -146,8 +146,17 @@ def test_all_mbm_straight_lines():
     probs = load_mbm_problems(joint_names=robot.joint_names, dtype=torch.float64)
     world, start, goal = stack_problems(probs)
     s = torch.linspace(0, 1, 24, dtype=torch.float64)[:, None]
-    res = validate(robot, world, start[:, None] * (1 - s) + goal[:, None] * s)
+    traj = start[:, None] * (1 - s) + goal[:, None] * s  # (350, 24, 7)
+    res = validate(robot, world, traj)
     assert res.valid.shape == (350,) and (res.checks > 24).all()
+    # verdicts: a straight line with an invalid waypoint is invalid; a valid one has only valid
+    # waypoints; and both kinds occur (cluttered scenes: most straight lines collide)
+    B, T, n = traj.shape
+    states = validate_states(robot, world[torch.arange(B).repeat_interleave(T)], traj.reshape(B * T, n)).reshape(B, T)
+    assert not (res.valid & ~states.all(1)).any()
+    assert (~res.valid[~states.all(1)]).all()
+    assert 0 < int(res.valid.sum()) < B
+    assert res.first_time[~res.valid].ge(0).all() and all(r for r, v in zip(res.reason, res.valid.tolist()) if not v)
 
 
 def test_single_state_result_is_a_scalar():

@@ -96,12 +96,17 @@ def test_stack_expand_index_to_and_poses():
 
 
 def test_gradients_reach_world_tensors():
-    w = World.from_obstacles([{"kind": "box", "size": [0.1, 0.2, 0.3], "position": [1, 0, 0]}], dtype=F64)
+    """d poses / d (position, quaternion) against finite differences (gradcheck, float64), and the
+    position part exactly: the translation column moves one for one."""
+    w = World.from_obstacles([{"kind": "box", "size": [0.1, 0.2, 0.3], "position": [1, 0, 0],
+                               "quaternion": [0.1, 0.7, -0.2, 0.6]}], dtype=F64)
     pos = w.position.clone().requires_grad_(True)
     quat = w.quaternion.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p, q: w.replace(position=p, quaternion=q).poses(), (pos, quat))
     P = w.replace(position=pos, quaternion=quat).poses()
-    P.sum().backward()
-    assert pos.grad is not None and quat.grad is not None
+    P[..., :3, 3].sum().backward()
+    torch.testing.assert_close(pos.grad, torch.ones_like(pos))
+    assert float(quat.grad.abs().max()) == 0.0  # rotation does not move the origin
 
 
 def test_all_mbm_dev_scenes_load():
