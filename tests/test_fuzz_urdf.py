@@ -121,6 +121,16 @@ def test_bad_urdf(tmp_path, text, exc, pattern):
         Robot.from_urdf(str(path))
 
 
+@pytest.mark.parametrize("path,exc,pattern", [
+    (None, TypeError, r"path: expected a file path"),
+    (3, TypeError, r"path: expected a file path"),
+    ("/nonexistent/robot.urdf", FileNotFoundError, r"urdf path '/nonexistent/robot.urdf' does not exist"),
+])
+def test_bad_urdf_path(path, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        Robot.from_urdf(path)
+
+
 def test_good_urdf_of_the_table_loads(tmp_path):
     """The base of the table is a valid robot (so the cases above fail for their one defect)."""
     path = tmp_path / "robot.urdf"
@@ -158,6 +168,10 @@ ARG_CASES = [
     ("fixed_not_dict", dict(joint_names=ARM, fixed_positions=[0.1]), TypeError, r"fixed_positions: expected a dict"),
     ("group_without_srdf", dict(group="panda_arm", srdf=None), ValueError, r"group: 'panda_arm' needs the srdf"),
     ("group_unknown", dict(group="nope"), ValueError, r"group: 'nope' is not a planning group of the srdf; groups: \["),
+    ("group_not_str", dict(group=3), TypeError, r"group: expected an SRDF group name"),
+    ("srdf_not_path", dict(srdf=3), TypeError, r"srdf: expected a file path"),
+    ("srdf_missing", dict(srdf="/nonexistent.srdf"), FileNotFoundError, r"srdf path '/nonexistent.srdf' does not exist"),
+    ("package_dirs_list", dict(package_dirs=["a"]), TypeError, r"package_dirs: expected a dict"),
     ("group_and_joint_names", dict(group="panda_arm", joint_names=ARM), ValueError, r"pass one of them, not both"),
 ]
 

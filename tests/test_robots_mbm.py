@@ -241,3 +241,31 @@ def test_planner_fcl_float32_robot_float64_inputs():
     world, start, goal = stack_problems(probs)
     res = planner(start, goal, world)
     assert res.traj.dtype == torch.float64 and res.status.shape == (1,)
+
+
+def test_planner_accepts_goals_a_few_1e6_outside_the_limits():
+    """Was INVALID_GOAL: a goal of -pi against a limit of -3.14159 (the planner's start/goal check is
+    `validate_states`, which uses LIMIT_TOL like `validate`)."""
+    r = torchtraj.robots.fetch()
+    probs = [p for p in load_mbm_problems(robot="fetch")
+             if not r.within_limits(p.goal[None].double().float(), tol=0.0).item()][:2]
+    assert probs
+    start = torch.stack([p.start for p in probs])
+    goal = torch.stack([p.goal for p in probs])
+    planner = torchtraj.Planner(r, collision=None, n_steps=6, n_starts=1)
+    res = planner(start, goal, None)
+    assert (res.status != 5).all(), res.status  # Status.INVALID_GOAL
+    check = validate(r, World.empty(len(probs)), res.traj)
+    assert check.in_limits.all()  # the exact validator agrees on the limits (collisions aside: no model here)
+
+
+def test_sphere_fit_shows_progress(capfd, tmp_path):
+    from problems import make_robot
+
+    from torchtraj.collision.sphere_fit import fit_link_spheres
+
+    fit_link_spheres(make_robot("tree"), cache_dir=str(tmp_path), progress=True, max_spheres=4)
+    err = capfd.readouterr().err
+    assert "sphere fit of" in err and "shape" in err
+    fit_link_spheres(make_robot("tree"), cache_dir=str(tmp_path), progress=True, max_spheres=4)
+    assert "sphere fit of" not in capfd.readouterr().err  # cached: nothing to show

@@ -27,7 +27,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from torchtraj.collision.shapes import closest_point_triangle, hull_planes
 
@@ -246,6 +245,11 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is refitted below
     parts = []
+    try:  # tqdm is optional: without it the fit runs silently
+        from tqdm.auto import tqdm
+    except ImportError:
+        def tqdm(it, **_):
+            return it
     bar = tqdm(shapes, desc=f"sphere fit of {getattr(robot, 'name', 'robot')} (cached after)", unit="shape",
                disable=None if progress is None else not progress, leave=False)
     for li, sh in bar:

@@ -12,6 +12,7 @@ product, `J[:, j] = z_j x (p - o_j)` for revolute and `z_j` for prismatic ancest
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import torch
@@ -218,6 +219,14 @@ class Robot(nn.Module):
             ValueError: a URDF that is not a tree of supported joints with finite origins and
                 valid limits, an unknown group, bad joint_names or fixed_positions.
         """
+        for name, v in (("path", path), ("srdf", srdf)):
+            if not (isinstance(v, (str, os.PathLike)) or (name == "srdf" and v is None)):
+                raise TypeError(f"{name}: expected a file path (str or os.PathLike), received {type(v).__name__}")
+        if package_dirs is not None and not (isinstance(package_dirs, dict)
+                                             and all(isinstance(k, str) for k in package_dirs)):
+            raise TypeError(f"package_dirs: expected a dict package name -> folder, received {package_dirs!r}")
+        if group is not None and not isinstance(group, str):
+            raise TypeError(f"group: expected an SRDF group name (str), received {type(group).__name__}")
         if group is not None and srdf is None:
             raise ValueError(f"group: {group!r} needs the srdf that defines it (srdf=None)")
         if group is not None and joint_names is not None:
