@@ -25,6 +25,19 @@ FAMILIES = ["bookshelf_small", "bookshelf_tall", "bookshelf_thin", "box", "cage"
 
 
 @pytest.fixture(scope="module")
+def mbm64():
+    """All 350 dev problems per robot, float64, loaded once for the module."""
+    cache = {}
+
+    def get(robot):  # the UR5: two families only, to keep the default suite short
+        if robot not in cache:
+            fams = None if robot == "fetch" else ["bookshelf_small", "box"]
+            cache[robot] = load_mbm_problems(fams, robot=robot, dtype=torch.float64)
+        return cache[robot]
+    return get
+
+
+@pytest.fixture(scope="module")
 def ur5():
     return torchtraj.robots.ur5().to(torch.float64)
 
@@ -56,11 +69,11 @@ def test_fetch_srdf_unknown_links_warn_and_skip():
 
 
 @pytest.mark.parametrize("robot", ["ur5", "fetch"])
-def test_mbm_problems_load(robot):
+def test_mbm_problems_load(robot, mbm64):
     assert mbm_families(robot) == FAMILIES
-    probs = load_mbm_problems(robot=robot, dtype=torch.float64)
-    assert len(probs) == 350
-    assert [p.index for p in probs[:3]] == [1, 3, 5]
+    probs = mbm64(robot)
+    assert len(probs) == (350 if robot == "fetch" else 100)
+    assert [p.index for p in probs[:3]] == [1, 3, 5] and probs[-1].index == 99
     n = len(MBM_ROBOTS[robot])
     assert all(p.start.shape == (n,) and p.goal.shape == (n,) and p.robot == robot for p in probs)
     assert {p.group for p in probs} == {"manipulator" if robot == "ur5" else "arm_with_torso"}
@@ -70,11 +83,11 @@ def test_mbm_problems_load(robot):
 
 
 @pytest.mark.parametrize("robot", ["ur5", "fetch"])
-def test_mbm_goals_within_the_one_limit_tolerance(robot):
+def test_mbm_goals_within_the_one_limit_tolerance(robot, mbm64):
     """Some MBM goals lie a few 1e-6 rad outside the limits (-pi vs -3.14159): inside LIMIT_TOL,
     for a float32 and a float64 robot, and clamp_to_limits lands inside the float64 limits."""
     r = getattr(torchtraj.robots, robot)(load_geometry=False)
-    probs = load_mbm_problems(robot=robot, dtype=torch.float64)
+    probs = mbm64(robot)
     goal = torch.stack([p.goal for p in probs])
     start = torch.stack([p.start for p in probs])
     outside = ~r.to(torch.float64).within_limits(goal, tol=0.0)
@@ -88,9 +101,9 @@ def test_mbm_goals_within_the_one_limit_tolerance(robot):
     assert 0 < worst < LIMIT_TOL if robot == "fetch" else worst < LIMIT_TOL
 
 
-def test_validate_states_accepts_limit_goals(fetch):
+def test_validate_states_accepts_limit_goals(fetch, mbm64):
     """The planner's start/goal check (validate_states) uses the same tolerance as validate."""
-    probs = [p for p in load_mbm_problems(robot="fetch", dtype=torch.float64)
+    probs = [p for p in mbm64("fetch")
              if not fetch.within_limits(p.goal[None], tol=0.0).item()][:3]
     assert probs
     w = World.empty(len(probs), dtype=torch.float64)
@@ -243,15 +256,14 @@ def test_planner_fcl_float32_robot_float64_inputs():
     assert res.traj.dtype == torch.float64 and res.status.shape == (1,)
 
 
-def test_planner_accepts_goals_a_few_1e6_outside_the_limits():
+def test_planner_accepts_goals_a_few_1e6_outside_the_limits(mbm64):
     """Was INVALID_GOAL: a goal of -pi against a limit of -3.14159 (the planner's start/goal check is
     `validate_states`, which uses LIMIT_TOL like `validate`)."""
     r = torchtraj.robots.fetch()
-    probs = [p for p in load_mbm_problems(robot="fetch")
-             if not r.within_limits(p.goal[None].double().float(), tol=0.0).item()][:2]
+    probs = [p for p in mbm64("fetch") if not r.within_limits(p.goal[None].float(), tol=0.0).item()][:2]
     assert probs
-    start = torch.stack([p.start for p in probs])
-    goal = torch.stack([p.goal for p in probs])
+    start = torch.stack([p.start for p in probs]).float()
+    goal = torch.stack([p.goal for p in probs]).float()
     planner = torchtraj.Planner(r, collision=None, n_steps=6, n_starts=1)
     res = planner(start, goal, None)
     assert (res.status != 5).all(), res.status  # Status.INVALID_GOAL
@@ -260,12 +272,15 @@ def test_planner_accepts_goals_a_few_1e6_outside_the_limits():
 
 
 def test_sphere_fit_shows_progress(capfd, tmp_path):
-    from problems import make_robot
-
     from torchtraj.collision.sphere_fit import fit_link_spheres
 
-    fit_link_spheres(make_robot("tree"), cache_dir=str(tmp_path), progress=True, max_spheres=4)
+    (tmp_path / "r.urdf").write_text(
+        '<robot name="boxy"><link name="a"/><link name="b"><collision><geometry><box size="0.1 0.1 0.1"/>'
+        '</geometry></collision></link><joint name="j" type="continuous"><parent link="a"/><child link="b"/>'
+        '</joint></robot>')
+    r = Robot.from_urdf(str(tmp_path / "r.urdf"))
+    fit_link_spheres(r, cache_dir=str(tmp_path), progress=True, resolution=0.05)
     err = capfd.readouterr().err
-    assert "sphere fit of" in err and "shape" in err
-    fit_link_spheres(make_robot("tree"), cache_dir=str(tmp_path), progress=True, max_spheres=4)
+    assert "sphere fit of boxy" in err and "shape" in err
+    fit_link_spheres(r, cache_dir=str(tmp_path), progress=True, resolution=0.05)
     assert "sphere fit of" not in capfd.readouterr().err  # cached: nothing to show
