@@ -94,6 +94,7 @@ IK_BAD = [
     (dict(num_solutions=0), ValueError, r"num_solutions: expected an int >= 1"),
     (dict(restarts=1.5), ValueError, r"restarts: expected an int >= 1"),
     (dict(damping=-1.0), ValueError, r"damping: expected a finite number > 0"),
+    (dict(rounds=0), ValueError, r"rounds: expected an int >= 1"),
     (dict(seed_q=torch.zeros(2, 7, dtype=torch.float64)), ValueError, r"seed_q: expected shape \(1, 7\)"),
     (dict(seed_q=torch.zeros(1, 7)), TypeError, r"seed_q has dtype torch.float32"),
     (dict(world="box"), TypeError, r"world: expected a torchtraj World"),

@@ -53,7 +53,7 @@ class IKResult:
         position_error: ``(B, S)`` m.   orientation_error: ``(B, S)`` rad.
         success: ``(B,)`` bool: at least one valid solution.
         count: ``(B,)`` long: number of valid distinct solutions.
-        iterations: LM iterations run.
+        iterations: LM iterations run (summed over the rounds).
     """
 
     q: Tensor
@@ -93,62 +93,12 @@ def _errors(robot, li: int, q: Tensor, pos: Tensor, Rg: Tensor | None, w: float)
     return torch.cat([e_p, w * e_r], -1), torch.cat([J[:, :3], w * J[:, 3:]], 1), e_p.norm(dim=-1), e_r.norm(dim=-1)
 
 
-def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 16, seed_q: Tensor | None = None,
-             world: World | None = None, generator: torch.Generator | None = None, max_iters: int = 200,
-             damping: float = 1e-3, rot_weight: float = 0.5, distinct: float = 1e-2) -> IKResult:
-    """Several IK solutions per target, by LM from seeded random restarts (see the module doc).
-
-    Args:
-        robot: a `torchtraj.Robot`; the computation runs in its dtype and device.
-        target: a `PoseTarget` (B targets; its tolerances decide success).
-        num_solutions: S, solutions returned per target.
-        restarts: R, seeds per target (>= 1; the first is ``seed_q`` when given).
-        seed_q: optional ``(B, n)`` configuration to start from and to rank by (e.g. the start).
-        world: optional `World` (batch 1 or B): solutions must be collision-free (obstacles and
-            self-collision, the exact fcl validator); colliding ones are rejected.
-        generator: a `torch.Generator` for the random seeds (CPU); results are deterministic
-            for a seeded generator.
-        max_iters: LM iterations.
-        damping: initial LM damping lam (m^2).
-        rot_weight: metres per radian in the task error.
-        distinct: joint-space distance below which two solutions count as one.
-
-    Returns:
-        an `IKResult`.
-
-    Raises:
-        TypeError / ValueError: bad arguments (named).
-    """
-    if not isinstance(target, PoseTarget):
-        raise TypeError(f"target: expected a PoseTarget, received {type(target).__name__}")
-    for name, v, lo in (("num_solutions", num_solutions, 1), ("restarts", restarts, 1), ("max_iters", max_iters, 0)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ValueError(f"{name}: expected an int >= {lo}, received {v!r}")
-    for name, v in (("damping", damping), ("rot_weight", rot_weight), ("distinct", distinct)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{name}: expected a finite number > 0, received {v!r}")
-    li = target.check(robot)
-    B, n, R = target.batch_size, robot.n, restarts
-    dt, dev = robot.dtype, robot.device
-    if seed_q is not None:
-        seed_q = robot.check_q(seed_q, "seed_q")
-        if seed_q.shape != (B, n):
-            raise ValueError(f"seed_q: expected shape ({B}, {n}), received {tuple(seed_q.shape)}")
-    if world is not None:
-        if not isinstance(world, World):
-            raise TypeError(f"world: expected a torchtraj World or None, received {type(world).__name__}")
-        if world.batch_size not in (1, B):
-            raise ValueError(f"world: expected batch_size 1 or B = {B}, received {world.batch_size}")
-    pos = target.position.to(dtype=dt, device=dev).repeat_interleave(R, 0)  # (M, 3)
-    Rg = None if target.quaternion is None else quaternion_to_matrix(target.quaternion.to(dtype=dt, device=dev)).repeat_interleave(R, 0)
-    q = robot.random_configurations(B * R, generator=generator).to(dev)  # (M, n)
-    if seed_q is not None:
-        q = q.reshape(B, R, n)
-        q[:, 0] = seed_q.detach()
-        q = q.reshape(B * R, n)
-    q = robot.clamp_to_limits(q)
-    lam = torch.full((B * R,), float(damping), dtype=dt, device=dev)  # (M,)
-    eye = torch.eye(6 if Rg is not None else 3, dtype=dt, device=dev)
+def _lm(robot, li, q, pos, Rg, rot_weight, damping, max_iters, R, num_solutions):
+    """LM iterations on the seeds ``q (M, n)`` (R consecutive seeds per target); returns the final
+    q, position and angle errors ``(M,)`` and the iterations run."""
+    M = q.shape[0]
+    lam = torch.full((M,), float(damping), dtype=q.dtype, device=q.device)  # (M,)
+    eye = torch.eye(6 if Rg is not None else 3, dtype=q.dtype, device=q.device)
     it = 0
     with torch.no_grad():
         e, J, ep, er = _errors(robot, li, q, pos, Rg, rot_weight)
@@ -167,16 +117,93 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
             lam = torch.where(better, lam * 0.5, lam * 4.0).clamp(1e-12, 1e6)
             # stop once every target has S seeds converged to machine level, or has no seed left
             # that is still moving (LM damping at its cap: stuck at a limit or a local minimum)
-            conv = ((ep < 1e-10) & (er < 1e-9)).reshape(B, R)
-            moving = (~conv & (lam < 1e6).reshape(B, R)).any(1)
+            conv = ((ep < 1e-10) & (er < 1e-9)).reshape(-1, R)
+            moving = (~conv & (lam < 1e6).reshape(-1, R)).any(1)
             if bool(((conv.sum(1) >= num_solutions) | ~moving).all()):
                 break
+    return q, ep, er, it
+
+
+def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 16, seed_q: Tensor | None = None,
+             world: World | None = None, generator: torch.Generator | None = None, max_iters: int = 200,
+             damping: float = 1e-3, rot_weight: float = 0.5, distinct: float = 1e-2, rounds: int = 3) -> IKResult:
+    """Several IK solutions per target, by LM from seeded random restarts (see the module doc).
+
+    Args:
+        robot: a `torchtraj.Robot`; the computation runs in its dtype and device.
+        target: a `PoseTarget` (B targets; its tolerances decide success).
+        num_solutions: S, solutions returned per target.
+        restarts: R, seeds per target (>= 1; the first is ``seed_q`` when given).
+        seed_q: optional ``(B, n)`` configuration to start from and to rank by (e.g. the start).
+        world: optional `World` (batch 1 or B): solutions must be collision-free (obstacles and
+            self-collision, the exact fcl validator); colliding ones are rejected.
+        generator: a `torch.Generator` for the random seeds (CPU); results are deterministic
+            for a seeded generator.
+        max_iters: LM iterations.
+        damping: initial LM damping lam (m^2).
+        rot_weight: metres per radian in the task error.
+        distinct: joint-space distance below which two solutions count as one.
+        rounds: targets left without a valid solution (e.g. every converged seed in collision) get
+            up to ``rounds - 1`` more rounds of ``restarts`` fresh random seeds.
+
+    Returns:
+        an `IKResult`.
+
+    Raises:
+        TypeError / ValueError: bad arguments (named).
+    """
+    if not isinstance(target, PoseTarget):
+        raise TypeError(f"target: expected a PoseTarget, received {type(target).__name__}")
+    for name, v, lo in (("num_solutions", num_solutions, 1), ("restarts", restarts, 1), ("max_iters", max_iters, 0),
+                        ("rounds", rounds, 1)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{name}: expected an int >= {lo}, received {v!r}")
+    for name, v in (("damping", damping), ("rot_weight", rot_weight), ("distinct", distinct)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected a finite number > 0, received {v!r}")
+    li = target.check(robot)
+    B, n, R = target.batch_size, robot.n, restarts
+    dt, dev = robot.dtype, robot.device
+    if seed_q is not None:
+        seed_q = robot.check_q(seed_q, "seed_q")
+        if seed_q.shape != (B, n):
+            raise ValueError(f"seed_q: expected shape ({B}, {n}), received {tuple(seed_q.shape)}")
+    if world is not None:
+        if not isinstance(world, World):
+            raise TypeError(f"world: expected a torchtraj World or None, received {type(world).__name__}")
+        if world.batch_size not in (1, B):
+            raise ValueError(f"world: expected batch_size 1 or B = {B}, received {world.batch_size}")
+    pos_all = target.position.to(dtype=dt, device=dev)  # (B, 3)
+    Rg_all = None if target.quaternion is None else quaternion_to_matrix(target.quaternion.to(dtype=dt, device=dev))
+    w_all = None
+    if world is not None:
+        w_all = world.to(dtype=dt, device=dev)
+        w_all = w_all.expand(B) if w_all.batch_size == 1 and B > 1 else w_all
+    qs, oks, eps, ers, it = [], [], [], [], 0
+    todo = torch.arange(B, device=dev)  # targets still without a valid solution
+    for rnd in range(rounds):
+        q0 = robot.random_configurations(B * R, generator=generator).to(dev).reshape(B, R, n)
+        if rnd == 0 and seed_q is not None:
+            q0[:, 0] = seed_q.detach()
+        sel = todo.repeat_interleave(R)  # (M,) target of each seed of this round
+        q, ep, er, k = _lm(robot, li, robot.clamp_to_limits(q0[todo].reshape(-1, n)), pos_all[sel],
+                           None if Rg_all is None else Rg_all[sel], rot_weight, damping, max_iters, R, num_solutions)
+        it += k
         ok = (ep <= target.position_tolerance) & (er <= target.orientation_tolerance) & robot.within_limits(q)
-        if world is not None and bool(ok.any()):
-            w = world.to(dtype=dt, device=dev)
-            w = w.expand(B) if w.batch_size == 1 and B > 1 else w
-            w = w[torch.arange(B, device=dev).repeat_interleave(R)]
-            ok = ok & validate_states(robot, w, q).to(ok.device)
+        if w_all is not None and bool(ok.any()):
+            ok = ok & validate_states(robot, w_all[sel], q).to(ok.device)
+        full = lambda x, fill: torch.full((B, R, *x.shape[1:]), fill, dtype=x.dtype, device=dev).index_copy_(  # noqa: E731
+            0, todo, x.reshape(len(todo), R, *x.shape[1:]))
+        qs.append(full(q, 0.0) if rnd else q.reshape(B, R, n))
+        oks.append(full(ok, False))
+        eps.append(full(ep, math.inf))
+        ers.append(full(er, math.inf))
+        todo = todo[~ok.reshape(len(todo), R).any(1)]
+        if len(todo) == 0:
+            break
+    q = torch.cat(qs, 1).reshape(-1, n)  # (B * R * rounds run, n)
+    ok, ep, er = torch.cat(oks, 1).reshape(-1), torch.cat(eps, 1).reshape(-1), torch.cat(ers, 1).reshape(-1)
+    R = len(qs) * R
     # per target: valid solutions first (nearest to the seed configuration), then distinct ones
     q3, ok3 = q.reshape(B, R, n), ok.reshape(B, R)
     ep3, er3 = ep.reshape(B, R), er.reshape(B, R)
