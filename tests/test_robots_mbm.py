@@ -1,6 +1,5 @@
 """The bundled UR5 and Fetch, their MotionBenchMaker problems, convex decomposition, fcl across dtypes."""
 import copy
-import math
 import os
 import pickle
 import sys
