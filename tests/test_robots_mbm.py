@@ -223,6 +223,36 @@ def test_bundled_sphere_fits_follow_the_pieces(name, tmp_path, monkeypatch):
     assert set(np.unique(fit.links).tolist()) == set(r.collision_links)
 
 
+def test_sphere_fit_covers_the_decomposed_mesh(ur5):
+    """The pieces of one mesh are covered as a union: every point of the real mesh lies inside the
+    link's spheres, with at most max_spheres (24) spheres per link (not per piece)."""
+    from torchtraj.collision.sphere_fit import fit_link_spheres
+
+    fit = fit_link_spheres(ur5)
+    assert np.bincount(fit.links).max() <= 24
+    for name in ("forearm_link", "upper_arm_link", "base_link"):
+        li = ur5.link_index(name)
+        sh = ur5.collision_shapes[li][0]
+        m = trimesh.load(sh.source.split("#")[0], force="mesh")
+        pts = np.concatenate([m.vertices, m.sample(3000, seed=0)]) @ sh.origin[:3, :3].T + sh.origin[:3, 3]
+        sel = fit.links == li
+        gap = (np.linalg.norm(pts[:, None] - fit.centers[sel][None], axis=-1) - fit.radii[sel][None]).min(1)
+        assert gap.max() <= 1e-9, (name, gap.max())
+
+
+def test_union_fit_of_two_pieces():
+    from torchtraj.collision.sphere_fit import fit_hull_spheres
+
+    a = trimesh.creation.box(extents=(0.3, 0.05, 0.05)).vertices + [0.15, 0, 0]
+    b = trimesh.creation.box(extents=(0.05, 0.05, 0.3)).vertices + [0.0, 0, 0.15]
+    c, r, pm, px = fit_hull_spheres([a, b], max_spheres=12, resolution=0.01)
+    pts = np.concatenate([trimesh.Trimesh(v, trimesh.convex.convex_hull(v).faces).sample(2000, seed=1) for v in (a, b)])
+    assert ((np.linalg.norm(pts[:, None] - c[None], axis=-1) - r[None]).min(1) <= 1e-9).all()
+    corner = np.array([0.25, 0.0, 0.25])  # inside the L's hull, 17 cm from the L: not covered
+    assert ((np.linalg.norm(corner - c, axis=-1) - r) > 0.05).all()
+    assert len(r) <= 12 and float(px.max()) < 0.05
+
+
 # ---------------------------------------------------------------- fcl model across dtypes
 def test_fcl_model_copies_across_dtypes():
     """Was: TypeError "no default __reduce__ due to non-trivial __cinit__" on deepcopy."""

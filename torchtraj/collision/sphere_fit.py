@@ -84,14 +84,29 @@ def _planes(v: np.ndarray) -> np.ndarray:
     return hull_planes(v)
 
 
-def protrusion(centers: np.ndarray, radii: np.ndarray, planes: np.ndarray, vertices: np.ndarray,
+def protrusion(centers: np.ndarray, radii: np.ndarray, planes, vertices,
                samples: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Per sphere mean and max distance of the union's boundary outside the hull.
+    """Per sphere mean and max distance of the union's boundary outside the hull (or outside the
+    union of convex pieces: ``planes`` and ``vertices`` then lists, one entry per piece).
 
     The boundary is sampled with ``samples`` points per sphere (a Fibonacci sphere), points
     inside another sphere dropped; the outside distance is exact (closest point on the hull
-    triangles).
+    triangles; the nearest piece for a union).
     """
+    if isinstance(vertices, (list, tuple)):
+        per = [protrusion_points(centers, radii, pl, v, samples) for pl, v in zip(planes, vertices)]
+        dist = np.min([d for d, _ in per], axis=0)  # (m, P) outside the nearest piece
+        on_boundary = per[0][1]
+        w = on_boundary.sum(1).clip(min=1)
+        return (dist * on_boundary).sum(1) / w, dist.max(1)
+    dist, on_boundary = protrusion_points(centers, radii, planes, vertices, samples)
+    w = on_boundary.sum(1).clip(min=1)
+    return (dist * on_boundary).sum(1) / w, dist.max(1)
+
+
+def protrusion_points(centers, radii, planes, vertices, samples: int = 64):
+    """``dist (m, P)``: outside distance to one convex hull of each boundary sample, and
+    ``on_boundary (m, P)``: the sample lies on the union of the spheres' boundary."""
     i = np.arange(samples) + 0.5
     phi = np.arccos(1 - 2 * i / samples)
     th = np.pi * (1 + 5 ** 0.5) * i
@@ -112,39 +127,66 @@ def protrusion(centers: np.ndarray, radii: np.ndarray, planes: np.ndarray, verti
         q = torch.from_numpy(pts[sel])[:, None]  # (Q, 1, 3)
         cp = closest_point_triangle(q, tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])  # (Q, F, 3)
         dist[sel] = (cp - q).norm(dim=-1).min(1).values.numpy()
-    w = on_boundary.sum(1).clip(min=1)
-    return (dist * on_boundary).sum(1) / w, dist.max(1)
+    return dist, on_boundary
 
 
-def fit_hull_spheres(vertices: np.ndarray, max_protrusion: float = 0.01, max_spheres: int = 16,
+def fit_hull_spheres(vertices, max_protrusion: float = 0.01, max_spheres: int = 16,
                      resolution: float = 0.01, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Spheres covering the convex hull of ``vertices (V, 3)`` (see the module doc).
+    """Spheres covering the convex hull of ``vertices (V, 3)`` (see the module doc), or the union
+    of convex pieces (``vertices`` a list of ``(V_i, 3)``: a decomposed link mesh).
+
+    For a union, the surface to cover is the union's boundary: the pieces' subdivided hull
+    triangles less those inside another piece (all three vertices inside a convex piece: the
+    whole triangle is), and a candidate's depth is its largest depth inside any piece (a lower
+    bound of its distance to the union's boundary, so the cover test stays conservative). The
+    radii are then set exactly as for one hull, so the spheres hold the union's whole boundary.
 
     Returns:
         centers ``(m, 3)``, radii ``(m,)``, protrusion mean ``(m,)`` and max ``(m,)``.
     """
     from scipy.spatial import ConvexHull
 
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    hull = ConvexHull(v)
-    planes = _planes(v)
-    tri = _subdivide(v, hull.simplices, resolution)  # (N, 3, 3)
+    union = isinstance(vertices, (list, tuple))
+    pieces = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in (vertices if union else [vertices])]
+    plist = [_planes(p) for p in pieces]
+    parts = []
+    for i, p in enumerate(pieces):
+        t = _subdivide(p, ConvexHull(p).simplices, resolution)  # (N_i, 3, 3)
+        for j, pl in enumerate(plist):  # drop triangles inside another piece (not on the union's boundary)
+            if j != i and len(t):
+                inside = ((t.reshape(-1, 3) @ pl[:, :3].T - pl[:, 3]).max(-1) < -1e-9).reshape(-1, 3).all(1)
+                t = t[~inside]
+        parts.append(t)
+    tri = np.concatenate(parts)  # (N, 3, 3)
+    v = np.concatenate(pieces)
+    planes = plist[0]
     surf, inv = np.unique(np.round(tri.reshape(-1, 3), 12), axis=0, return_inverse=True)  # (U, 3)
     tri_ids = inv.reshape(-1, 3)  # (N, 3)
     rng = np.random.default_rng(seed)
     lo, hi = v.min(0), v.max(0)
     box = rng.uniform(lo, hi, size=(30000, 3))
-    depth = -(box @ planes[:, :3].T - planes[:, 3]).max(-1)  # distance to the boundary inside
+
+    def depth_of(x):  # (C,) largest depth inside any piece; (C,) the piece that gives it
+        d = np.stack([-(x @ pl[:, :3].T - pl[:, 3]).max(-1) for pl in plist])  # (pieces, C)
+        return d.max(0), d.argmax(0)
+
+    depth, _ = depth_of(box)  # distance to the boundary inside
     cand, cdepth = box[depth > 0][:1500], depth[depth > 0][:1500]
     if cand.shape[0] == 0:
         cand, cdepth = v.mean(0, keepdims=True), np.zeros(1)
     else:  # add copies pushed up the depth function, toward the hull's medial core
         x, dx = cand.copy(), cdepth.copy()
         for it in range(25):
-            val = x @ planes[:, :3].T - planes[:, 3]  # (C, F)
-            step = planes[val.argmax(1), :3] * (0.5 * dx * 0.9 ** it + 1e-4)[:, None]
+            _, which = depth_of(x)
+            step = np.empty_like(x)
+            for k, pl in enumerate(plist):  # step away from the nearest face of the deepest piece
+                sel = which == k
+                if sel.any():
+                    val = x[sel] @ pl[:, :3].T - pl[:, 3]  # (C_k, F)
+                    step[sel] = pl[val.argmax(1), :3]
+            step *= (0.5 * dx * 0.9 ** it + 1e-4)[:, None]
             y = x - step
-            dy = -(y @ planes[:, :3].T - planes[:, 3]).max(-1)
+            dy, _ = depth_of(y)
             up = dy > dx
             x[up], dx[up] = y[up], dy[up]
         cand, cdepth = np.concatenate([cand, x]), np.concatenate([cdepth, dx])
@@ -176,7 +218,7 @@ def fit_hull_spheres(vertices: np.ndarray, max_protrusion: float = 0.01, max_sph
     r = np.array([need[a == i, i].max() if (a == i).any() else 0.0 for i in range(len(picked))])
     keep = r > 0
     c, r = c[keep], r[keep]
-    pm, px = protrusion(c, r, planes, v)
+    pm, px = protrusion(c, r, plist, pieces) if union else protrusion(c, r, planes, v)
     return c, r, pm, px
 
 
@@ -219,8 +261,9 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
         progress: show a tqdm progress bar over the shapes while fitting (None: only on a
             terminal; a cached fit shows nothing).
 
-    Each convex piece of a decomposed link mesh (`torchtraj.kinematics.convex`) is covered on
-    its own, so the spheres follow the decomposition rather than the link's single hull.
+    The convex pieces of a decomposed link mesh (`torchtraj.kinematics.convex`) are covered as
+    one union (`fit_hull_spheres` of the list), so the spheres follow the decomposition rather
+    than the link's single hull.
     """
     if not max_protrusion > 0:
         raise ValueError(f"max_protrusion: expected > 0, received {max_protrusion}")
@@ -232,6 +275,18 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
         h.update(f"{li}|{sh.kind}|".encode())
         h.update(np.ascontiguousarray(_shape_hull(sh), dtype=np.float64).tobytes())
         h.update(np.ascontiguousarray(sh.size, dtype=np.float64).tobytes())
+    # the convex pieces of one decomposed mesh ("file#k" sources, `torchtraj.kinematics.convex`)
+    # are covered together, as one union: at most max_spheres per mesh, not per piece (the sphere
+    # model pads every link to its largest sphere count, so per-piece covers cost ~8x)
+    groups: list[tuple[int, list]] = []
+    for li, sh in shapes:
+        base = sh.source.split("#")[0] if "#" in sh.source else None
+        if base is not None and groups and groups[-1][0] == li and groups[-1][1][0].source.split("#")[0] == base:
+            groups[-1][1].append(sh)
+        else:
+            groups.append((li, [sh]))
+    if any(len(g) > 1 for _, g in groups):
+        h.update(b"|union-of-pieces")  # robots without pieces keep their keys (the bundled Panda fit)
     key = h.hexdigest()[:20]
     folder = cache_dir or os.environ.get("TORCHTRAJ_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "torchtraj")
     path = _cache_path(folder, key)
@@ -250,10 +305,13 @@ def fit_link_spheres(robot, max_protrusion: float = 0.01, max_spheres: int = 24,
     except ImportError:
         def tqdm(it, **_):
             return it
-    bar = tqdm(shapes, desc=f"sphere fit of {getattr(robot, 'name', 'robot')} (cached after)", unit="shape",
+    bar = tqdm(groups, desc=f"sphere fit of {getattr(robot, 'name', 'robot')} (cached after)", unit="shape",
                disable=None if progress is None else not progress, leave=False)
-    for li, sh in bar:
-        if sh.kind == "sphere":
+    for li, group in bar:
+        sh = group[0]
+        if len(group) > 1:
+            c, r, pm, px = fit_hull_spheres([_shape_hull(g) for g in group], max_protrusion, max_spheres, resolution, seed)
+        elif sh.kind == "sphere":
             o = np.asarray(sh.origin, float)
             c, r = o[None, :3, 3], np.asarray(sh.size, float).ravel()[:1]
             pm, px = np.zeros(1), np.zeros(1)
