@@ -15,7 +15,20 @@ setup(
             "kinematics/robots/panda/*.srdf",
             "kinematics/robots/panda/*.md",
             "kinematics/robots/panda/meshes/collision/*",
+            "kinematics/robots/ur5/*.urdf",
+            "kinematics/robots/ur5/*.srdf",
+            "kinematics/robots/ur5/*.md",
+            "kinematics/robots/ur5/meshes/*.stl",
+            "kinematics/robots/ur5/meshes/robotiq/*",
+            "kinematics/robots/ur5/meshes/ur5/collision/*",
+            "kinematics/robots/fetch/*.urdf",
+            "kinematics/robots/fetch/*.srdf",
+            "kinematics/robots/fetch/*.md",
+            "kinematics/robots/fetch/meshes/*",
+            "kinematics/robots/convex/*.npz",
             "data/mbm_panda/*",
+            "data/mbm_ur5/*",
+            "data/mbm_fetch/*",
             "collision/fits/*.npz",
         ],
     },
@@ -31,6 +44,8 @@ setup(
         "scipy>=1.10",
         "PyYAML>=6",
         "gymnasium>=1.0,<2",
+        "tqdm>=4.60",  # progress of sphere fits and convex decompositions
+        "coacd>=1.0.14",  # convex decomposition of concave link meshes (cached; bundled robots ship theirs)
     ],
     extras_require={
         # ray: the distributed tests run in the default suite (about 30 s, a local Ray)
