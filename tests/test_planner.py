@@ -3,7 +3,7 @@ import pytest
 import torch
 from problems import free_space_problem, make_robot, sphere_obstacle_problem
 
-from torchtraj import Planner, PoseTarget, Status, UserTerm, World
+from torchtraj import Planner, PoseTarget, SCOSettings, Status, UserTerm, World
 
 
 def _planner(robot, **kw):
@@ -27,7 +27,8 @@ def test_free_space_straight_line_is_optimal(dtype):
 def test_sphere_obstacle_keeps_safety_distance(backend):
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
-    planner = _planner(robot, collision=backend, d_safe=0.02, n_steps=12)
+    # a polish budget above what convergence needs: the planner ends at TrajOpt's optimum
+    planner = _planner(robot, collision=backend, d_safe=0.02, n_steps=12, settings=SCOSettings(polish_iters=100))
     straight = planner.collision.model.rows(
         start[:, None] + torch.linspace(0, 1, 12, dtype=torch.float64)[None, :, None] * (goal - start)[:, None],
         world, 0.0, continuous=False, self_collision=False)
@@ -89,8 +90,9 @@ def test_start_outside_limits_gets_a_status():
 def test_warm_start_from_solution_converges_at_once():
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
-    planner = _planner(robot, collision="fcl")
+    planner = _planner(robot, collision="fcl", settings=SCOSettings(polish_iters=100))  # polish to convergence
     cold = planner(start, goal, world)
+    assert cold.status[0] == Status.CONVERGED
     warm = planner(start, goal, world, init=cold.traj)
     assert warm.success[0] and warm.iterations[0] <= 1 < cold.iterations[0]
 
@@ -99,7 +101,21 @@ def test_multi_start_keeps_a_valid_start():
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
     res = _planner(robot, collision="fcl", n_starts=3)(start, goal, world)
-    assert res.success[0] and res.sco.traj.shape[0] == 3 and 0 <= int(res.start_index[0]) < 3
+    # res.sco holds the kept start only; the starts raced, the first valid one stopped the others
+    assert res.success[0] and res.sco.traj.shape[0] == 1 and 0 <= int(res.start_index[0]) < 3
+    assert res.qp_solves_all[0] >= res.qp_solves[0] and res.traj.equal(res.sco.traj)
+
+
+def test_defaults_stop_valid_and_polish():
+    """Planner(robot) defaults: 12 waypoints, 2 racing starts, first-feasible stop + polish."""
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    planner = Planner(robot, backward="none")
+    assert planner.n_steps == 12 and planner.n_starts == 2 and planner.max_starts == 8
+    res = planner(start, goal, world)
+    assert res.success[0] and res.status[0] in (Status.CONVERGED, Status.FEASIBLE)
+    assert res.validation.valid[0] and res.iterations[0] == len(res.sco.steps[0])
+    assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
 
 
 def test_user_inequality_term():

@@ -7,6 +7,7 @@ world, optional initial trajectories), a `PlanResult` of per-problem tensors bac
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass, field
@@ -16,17 +17,47 @@ from torch import Tensor, nn
 
 from torchtraj._backward.adjoint import AdjointSettings, differentiable_traj
 from torchtraj.collision.base import CollisionModel, make_collision_model
-from torchtraj.collision.validate import validate, validate_states
+from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World, quaternion_to_matrix
 from torchtraj.kinematics.robot import Robot
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
+from torchtraj.optim.seeds import via_point_seeds
 from torchtraj.optim.terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
 from torchtraj.optim.terms.goals import _rotation_log
 
 __all__ = ["Planner", "PlanResult", "Status", "BACKWARD_MODES"]
 
 BACKWARD_MODES = ("adjoint", "unroll", "none")
+
+
+@contextlib.contextmanager
+def _thread_limits():
+    """BLAS at one thread for the duration of a planner call (restored after), if threadpoolctl
+    is installed.
+
+    The planner's numpy algebra is on matrices of ~100 x 100, where BLAS threads only add
+    synchronization: with OpenBLAS's default threads one 99x70 JᵀJ took 7.9 ms under load
+    against 0.02 ms single-threaded (measured). torch's intra-op thread count is the user's
+    (proxsuite's process-wide OpenMP change is undone by `BatchQPSolver`); proxsuite itself runs
+    `SCOSettings.qp.num_threads` (1) threads.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its own setting
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+def _gather_validation(verdicts: list) -> ValidationResult:
+    """One `ValidationResult` from per-problem pieces ``(result, row, _)``."""
+    cat = lambda name: torch.stack([getattr(v, name)[j] for v, j, _ in verdicts])  # noqa: E731
+    pick = lambda name: [getattr(v, name)[j] for v, j, _ in verdicts]  # noqa: E731
+    return ValidationResult(valid=cat("valid"), in_limits=cat("in_limits"), collision_free=cat("collision_free"),
+                            first_time=cat("first_time"), first_s=cat("first_s"), first_pair=pick("first_pair"),
+                            reason=pick("reason"), checks=cat("checks"))
 
 
 @dataclass
@@ -37,19 +68,25 @@ class PlanResult:
         traj: (B, T, n) trajectories (the best start of each problem).
         success: (B,) bool: valid by the exact validator (collision-free between waypoints,
             within joint limits) and at the goal, from a valid start and goal.
-        status: (B,) long `Status` of the optimizer for the kept start.
-        iterations: (B,) accepted SQP steps; qp_solves: (B,) QPs solved.
+        status: (B,) long `Status` of the optimizer for the kept start (CONVERGED: a KKT point;
+            FEASIBLE: stopped valid before convergence, see `torchtraj.optim.sco`).
+        iterations: (B,) accepted SQP steps and qp_solves: (B,) QPs solved, both of the kept start.
+        qp_solves_all: (B,) QPs solved by all starts of the problem (replaced ones included).
         merit: (B,) final merit; violation: (B,) largest constraint violation.
         valid_start, valid_goal: (B,) bool.
-        start_index: (B,) which initial trajectory was kept (multi-start).
+        start_index: (B,) which initial trajectory was kept: 0 the straight line (or the given
+            init), j >= 1 the j-th via-point seed.
         history: per problem, merit after each accepted step.
         gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem (OK, WEAKLY_ACTIVE,
             DEGENERATE, NOT_CONVERGED, INVALID, QP_FAILED, NONFINITE; the last four get a zero
             gradient), or None when no input requires grad. DEGENERATE and NONFINITE are
             written into this tensor by `loss.backward()`: read it after the backward pass.
         validation: the `ValidationResult` of the kept trajectories.
-        sco: the raw `SCOResult` of all starts (final rows and QP multipliers, for the backward pass).
-        timings: seconds: "total", "sco", "terms", "qp", "validate" for the whole batch.
+        sco: the `SCOResult` of the kept starts (B rows: final rows and QP multipliers at the
+            kept trajectories, for the backward pass).
+        timings: seconds for the whole batch: "total", "sco" (the SCO loops), inside it "terms"
+            (term rows: kinematics and collision), "qp_build", "qp" (solves), "check" (exact
+            validation of candidates); "seeds"; "validate" (all exact validation, "check" included).
     """
 
     traj: Tensor
@@ -62,6 +99,7 @@ class PlanResult:
     valid_start: Tensor
     valid_goal: Tensor
     start_index: Tensor
+    qp_solves_all: Tensor
     history: list
     validation: object
     sco: SCOResult = field(repr=False)
@@ -83,10 +121,18 @@ class Planner(nn.Module):
         velocity_weight, acceleration_weight: per-joint (n,) or scalar smoothness weights
             (learnable `nn.Parameter`s, kept as logs).
         terms: extra `Term`s (user costs and constraints).
-        settings: `SCOSettings` (TrajOpt's defaults).
-        n_starts: initial trajectories per problem, solved in the same batch; the best valid one
-            is kept (the straight line is always the first).
-        seed: seed of the multi-start perturbations.
+        settings: `SCOSettings` (TrajOpt's defaults, with the first-feasible stop, polishing
+            and abandonment of `torchtraj.optim.sco`).
+        collision_coeff: coefficient of the collision penalty (times mu).
+        n_starts: initial trajectories per problem and round, solved in the same batch (the
+            straight line, or `init`, is the first of round 0; the others are via-point seeds
+            ranked on the problem's scene, `torchtraj.optim.seeds`). The starts of a problem race:
+            the first whose point passes the exact validator stops the others.
+        max_starts: initial trajectories per problem in all: a start that stops without passing the
+            validator while its problem is unsolved is replaced by the next via-point seed, until
+            the problem has run max_starts of them.
+        seed: seed of the via-point draws (each problem's draw also depends on its own start and
+            goal only, never on its batch-mates).
         validate_resolution: the validator's largest link-point motion between checks (m).
         d_self: safety distance of self-collision pairs (default -0.02 m with "spheres", whose
             conservative cover makes neighbouring links overlap where the meshes do not; else 0).
@@ -96,10 +142,10 @@ class Planner(nn.Module):
             the policy for unconverged problems); default `AdjointSettings()`.
     """
 
-    def __init__(self, robot: Robot, n_steps: int = 24, collision="spheres", d_safe: float = 0.01,
+    def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
                  d_check: float = 0.04, continuous: bool = True, velocity_weight=1.0, acceleration_weight=0.0,
-                 terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int = 1,
-                 seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
+                 terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int = 2,
+                 max_starts: int = 8, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None):
         super().__init__()
         if backward not in BACKWARD_MODES:
@@ -114,6 +160,9 @@ class Planner(nn.Module):
             raise ValueError(f"n_steps: expected an int >= 3 (start, at least one free waypoint, end), got {n_steps!r}")
         if not isinstance(n_starts, int) or n_starts < 1:
             raise ValueError(f"n_starts: expected an int >= 1, got {n_starts!r}")
+        if not isinstance(max_starts, int) or max_starts < n_starts:
+            raise ValueError(f"max_starts: expected an int >= n_starts = {n_starts}, got {max_starts!r}")
+        self.max_starts = max_starts
         self.robot = robot
         self.n_steps = n_steps
         self.n_starts = n_starts
@@ -195,24 +244,49 @@ class Planner(nn.Module):
             if not torch.isfinite(init).all():
                 raise ValueError("init: contains NaN or Inf")
 
-    def _initial(self, problem: Problem, init: Tensor | None, robot: Robot) -> Tensor:
-        """(B*K, T, n): the given or straight-line trajectory, then K-1 via-point perturbations per problem."""
-        base = problem.straight_line() if init is None else init.detach().to(problem.start)
+    def _seeds(self, problem: Problem, init: Tensor | None, round_: int, coll) -> Tensor:
+        """(B, K, T, n) the first initial trajectories: the given or straight-line trajectory, then
+        via-point seeds 1..K-1 scored on the problem's own scene (`torchtraj.optim.seeds`)."""
+        first = (problem.straight_line() if init is None else init.detach().to(problem.start))[:, None]
         K = self.n_starts
         if K == 1:
-            return base
-        B, T, n = base.shape
-        g = torch.Generator().manual_seed(self.seed)
-        span = torch.where(torch.isfinite(robot.upper - robot.lower), robot.upper - robot.lower,
-                           torch.full_like(robot.lower, 6.28))
-        out = [base]
-        s = torch.linspace(0, 1, T, dtype=base.dtype, device=base.device)[None, :, None]
-        for _ in range(K - 1):
-            via = base[:, T // 2] + 0.25 * span * torch.randn(B, n, generator=g, dtype=torch.float64).to(base)
-            via = torch.maximum(torch.minimum(via, robot.upper), robot.lower)  # (B, n)
-            w = 1 - (2 * s - 1).abs()  # (1, T, 1): hat function, 0 at the ends, 1 in the middle
-            out.append(base + w * (via - base[:, T // 2])[:, None, :])
-        return torch.stack(out, 1).reshape(B * K, T, n)
+            return first
+        B = problem.batch_size
+        rep = torch.arange(B, device=problem.start.device).repeat_interleave(K - 1)
+        rest = self._seed_paths(problem.select(rep), list(range(1, K)) * B, coll)
+        return torch.cat([first, rest.reshape(B, K - 1, *rest.shape[1:])], 1)
+
+    def _seed_paths(self, problem: Problem, which: list, coll) -> Tensor:
+        """(P, T, n): via-point seed number ``which[i]`` of problem i (drawn with salt ``which[i]``,
+        so the j-th seed of a problem depends on the problem and j only)."""
+        model = coll.model if coll is not None and problem.world is not None else None
+        d_safe = coll.d_safe if coll is not None else 0.0
+        out = [None] * problem.batch_size
+        for j in sorted(set(which)):
+            idx = [i for i, w in enumerate(which) if w == j]
+            sel = torch.tensor(idx, device=problem.start.device)
+            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe)[:, 0]
+            for k, i in enumerate(idx):
+                out[i] = paths[k]
+        return torch.stack(out)
+
+    def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
+        """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
+        Verdicts are cached per (row, attempt) for `PlanResult.validation` (the last one of a row
+        is that of its final trajectory: `SCOSolver` checks a kept start's final point last)."""
+        world = problem.world if problem.world is not None else World.empty(problem.batch_size, dtype=problem.start.dtype,
+                                                                                device=problem.start.device)
+
+        def check(idx: Tensor, traj: Tensor) -> Tensor:
+            v = validate(robot, world[idx], traj, resolution=self.validate_resolution)
+            ok = v.valid.to(traj.device)
+            if problem.pose_goal is not None:
+                ok = ok & self._at_pose(robot, traj[:, -1], problem.pose_goal.select(idx))
+            for j, i in enumerate(idx.tolist()):
+                cache[(i, attempt[i])] = (v, j, bool(ok[j]))
+            return ok
+
+        return check
 
     # ------------------------------------------------------------------ forward
     def forward(self, start: Tensor, goal, world: World | None = None, init: Tensor | None = None) -> PlanResult:
@@ -222,15 +296,21 @@ class Planner(nn.Module):
             start: (B, n) start configurations (their dtype and device are the result's).
             goal: (B, n) joint goals, or a `PoseTarget` (link, position (B, 3), quaternion (B, 4) or None).
             world: a `World` of batch 1 (shared) or B, or None (free space).
-            init: optional (B, T, n) initial trajectories (warm start); default straight lines.
+            init: optional (B, T, n) initial trajectories (warm start), the first start of each
+                problem; default straight lines.
 
         Returns:
             a `PlanResult`.
         """
-        t_all = time.perf_counter()
         self._check(start, goal, world, init)
+        with _thread_limits():
+            return self._forward(start, goal, world, init)
+
+    def _forward(self, start, goal, world, init) -> PlanResult:
+        t_all = time.perf_counter()
+        timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0, "check": 0.0, "seeds": 0.0}
         robot, coll = self._robot_like(start)
-        B, K = start.shape[0], self.n_starts
+        B, dev = start.shape[0], start.device
         if world is not None:
             world = world.to(dtype=start.dtype, device=start.device)
             if world.batch_size == 1 and B > 1:
@@ -244,7 +324,7 @@ class Planner(nn.Module):
         free_world = world if world is not None else World.empty(B, dtype=start.dtype, device=start.device)
         valid_start = validate_states(robot, free_world, start.detach())
         valid_goal = validate_states(robot, free_world, joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
-        t_check = time.perf_counter() - t0
+        t_val = time.perf_counter() - t0
 
         terms = list(self.smoothness) + ([coll] if coll is not None and world is not None else []) + list(self.terms)
         if pose is not None:
@@ -252,49 +332,111 @@ class Planner(nn.Module):
         status0 = torch.full((B,), int(Status.RUNNING))
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
-        idx = torch.arange(B).repeat_interleave(K)
-        big = problem.select(idx.to(start.device)) if K > 1 else problem
-        inits = self._initial(problem, init, robot)
+        solver = SCOSolver(self.settings)
+        cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
+        K = self.n_starts
+        rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
+        big = problem.select(rep)
         t0 = time.perf_counter()
-        res = SCOSolver(self.settings).solve(big, terms, inits, status=status0[idx])
-        t_sco = time.perf_counter() - t0
+        inits = self._seeds(problem, init, 0, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        timings["seeds"] += time.perf_counter() - t0
+        seed_of = list(range(K)) * B  # which seed of its problem each row runs
+        attempt = [0] * (B * K)
+        used = [K] * B  # seeds used per problem
+        check_rows = self._check_fn(robot, big, cache, attempt)
+
+        def refill(rows: list) -> dict:
+            """New via-point seeds for the stopped starts of unsolved problems, within max_starts."""
+            give = [i for i in rows if used[i // K] < self.max_starts]
+            if not give:
+                return {}
+            t0 = time.perf_counter()
+            for i in give:  # the j-th seed of a problem is drawn with salt j: independent of the batch
+                used[i // K] += 1
+                seed_of[i] = used[i // K] - 1
+                attempt[i] += 1
+            idx = torch.tensor(give, device=dev)
+            trajs = self._seed_paths(big.select(idx), [seed_of[i] for i in give], coll)
+            timings["seeds"] += time.perf_counter() - t0
+            return {i: trajs[j] for j, i in enumerate(give)}
 
         t0 = time.perf_counter()
-        check = validate(robot, big.world if big.world is not None else World.empty(B * K, dtype=start.dtype),
-                         res.traj, resolution=self.validate_resolution)
-        t_val = time.perf_counter() - t0 + t_check
-        ok = check.valid.to(start.device) & (res.status != int(Status.INVALID_START)) & (res.status != int(Status.INVALID_GOAL))
-        if pose is not None:
-            ok = ok & self._at_pose(robot, res.traj[:, -1], big.pose_goal)
-        # keep the best start of each problem: valid first, then converged, then lowest merit
-        score = (~ok).double() * 1e12 + (res.status != int(Status.CONVERGED)).double() * 1e6 + res.merit.double().clamp(max=1e5)
-        best = score.reshape(B, K).argmin(1)  # (B,)
-        pick = torch.arange(B) * K + best.cpu()
-        dev = start.device
-        traj, gradient = res.traj[pick.to(dev)], None
+        res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows, final=False,
+                           refill=refill if self.max_starts > K else None)
+        t_sco = time.perf_counter() - t0
+        for key in ("terms", "qp_build", "qp", "check"):
+            timings[key] += res.timings[key]
+        # keep, per problem, its best start: valid first, then converged, then lowest merit
+        valid, status, merit = res.valid.cpu(), res.status.cpu(), res.merit.cpu()
+        keys = [(not bool(valid[i]), int(status[i]) != int(Status.CONVERGED), float(merit[i])) for i in range(B * K)]
+        best = [min(range(b * K, (b + 1) * K), key=keys.__getitem__) for b in range(B)]
+        # an unsolved problem's best start may still be valid exactly although the sphere model
+        # says otherwise (the model is conservative): one exact check of it
+        late = [b for b in range(B) if not bool(valid[best[b]]) and (best[b], attempt[best[b]]) not in cache
+                and bool(valid_start[b]) and bool(valid_goal[b])]
+        if late:
+            t0 = time.perf_counter()
+            rows_l = torch.tensor([best[b] for b in late], device=dev)
+            check_rows(rows_l, res.traj[rows_l])
+            t_val += time.perf_counter() - t0
+        kept = [{"res": res, "row": best[b], "id": (best[b], attempt[best[b]]), "start": seed_of[best[b]]}
+                for b in range(B)]
+
+        # the kept starts as one batch: rows and final-QP multipliers there (the backward reads them)
+        pick = [kept[b]["row"] for b in range(B)]
+        src = [kept[b]["res"] for b in range(B)]
+        take = lambda name: torch.stack([getattr(src[b], name)[pick[b]] for b in range(B)])  # noqa: E731
+        traj, mu, trust = take("traj"), take("mu"), take("trust")
+        t0 = time.perf_counter()
+        rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+        t_sco += time.perf_counter() - t0
+        for key in ("terms", "qp_build", "qp"):
+            timings[key] += t_fin[key]
+        verdicts = [cache.get(kept[b]["id"]) for b in range(B)]
+        success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
+        success &= valid_start.to(dev) & valid_goal.to(dev)
+        missing = [b for b in range(B) if verdicts[b] is None]
+        if missing:  # starts never checked (invalid start or goal): validated here for the report
+            t0 = time.perf_counter()
+            m = torch.tensor(missing, device=dev)
+            v = validate(robot, free_world[m], traj[m], resolution=self.validate_resolution)
+            for j, b in enumerate(missing):
+                verdicts[b] = (v, j, False)
+            t_val += time.perf_counter() - t0
+        validation = _gather_validation(verdicts)
+        sco = SCOResult(
+            traj=traj, status=take("status"), iterations=take("iterations"), qp_solves=take("qp_solves"),
+            qp_solves_all=res.qp_solves_all.reshape(B, K).sum(1), attempts=res.attempts.reshape(B, K).sum(1),
+            merit=merit, violation=violation, mu=mu, trust=trust, valid=success.clone(), checks=take("checks"),
+            history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
+            init=take("init"), rows=rows, multipliers=multipliers,
+            timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")})
+        out_traj, gradient = traj, None
         if self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms):
             # the problem built from the inputs themselves (not detached): what gradients flow to
             theta = Problem(robot, start, joint_goal, pose, world, self.n_steps)
-            theta = theta.select(idx.to(dev)) if K > 1 else theta
-            traj, gradient = differentiable_traj(theta, terms, res, pick.to(dev), self.settings, mode=self.backward,
-                                                 adjoint=self.adjoint_settings)
+            out_traj, gradient = differentiable_traj(theta, terms, sco, torch.arange(B, device=dev), self.settings,
+                                                     mode=self.backward, adjoint=self.adjoint_settings)
+        start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
+        total = time.perf_counter() - t_all
+        timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
         return PlanResult(
-            traj=traj,
+            traj=out_traj,
             gradient=gradient,
-            success=ok[pick.to(dev)],
-            status=res.status[pick],
-            iterations=res.iterations[pick],
-            qp_solves=res.qp_solves.reshape(B, K).sum(1),
-            merit=res.merit[pick],
-            violation=res.violation[pick],
+            success=success,
+            status=sco.status,
+            iterations=sco.iterations,
+            qp_solves=sco.qp_solves,
+            qp_solves_all=sco.qp_solves_all,
+            merit=merit,
+            violation=violation,
             valid_start=valid_start,
             valid_goal=valid_goal,
-            start_index=best,
-            history=[res.history[int(i)] for i in pick],
-            validation=check,
-            sco=res,
-            timings={"total": time.perf_counter() - t_all, "sco": t_sco, "validate": t_val,
-                     "terms": res.timings["terms"], "qp": res.timings["qp"]},
+            start_index=start_index,
+            history=sco.history,
+            validation=validation,
+            sco=sco,
+            timings=timings,
         )
 
     @staticmethod

@@ -1,43 +1,62 @@
 """TrajOpt's sequential convex optimization (ℓ1 penalty, trust region), batched over problems.
 
-Per problem (Schulman et al., §III), with merit `f(x) + mu * sum|h(x)| + mu * sum max(g(x), 0)`:
+Per problem (Schulman et al. 2014, §III, Algorithm 1), with merit
+`f(x) + mu * sum|h(x)| + mu * sum max(g(x), 0)`:
 
     repeat (penalty loop, at most `max_merit_increases` times):
         repeat (SQP loop, at most `max_iter` accepted steps in all):
             convexify at x: quadratic costs exact / Gauss-Newton, h and g linearized
             repeat (trust-region loop):
-                solve the QP in the box |dx| <= s (and the joint limits)
+                solve the QP in the box |dx| <= s (and the joint limits)     (torchtraj.optim.l1qp)
                 model improvement < min_approx_improve        -> inner loop converged
                 ratio = true improvement / model improvement
                 ratio > improve_ratio_threshold: accept x += dx, s *= trust_expand; break
                 else s *= trust_shrink; s < min_trust_box  -> inner loop converged
         constraints violated by at most cnt_tolerance -> CONVERGED, else mu *= merit_increase_ratio
 
-Every problem of the batch runs this state machine with its own x, s, mu and status; one global
-step advances every running problem by one QP. All QPs of a step are solved together
-(`BatchQPSolver`, proxsuite `solve_in_parallel`, each warm-started from its previous solve), and
-all candidate points of a step are evaluated together (one batched call per term). Finished
-problems leave the loop. The QP: variables `[dx (N), t (ri), s+ (re), s- (re)]`,
+Each problem runs this as a state machine (`_Start`: its x, s, mu, phase and status) whose named
+transitions are `_accept`, `_shrink`, `_inner_converged` (-> `_raise_penalty` or `_finish`) and
+`_finish`. One global step advances every running problem by one QP; all QPs of a step are
+solved together (`BatchQPSolver`, proxsuite `solve_in_parallel`, each warm-started from its
+previous solve) and all candidate points of a step are evaluated together (one batched call per
+term). Finished problems leave the loop.
 
-    min  dx^T (J^T J) dx + 2 r^T J dx + sum w_i t_i + sum w_e (s+ + s-)
-    s.t. g + G dx <= t,   h + A dx = s+ - s-,   t, s+, s- >= 0,   box on dx
+Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `abandon_after=0`):
 
-with `w = coeff * mu` for constraint rows and `w = coeff` for exact-penalty cost rows.
+- First-feasible stop. A start whose point satisfies the model's constraints (violation <=
+  cnt_tolerance) is a *candidate*; `check` (the planner passes the exact validator) judges the
+  candidates of each step together. The first point that passes is kept; the start then
+  *polishes* (goes on minimizing the costs) for at most `polish_iters` accepted steps, and its
+  final point is checked again: if it fails, the start goes back to the kept point. A start that
+  stops before convergence gets `Status.FEASIBLE` (its point is valid but not a KKT point).
+- Racing: starts with the same `group` (the starts of one planning problem) stop as
+  `Status.CANCELLED` as soon as one of them passes the check.
+- Abandonment: a start that has not passed the check and whose constraint violation has not
+  halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
+  of all QPs went to starts that never became feasible).
+
+Nothing depends on wall time or on the other problems of the batch: every decision of a problem
+(steps accepted, checks, stops) uses its own numbers only. Results are reproducible to rounding,
+not bitwise: proxsuite's solutions of one QP vary by up to ~1e-11 between runs (Eigen's
+alignment-dependent vector paths, `torchtraj.optim.qp.proxsuite_batch`), and batched torch
+operations may round differently at other batch sizes; tests/test_sco.py checks that statuses,
+QP counts and chosen seeds are identical and trajectories agree to 1e-9.
 """
 from __future__ import annotations
 
 import enum
 import time
 from dataclasses import dataclass, field
+from typing import Callable, Optional
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from torchtraj.optim.l1qp import Convexification, build_l1qp
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.qp import (
     BatchQPSolver,
-    QPProblem,
     QPSettings,
     available_solvers,
     settings_options,
@@ -47,12 +66,9 @@ from torchtraj.optim.terms import Term
 
 __all__ = ["Status", "SCOSettings", "SCOResult", "SCOSolver"]
 
-_INF = np.inf
-_SLACK_MAX = 1e4  # finite upper bound of the ℓ1 slacks (an infinite one trips proxsuite's infeasibility test)
-
 
 class Status(enum.IntEnum):
-    """Outcome of one problem."""
+    """Outcome of one problem (or one start of a multi-start problem)."""
 
     CONVERGED = 0  # constraints satisfied, model improvement below tolerance
     ITERATION_LIMIT = 1  # max_iter reached
@@ -60,12 +76,32 @@ class Status(enum.IntEnum):
     QP_FAILED = 3  # a convex subproblem could not be solved
     INVALID_START = 4  # the start is outside the joint limits or in collision
     INVALID_GOAL = 5  # the goal is outside the joint limits or in collision
-    RUNNING = 6  # internal: still in the loop
+    RUNNING = 6  # internal to `SCOSolver.solve` (the input value "to be solved"); never returned
+    FEASIBLE = 7  # stopped at a point that passed `check`, before convergence (polish budget spent)
+    ABANDONED = 8  # no progress toward feasibility within `abandon_after` QPs
+    CANCELLED = 9  # another start of the same group passed `check` first
 
 
+# TrajOpt's constants, from trajopt/sco/src/optimizers.cpp (BasicTrustRegionSQPParameters, the
+# version of Schulman et al. 2014): improve_ratio_threshold 0.25, min_trust_box_size 1e-4,
+# min_approx_improve 1e-4, min_approx_improve_frac -inf, max_iter 50, trust_shrink_ratio 0.1,
+# trust_expand_ratio 1.5, cnt_tolerance 1e-4, max_merit_coeff_increases 5,
+# merit_coeff_increase_ratio 10, initial_merit_error_coeff 10, initial trust_box_size 1e-1.
 @dataclass(frozen=True)
 class SCOSettings:
-    """TrajOpt's defaults (Schulman et al. 2014, trajopt/sco/optimizers.cpp)."""
+    """TrajOpt's defaults (Schulman et al. 2014, trajopt/sco/optimizers.cpp), plus the stopping rules.
+
+    Attributes (TrajOpt's): max_iter, max_merit_increases, initial_merit_coeff,
+        merit_increase_ratio, trust_box_size, trust_expand_ratio, trust_shrink_ratio,
+        min_trust_box_size, min_approx_improve, min_approx_improve_frac,
+        improve_ratio_threshold, cnt_tolerance (see the module docstring).
+    Attributes (this package's):
+        polish_iters: accepted steps a start may take after its first point that passed `check`
+            (smoothing the path), before it stops with `Status.FEASIBLE`.
+        abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
+            constraint violation has not halved within its last `abandon_after` QPs; 0: never.
+        qp: the `QPSettings` of the QP layer.
+    """
 
     max_iter: int = 50
     max_merit_increases: int = 5
@@ -79,6 +115,8 @@ class SCOSettings:
     min_approx_improve_frac: float = -np.inf
     improve_ratio_threshold: float = 0.25
     cnt_tolerance: float = 1e-4
+    polish_iters: int = 10
+    abandon_after: int = 10
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -88,7 +126,7 @@ class SCOSettings:
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
 
     def __post_init__(self):
-        for name in ("max_iter", "max_merit_increases"):
+        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
@@ -99,74 +137,105 @@ class SCOSettings:
 
 
 @dataclass
-class _Lin:
-    """One problem's convexification at its current point (numpy float64)."""
-
-    J: np.ndarray  # (rc, N) residual Jacobian of the quadratic costs
-    r: np.ndarray  # (rc,) residuals
-    A: np.ndarray  # (re, N)
-    h: np.ndarray  # (re,)
-    ce: np.ndarray  # (re,) coeff
-    ke: np.ndarray  # (re,) bool: constraint row
-    G: np.ndarray  # (ri, N)
-    g: np.ndarray  # (ri,)
-    ci: np.ndarray  # (ri,)
-    ki: np.ndarray  # (ri,) bool
-    src_e: list  # [(term index, row indices into that term's Rows)]
-    src_i: list
-
-    def weights(self, mu: float):
-        return self.ce * np.where(self.ke, mu, 1.0), self.ci * np.where(self.ki, mu, 1.0)
-
-    def merit(self, mu: float) -> float:
-        we, wi = self.weights(mu)
-        return float(self.r @ self.r + we @ np.abs(self.h) + wi @ np.maximum(self.g, 0.0))
-
-    def model(self, dx: np.ndarray, mu: float) -> float:
-        we, wi = self.weights(mu)
-        r = self.r + self.J @ dx
-        return float(r @ r + we @ np.abs(self.h + self.A @ dx) + wi @ np.maximum(self.g + self.G @ dx, 0.0))
-
-    def violation(self) -> float:
-        v = [np.abs(self.h[self.ke]), np.maximum(self.g[self.ki], 0.0)]
-        return float(max((x.max() for x in v if x.size), default=0.0))
-
-
-@dataclass
 class SCOResult:
     """Per-problem outcome of `SCOSolver.solve` (B problems).
 
     Attributes:
-        traj: (B, T, n) final trajectories.
+        traj: (B, T, n) final trajectories (for a start that passed `check`: a point that passed).
         status: (B,) long, `Status` values.
-        iterations: (B,) accepted SQP steps.
-        qp_solves: (B,) QPs solved.
+        iterations: (B,) accepted SQP steps leading to `traj` (= len(steps[b])).
+        qp_solves: (B,) QPs solved by that problem (all its trust-region attempts, without the
+            final QP at the solution), of its last initial trajectory.
+        qp_solves_all: (B,) QPs of all its initial trajectories (with `refill`).
+        attempts: (B,) initial trajectories it ran (1 + refills).
         merit: (B,) final merit (at the final mu).
         violation: (B,) largest constraint violation.
         mu: (B,) final penalty coefficient.
+        trust: (B,) final trust box (at least min_trust_box_size; the box of the final QP).
+        valid: (B,) bool: `traj` passed `check` (all False without a check).
+        checks: (B,) long: how many points of the problem were given to `check`.
         history: per problem, the merit after each accepted step (the first entry: the start).
         steps: per problem, `(trust box s, mu)` of each accepted step, in order (to replay the
             accepted iterations, e.g. for `backward="unroll"`).
-        init: (B, T, n) the initial trajectories.
-        rows: per term, its `Rows` at the final trajectories (the whole batch).
+        init: (B, T, n) the initial trajectories (the last one of a refilled problem).
+        rows: per term, its `Rows` at the final trajectories (the whole batch); [] when
+            `solve(final=False)` (then `SCOSolver.at_solution` computes them).
         multipliers: per term, `(R,)` multipliers of those rows from the final QP (zeros for
-            cost terms); sign convention of the Lagrangian `f + λᵀ c` (λ >= 0 for active `g <= 0`).
-        timings: seconds spent in term evaluation, QP solves, and in all.
+            cost terms and for problems whose final QP was skipped, see `SCOSolver.solve`); sign
+            convention of the Lagrangian `f + λᵀ c` (λ >= 0 for active `g <= 0`).
+        timings: seconds: "terms" (term evaluation), "qp_build", "qp" (solves), "check",
+            "total".
     """
 
     traj: Tensor
     status: Tensor
     iterations: Tensor
     qp_solves: Tensor
+    qp_solves_all: Tensor
+    attempts: Tensor
     merit: Tensor
     violation: Tensor
     mu: Tensor
+    trust: Tensor
+    valid: Tensor
+    checks: Tensor
     history: list
     steps: list
     init: Tensor
     rows: list
     multipliers: list
     timings: dict
+
+
+@dataclass
+class _Start:
+    """The loop state of one problem (one start)."""
+
+    status: Status
+    s: float  # trust box
+    mu: float  # penalty coefficient
+    lin: Optional[Convexification] = None  # convexification at the current point
+    merit: float = 0.0
+    increases: int = 0  # penalty increases so far
+    qp_solves: int = 0
+    cap: int = 0  # inequality rows of its QP slot (grows in steps of 16, never shrinks)
+    history: list = field(default_factory=list)  # merit after each accepted step
+    steps: list = field(default_factory=list)  # (s, mu) of each accepted step
+    violations: list = field(default_factory=list)  # violation at the current point after each QP
+    checked: bool = False  # the current point has been given to `check`
+    checks: int = 0
+    # the point that passed `check` (None while searching): (x (F, n), merit, len(steps), lin)
+    kept: Optional[tuple] = None
+    polish_left: int = 0
+
+    @property
+    def running(self) -> bool:
+        return self.status == Status.RUNNING
+
+
+def _solve_qps(solver: BatchQPSolver, qps: list, slots: list) -> list:
+    """Solve warm-started with proxsuite; a QP that fails is solved again cold, then by an
+    interior-point solver through qpsolvers (Clarabel, else OSQP) if one is installed.
+
+    Measured on MotionBenchMaker problems: proxsuite 0.8 returns false primal-infeasibility
+    verdicts on some of these (feasible by construction) ℓ1 QPs, warm and cold, mostly
+    once the trust region is small; Clarabel solves them. This path (`torchtraj.optim.qp.
+    qpsolvers_backend`) is the production fallback of the SCO, not a comparison tool.
+    """
+    results = solver.solve(qps, slots=slots)
+    retry = [i for i, r in enumerate(results) if not r.solved]
+    if retry:
+        solver.reset([slots[i] for i in retry])
+        for i, r in zip(retry, solver.solve([qps[i] for i in retry], slots=[slots[i] for i in retry])):
+            results[i] = r
+    retry = [i for i, r in enumerate(results) if not r.solved]
+    fallback = [name for name in ("clarabel", "osqp") if name in available_solvers()] if retry else []
+    if retry and fallback:
+        st = solver.settings
+        opts = settings_options(fallback[0], st.eps_abs, st.eps_rel, st.max_iter)
+        for i in retry:
+            results[i] = solve_qpsolvers(qps[i], fallback[0], **opts)
+    return results
 
 
 class SCOSolver:
@@ -176,13 +245,14 @@ class SCOSolver:
         self.settings = settings or SCOSettings()
 
     # ------------------------------------------------------------------ convexification
-    def _linearize(self, problem: Problem, terms: list[Term], free: Tensor):
-        """Rows of every term at the trajectories assembled from `free (B, F, n)`; per-problem `_Lin`s."""
+    @staticmethod
+    def _linearize(problem: Problem, terms: list[Term], free: Tensor):
+        """Rows of every term at the trajectories assembled from `free (B, F, n)`; per-problem
+        `Convexification`s and the terms' `Rows`."""
         traj = problem.assemble(free)
         B, T, n = traj.shape
         times = problem.free_times
-        F = len(times)
-        N = F * n
+        N = len(times) * n
         all_rows = [term.linearize(traj, problem) for term in terms]
         blocks = {"cost": [], "eq": [], "ineq": []}  # per kind: (term index, dense (R, N), rows of each problem, values)
         for ti, (term, rows) in enumerate(zip(terms, all_rows)):
@@ -219,74 +289,125 @@ class SCOSolver:
                     src,
                 )
             c, e, i = parts["cost"], parts["eq"], parts["ineq"]
-            lins.append(_Lin(c[0], c[1], e[0], e[1], e[2], e[3], i[0], i[1], i[2], i[3], e[4], i[4]))
+            lins.append(Convexification(
+                cost_jac=c[0], cost_res=c[1],
+                eq_jac=e[0], eq_val=e[1], eq_coeff=e[2], eq_is_constraint=e[3],
+                ineq_jac=i[0], ineq_val=i[1], ineq_coeff=i[2], ineq_is_constraint=i[3],
+                eq_source=e[4], ineq_source=i[4]))
         return lins, all_rows
 
-    # ------------------------------------------------------------------ the QP
     @staticmethod
-    def _qp(lin: _Lin, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, s: float, mu: float, cap: int = 0) -> QPProblem:
-        """The ℓ1 QP of one problem; inequality rows padded with inactive rows up to `cap`, so that
-        a slot keeps its dimensions across iterations and proxsuite can warm-start it."""
-        N = lin.J.shape[1]
-        re = lin.A.shape[0]
+    def _qp(lin: Convexification, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, s: float, mu: float, cap: int = 0):
+        """The ℓ1 QP (`torchtraj.optim.l1qp.build_l1qp`) of one problem as a numpy `QPProblem`."""
         we, wi = lin.weights(mu)
-        G, gv = lin.G, lin.g
-        if G.shape[0] < cap:  # padding: 0 dx - t <= 1, never active
-            pad = cap - G.shape[0]
-            G = np.vstack([G, np.zeros((pad, N))])
-            gv = np.concatenate([gv, -np.ones(pad)])
-            wi = np.concatenate([wi, np.ones(pad)])
-        ri = G.shape[0]
-        nv = N + ri + 2 * re
-        H = np.zeros((nv, nv))
-        H[:N, :N] = 2.0 * lin.J.T @ lin.J
-        g = np.concatenate([2.0 * lin.J.T @ lin.r, wi, we, we])
-        C = np.zeros((ri, nv))
-        C[:, :N] = G
-        C[:, N : N + ri] = -np.eye(ri)
-        A = np.zeros((re, nv))
-        A[:, :N] = lin.A
-        A[:, N + ri : N + ri + re] = -np.eye(re)
-        A[:, N + ri + re :] = np.eye(re)
-        lbox = np.concatenate([np.maximum(lo - x, -s), np.zeros(ri + 2 * re)])
-        ubox = np.concatenate([np.minimum(hi - x, s), np.full(ri + 2 * re, _SLACK_MAX)])
-        lbox[:N] = np.minimum(lbox[:N], ubox[:N])  # a start outside the limits must not make it infeasible
-        # objective scaled so that the largest penalty weight is 1: with weights up to mu * coeff
-        # = 2e4, proxsuite declared feasible ℓ1 QPs primal infeasible (measured); the minimizer is
-        # unchanged and the multipliers are scaled back by `scale` (SCOSolver._unscale)
-        scale = max(1.0, float(np.max(np.concatenate([wi, we, [1.0]]))))
-        H /= scale
-        g /= scale
-        return QPProblem(H=H, g=g, lbox=lbox, ubox=ubox, A=A if re else None, b=-lin.h if re else None,
-                         C=C if ri else None, l=np.full(ri, -_INF) if ri else None, u=-gv if ri else None)
+        return build_l1qp(lin.cost_jac, lin.cost_res, lin.eq_jac, lin.eq_val, we, lin.ineq_jac, lin.ineq_val, wi,
+                          x, lo, hi, s, pad_to=cap).to_problem()
 
-    @staticmethod
-    def _solve_qps(solver: BatchQPSolver, qps: list, slots: list) -> list:
-        """Solve warm-started with proxsuite; a QP that fails is solved again cold, then by an
-        interior-point solver through qpsolvers (Clarabel, else OSQP) if one is installed.
+    # ------------------------------------------------------------------ transitions
+    def _finish(self, p: _Start, status: Status) -> None:
+        """Leave the loop with `status`."""
+        p.status = status
 
-        Measured on MotionBenchMaker problems: proxsuite 0.8 returns false primal-infeasibility
-        verdicts on some of these (feasible by construction) ℓ1 QPs, warm and cold, mostly
-        once the trust region is small; Clarabel solves them.
-        """
+    def _raise_penalty(self, p: _Start) -> None:
+        """mu *= merit_increase_ratio (the trust box reopened to at least 1.5 x its minimum)."""
+        st = self.settings
+        p.mu *= st.merit_increase_ratio
+        p.increases += 1
+        p.s = max(p.s, st.min_trust_box_size / st.trust_shrink_ratio * 1.5)
+        p.merit = p.lin.merit(p.mu)
 
-        results = solver.solve(qps, slots=slots)
-        retry = [i for i, r in enumerate(results) if not r.solved]
-        if retry:
-            solver.reset([slots[i] for i in retry])
-            for i, r in zip(retry, solver.solve([qps[i] for i in retry], slots=[slots[i] for i in retry])):
-                results[i] = r
-        retry = [i for i, r in enumerate(results) if not r.solved]
-        fallback = [name for name in ("clarabel", "osqp") if name in available_solvers()]
-        if retry and fallback:
-            st = solver.settings
-            opts = settings_options(fallback[0], st.eps_abs, st.eps_rel, st.max_iter)
-            for i in retry:
-                results[i] = solve_qpsolvers(qps[i], fallback[0], **opts)
-        return results
+    def _inner_converged(self, p: _Start) -> None:
+        """The trust-region loop converged: CONVERGED if feasible, else raise mu (or give up)."""
+        st = self.settings
+        if p.lin.violation() <= st.cnt_tolerance:
+            self._finish(p, Status.CONVERGED)
+        elif p.increases >= st.max_merit_increases:
+            self._finish(p, Status.PENALTY_LIMIT)
+        else:
+            self._raise_penalty(p)
+
+    def _accept(self, p: _Start, lin: Convexification, merit: float) -> None:
+        """Take the step: the new point's convexification, a larger trust box."""
+        st = self.settings
+        p.steps.append((float(p.s), float(p.mu)))
+        p.lin, p.merit = lin, merit
+        p.history.append(float(merit))
+        p.s *= st.trust_expand_ratio
+        p.checked = False
+        if p.kept is not None:
+            p.polish_left -= 1
+            if p.polish_left <= 0:
+                self._finish(p, Status.FEASIBLE)
+                return
+        if len(p.steps) >= st.max_iter:
+            self._finish(p, Status.ITERATION_LIMIT)
+
+    def _shrink(self, p: _Start) -> None:
+        """Reject the step: a smaller trust box (the inner loop ends below its minimum)."""
+        st = self.settings
+        p.s *= st.trust_shrink_ratio
+        if p.s < st.min_trust_box_size:
+            self._inner_converged(p)
+
+    def _hopeless(self, p: _Start) -> bool:
+        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs."""
+        k = self.settings.abandon_after
+        v = p.violations
+        if k <= 0 or p.kept is not None or len(v) <= k:
+            return False
+        return min(v[-k:]) > 0.5 * min(v[:-k])
+
+    # ------------------------------------------------------------------ at the solution
+    def _at_solution(self, problem, terms, X, mus, trust, final_of, caps, timings, solver):
+        """Rows of all problems at X, and the multipliers of the final QP of the problems `final_of`."""
+        B, F, n = X.shape
+        N = F * n
+        robot = problem.robot
+        lo = np.tile(robot.lower.detach().double().cpu().numpy(), F)
+        hi = np.tile(robot.upper.detach().double().cpu().numpy(), F)
+        t0 = time.perf_counter()
+        lins, rows = self._linearize(problem, terms, X)
+        timings["terms"] += time.perf_counter() - t0
+        Xn = X.detach().double().cpu().numpy().reshape(B, N)
+        t0 = time.perf_counter()
+        qps = [self._qp(lins[b], Xn[b], lo, hi, trust[b], mus[b], caps[b]) for b in final_of]
+        timings["qp_build"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        final = _solve_qps(solver, qps, list(final_of)) if final_of else []
+        timings["qp"] += time.perf_counter() - t0
+        multipliers = [torch.zeros(len(r), dtype=torch.float64) for r in rows]
+        for b, res in zip(final_of, final):
+            if not res.solved:
+                continue
+            scale = lins[b].objective_scale(mus[b])  # the QP's multipliers are those of the scaled objective
+            for src, lam in ((lins[b].eq_source, res.y * scale), (lins[b].ineq_source, res.z * scale)):
+                offset = 0
+                for ti, sel in src:
+                    multipliers[ti][torch.as_tensor(sel)] = torch.as_tensor(lam[offset : offset + sel.size])
+                    offset += sel.size
+        dt, dev = X.dtype, X.device
+        return rows, [m.to(dtype=dt, device=dev) for m in multipliers], lins
+
+    def at_solution(self, problem: Problem, terms: list[Term], traj: Tensor, mu: Tensor, trust: Tensor) -> tuple:
+        """Rows of every term at ``traj (B, T, n)`` and the multipliers of the final QP there
+        (penalty ``mu (B,)``, trust box ``trust (B,)``): what `solve` returns in `rows` and
+        `multipliers` (used after `solve(final=False)`, e.g. for the kept starts of a multi-start
+        plan). Returns ``(rows, multipliers, merit (B,), violation (B,), timings)``."""
+        timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0}
+        X = problem.free_part(traj).detach()
+        mus, boxes = mu.tolist(), trust.tolist()
+        caps = [0] * X.shape[0]
+        rows, mult, lins = self._at_solution(problem, terms, X, mus, boxes, list(range(X.shape[0])), caps, timings,
+                                             BatchQPSolver(self.settings.qp))
+        dt, dev = traj.dtype, traj.device
+        merit = torch.tensor([lin.merit(m) for lin, m in zip(lins, mus)], dtype=dt, device=dev)
+        violation = torch.tensor([lin.violation() for lin in lins], dtype=dt, device=dev)
+        return rows, mult, merit, violation, timings
 
     # ------------------------------------------------------------------ the loop
-    def solve(self, problem: Problem, terms: list[Term], init: Tensor, status: Tensor | None = None) -> SCOResult:
+    def solve(self, problem: Problem, terms: list[Term], init: Tensor, status: Tensor | None = None,
+              group: Tensor | None = None, check: Callable[[Tensor, Tensor], Tensor] | None = None,
+              final: bool = True, refill: Callable[[list], dict] | None = None) -> SCOResult:
         """Optimize every problem of the batch from `init (B, T, n)`.
 
         Args:
@@ -294,10 +415,22 @@ class SCOSolver:
             terms: cost and constraint terms.
             init: (B, T, n) initial trajectories (their start and fixed end are overwritten).
             status: optional (B,) initial statuses; problems not RUNNING are left as they are.
+            group: optional (B,) long: problems of one group are starts of the same planning
+                problem; once one passes `check`, the group's others stop (CANCELLED).
+            check: optional acceptance test, ``check(index (k,) long, traj (k, T, n)) -> (k,) bool``
+                (e.g. the exact validator); given the model-feasible candidates of each step.
+                With a check, the final QP at the solution (multipliers) is solved only for the
+                problems that passed it and for the groups where none passed.
+            final: compute the rows and multipliers at the solution (False: `rows` and
+                `multipliers` are empty lists, see `at_solution`).
+            refill: optional ``refill(rows: list[int]) -> {row: traj (T, n)}``: called with the
+                problems that stopped without passing `check` (abandoned, limits, failed QP, or
+                converged and refused) while no start of their group has passed; a problem given
+                a new initial trajectory starts over from it (fresh trust box, penalty, history).
         """
         st = self.settings
         t_all = time.perf_counter()
-        timings = {"terms": 0.0, "qp": 0.0}
+        timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0, "check": 0.0}
         B, T, n = init.shape
         robot = problem.robot
         X = problem.free_part(init).detach().clone()  # (B, F, n)
@@ -305,120 +438,170 @@ class SCOSolver:
         N = F * n
         lo = np.tile(robot.lower.detach().double().cpu().numpy(), F)  # (N,)
         hi = np.tile(robot.upper.detach().double().cpu().numpy(), F)
-        stat = np.full(B, int(Status.RUNNING)) if status is None else status.cpu().numpy().astype(int).copy()
-        s = np.full(B, st.trust_box_size)
-        mu = np.full(B, st.initial_merit_coeff)
-        iters = np.zeros(B, dtype=int)
-        nqp = np.zeros(B, dtype=int)
-        increases = np.zeros(B, dtype=int)
-        cap = np.zeros(B, dtype=int)
+        stat0 = [Status.RUNNING] * B if status is None else [Status(int(v)) for v in status.cpu().tolist()]
+        grp = list(range(B)) if group is None else [int(v) for v in group.cpu().tolist()]
+        P = [_Start(status=stat0[b], s=st.trust_box_size, mu=st.initial_merit_coeff) for b in range(B)]
+        inits = init.detach().clone()
+        qp_all = [0] * B  # QPs of all initial trajectories of a problem (refills included)
+        attempts = [1] * B
 
         t0 = time.perf_counter()
         lins, _ = self._linearize(problem, terms, X)
         timings["terms"] += time.perf_counter() - t0
-        merit = np.array([lin.merit(m) for lin, m in zip(lins, mu)])
-        history = [[float(m)] for m in merit]
-        accepted = [[] for _ in range(B)]
+        for p, lin in zip(P, lins):
+            p.lin, p.merit = lin, lin.merit(p.mu)
+            p.history.append(float(p.merit))
+            if p.running and st.max_iter == 0:
+                self._finish(p, Status.ITERATION_LIMIT)
         solver = BatchQPSolver(st.qp)
 
-        def inner_converged(b: int) -> None:
-            if lins[b].violation() <= st.cnt_tolerance:
-                stat[b] = Status.CONVERGED
-            elif increases[b] >= st.max_merit_increases:
-                stat[b] = Status.PENALTY_LIMIT
-            else:
-                mu[b] *= st.merit_increase_ratio
-                increases[b] += 1
-                s[b] = max(s[b], st.min_trust_box_size / st.trust_shrink_ratio * 1.5)
-                merit[b] = lins[b].merit(mu[b])
+        def run_checks() -> None:
+            """Give `check` the candidates: searching starts at an unchecked model-feasible point,
+            and polishing starts that just finished away from their kept point."""
+            if check is None:
+                return
+            cand = []
+            for b, p in enumerate(P):
+                if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED):
+                    continue
+                if p.kept is None and p.status != Status.CANCELLED and p.lin.violation() <= st.cnt_tolerance:
+                    cand.append(b)
+                elif p.kept is not None and not p.running:
+                    cand.append(b)
+            if not cand:
+                return
+            t0 = time.perf_counter()
+            idx = torch.tensor(cand, device=X.device)
+            ok = check(idx, problem.select(idx).assemble(X[idx]).detach()).cpu().tolist()
+            timings["check"] += time.perf_counter() - t0
+            for b, good in zip(cand, ok):
+                p = P[b]
+                p.checked, p.checks = True, p.checks + 1
+                if p.kept is None and good:
+                    p.kept = (X[b].clone(), p.merit, len(p.steps), p.lin)
+                    p.polish_left = st.polish_iters
+                    if p.running and st.polish_iters == 0:
+                        self._finish(p, Status.FEASIBLE)
+                    elif not p.running and p.status != Status.CONVERGED:
+                        p.status = Status.FEASIBLE  # valid, stopped by a limit before convergence
+                    for c, q in enumerate(P):  # racing: the other starts of the group stop
+                        if c != b and grp[c] == grp[b] and q.running and q.kept is None:
+                            self._finish(q, Status.CANCELLED)
+                elif p.kept is not None and not good:  # the polished point failed: back to the kept one
+                    x, merit, k, lin = p.kept
+                    X[b] = x
+                    p.merit, p.lin = merit, lin
+                    del p.steps[k:], p.history[k + 1:]
+                    p.status = Status.FEASIBLE
+                elif p.kept is not None and p.status not in (Status.CONVERGED, Status.FEASIBLE):
+                    p.status = Status.FEASIBLE  # valid, stopped by a limit before convergence
 
-        for b in range(B):
-            if stat[b] == Status.RUNNING and st.max_iter == 0:
-                stat[b] = Status.ITERATION_LIMIT
+        run_checks()
         while True:
-            act = [b for b in range(B) if stat[b] == Status.RUNNING]
+            act = [b for b in range(B) if P[b].running]
             if not act:
                 break
             Xn = X.detach().double().cpu().numpy().reshape(B, N)
-            for b in act:  # row capacity per slot: grows in steps of 16, never shrinks
-                cap[b] = max(cap[b], -(-lins[b].G.shape[0] // 16) * 16)
-            qps = [self._qp(lins[b], Xn[b], lo, hi, s[b], mu[b], cap[b]) for b in act]
             t0 = time.perf_counter()
-            results = self._solve_qps(solver, qps, act)
+            for b in act:
+                P[b].cap = max(P[b].cap, -(-P[b].lin.ineq_jac.shape[0] // 16) * 16)
+            qps = [self._qp(P[b].lin, Xn[b], lo, hi, P[b].s, P[b].mu, P[b].cap) for b in act]
+            timings["qp_build"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            results = _solve_qps(solver, qps, act)
             timings["qp"] += time.perf_counter() - t0
             cand, steps, approx = [], [], []
             for b, res in zip(act, results):
-                nqp[b] += 1
+                p = P[b]
+                p.qp_solves += 1
                 if not res.solved:
-                    stat[b] = Status.QP_FAILED
+                    self._finish(p, Status.QP_FAILED if p.kept is None else Status.FEASIBLE)
                     continue
                 dx = res.x[:N]
-                improve = merit[b] - lins[b].model(dx, mu[b])
-                if improve < st.min_approx_improve or improve / max(abs(merit[b]), 1e-300) < st.min_approx_improve_frac:
-                    inner_converged(b)
+                improve = p.merit - p.lin.model(dx, p.mu)
+                if improve < st.min_approx_improve or improve / max(abs(p.merit), 1e-300) < st.min_approx_improve_frac:
+                    self._inner_converged(p)
                     continue
                 cand.append(b)
                 steps.append(dx)
                 approx.append(improve)
-            if not cand:
-                continue
-            idx = torch.tensor(cand)
-            step = torch.tensor(np.stack(steps)).reshape(len(cand), F, n).to(X)
-            Xc = X[idx] + step
-            t0 = time.perf_counter()
-            new_lins, _ = self._linearize(problem.select(idx.to(X.device)), terms, Xc)
-            timings["terms"] += time.perf_counter() - t0
-            for k, b in enumerate(cand):
-                new_merit = new_lins[k].merit(mu[b])
-                ratio = (merit[b] - new_merit) / approx[k]
-                if ratio > st.improve_ratio_threshold:
-                    X[b] = Xc[k]
-                    lins[b] = new_lins[k]
-                    merit[b] = new_merit
-                    history[b].append(float(new_merit))
-                    accepted[b].append((float(s[b]), float(mu[b])))
-                    s[b] *= st.trust_expand_ratio
-                    iters[b] += 1
-                    if iters[b] >= st.max_iter:
-                        stat[b] = Status.ITERATION_LIMIT
-                else:
-                    s[b] *= st.trust_shrink_ratio
-                    if s[b] < st.min_trust_box_size:
-                        inner_converged(b)
+            if cand:
+                idx = torch.tensor(cand)
+                step = torch.tensor(np.stack(steps)).reshape(len(cand), F, n).to(X)
+                Xc = X[idx] + step
+                t0 = time.perf_counter()
+                new_lins, _ = self._linearize(problem.select(idx.to(X.device)), terms, Xc)
+                timings["terms"] += time.perf_counter() - t0
+                for k, b in enumerate(cand):
+                    p = P[b]
+                    new_merit = new_lins[k].merit(p.mu)
+                    if (p.merit - new_merit) / approx[k] > st.improve_ratio_threshold:
+                        X[b] = Xc[k]
+                        self._accept(p, new_lins[k], new_merit)
+                    else:
+                        self._shrink(p)
+            for b in act:
+                p = P[b]
+                p.violations.append(p.lin.violation())
+                if p.running and self._hopeless(p):
+                    self._finish(p, Status.ABANDONED)
+            run_checks()
+            if refill is not None:
+                solved = {grp[b] for b in range(B) if P[b].kept is not None}
+                done = [b for b in range(B) if not P[b].running and P[b].kept is None and grp[b] not in solved
+                        and P[b].status not in (Status.INVALID_START, Status.INVALID_GOAL, Status.CANCELLED)
+                        and (check is None or P[b].checked or P[b].lin.violation() > st.cnt_tolerance)]
+                new = refill(done) if done else {}
+                if new:
+                    rows_new = sorted(new)
+                    for b in rows_new:
+                        inits[b] = new[b].to(inits)
+                        qp_all[b] += P[b].qp_solves
+                        attempts[b] += 1
+                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap)
+                    idx = torch.tensor(rows_new, device=X.device)
+                    X[idx] = problem.free_part(inits[idx]).to(X)
+                    solver.reset(rows_new)
+                    t0 = time.perf_counter()
+                    new_lins, _ = self._linearize(problem.select(idx), terms, X[idx])
+                    timings["terms"] += time.perf_counter() - t0
+                    for b, lin in zip(rows_new, new_lins):
+                        P[b].lin, P[b].merit = lin, lin.merit(P[b].mu)
+                        P[b].history.append(float(P[b].merit))
+                    run_checks()
 
         # the final convexification and QP at the solution: rows and multipliers for the backward pass
-        t0 = time.perf_counter()
-        lins, rows = self._linearize(problem, terms, X)
-        timings["terms"] += time.perf_counter() - t0
-        Xn = X.detach().double().cpu().numpy().reshape(B, N)
-        qps = [self._qp(lins[b], Xn[b], lo, hi, max(s[b], st.min_trust_box_size), mu[b], cap[b]) for b in range(B)]
-        t0 = time.perf_counter()
-        final = self._solve_qps(solver, qps, list(range(B)))
-        timings["qp"] += time.perf_counter() - t0
-        multipliers = [torch.zeros(len(r), dtype=torch.float64) for r in rows]
-        for b, res in enumerate(final):
-            if not res.solved:
-                continue
-            scale = max(1.0, float(np.max(np.concatenate([*lins[b].weights(mu[b]), [1.0]]))))  # see _qp
-            for src, lam in ((lins[b].src_e, res.y * scale), (lins[b].src_i, res.z * scale)):
-                offset = 0
-                for ti, sel in src:
-                    multipliers[ti][torch.as_tensor(sel)] = torch.as_tensor(lam[offset : offset + sel.size])
-                    offset += sel.size
+        valid = [p.kept is not None for p in P]
+        trust = [max(p.s, st.min_trust_box_size) for p in P]
+        if final:
+            if check is None:
+                final_of = list(range(B))
+            else:
+                solved_groups = {grp[b] for b in range(B) if valid[b]}
+                final_of = [b for b in range(B) if valid[b] or grp[b] not in solved_groups]
+            rows, multipliers, lins = self._at_solution(problem, terms, X, [p.mu for p in P], trust, final_of,
+                                                         [p.cap for p in P], timings, solver)
+        else:
+            rows, multipliers, lins = [], [], [p.lin for p in P]
         timings["total"] = time.perf_counter() - t_all
         dev, dt = init.device, init.dtype
         return SCOResult(
             traj=problem.assemble(X).detach(),
-            status=torch.as_tensor(stat, device=dev),
-            iterations=torch.as_tensor(iters, device=dev),
-            qp_solves=torch.as_tensor(nqp, device=dev),
-            merit=torch.tensor([lin.merit(m) for lin, m in zip(lins, mu)], dtype=dt, device=dev),
+            status=torch.tensor([int(p.status) for p in P], device=dev),
+            iterations=torch.tensor([len(p.steps) for p in P], device=dev),
+            qp_solves=torch.tensor([p.qp_solves for p in P], device=dev),
+            qp_solves_all=torch.tensor([q + p.qp_solves for q, p in zip(qp_all, P)], device=dev),
+            attempts=torch.tensor(attempts, device=dev),
+            merit=torch.tensor([lin.merit(p.mu) for lin, p in zip(lins, P)], dtype=dt, device=dev),
             violation=torch.tensor([lin.violation() for lin in lins], dtype=dt, device=dev),
-            mu=torch.as_tensor(mu, dtype=dt, device=dev),
-            history=history,
-            steps=accepted,
-            init=init.detach(),
+            mu=torch.tensor([p.mu for p in P], dtype=dt, device=dev),
+            trust=torch.tensor(trust, dtype=dt, device=dev),
+            valid=torch.tensor(valid, dtype=torch.bool, device=dev),
+            checks=torch.tensor([p.checks for p in P], device=dev),
+            history=[p.history for p in P],
+            steps=[p.steps for p in P],
+            init=inits,
             rows=rows,
-            multipliers=[m.to(dtype=dt, device=dev) for m in multipliers],
+            multipliers=multipliers,
             timings=timings,
         )

@@ -17,7 +17,13 @@ How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
   ``results`` before solving with ``WARM_START``. This sidesteps the trap of
   ``solve(x, y, z)``, which rejects duals that include the box rows.
 - Infinite bounds go to proxsuite as +-1e20 (``PROXSUITE_INF``).
-- ``solve_in_parallel`` sets OpenMP's thread count process-wide (proxsuite's doing).
+- ``solve_in_parallel`` sets OpenMP's thread count process-wide (proxsuite's doing; measured:
+  ``torch.get_num_threads()`` went from 2 to 1 after one call): `BatchQPSolver.solve` restores
+  torch's intra-op thread count after each call.
+- Not bitwise reproducible: the same QP solved from two copies of its arrays gave solutions
+  up to 7e-12 apart (Eigen's vectorized paths depend on where proxsuite's internal buffers
+  start in memory; aligning the inputs did not change it, measured). Far below eps_abs; the
+  SCO's decisions were identical in every repeat measured (tests/test_sco.py).
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 import scipy.sparse as sp
+import torch
 
 from torchtraj.optim.qp.clarabel_backend import solve_clarabel
 from torchtraj.optim.qp.problem import PROXSUITE_INF, QPProblem, QPResult, QPSettings, QPStatus, unsolved
@@ -193,7 +200,12 @@ class BatchQPSolver:
                     qp.results.x[:] = x0
                     qp.results.y[:], qp.results.z[:] = 0.0, 0.0
                 starts.append(start)
+        # solve_in_parallel sets the OpenMP thread count of the whole process (torch's too, when
+        # they share libgomp, as the PyPI wheels do): torch's count is put back after it
+        torch_threads = torch.get_num_threads()
         mod.solve_in_parallel(batch, num_threads=s.num_threads)
+        if torch.get_num_threads() != torch_threads:
+            torch.set_num_threads(torch_threads)
         self._batch, self._keys, self._patterns = batch, keys, patterns
         for j, i in enumerate(live):
             results[i] = self._read(batch.get(j), problems[i], keys[j], starts[j], j in failed)

@@ -1,0 +1,193 @@
+"""SCO loop: first-feasible stop, polishing, racing, abandonment, refill, determinism; the ℓ1 QP builder."""
+import numpy as np
+import pytest
+import torch
+from problems import free_space_problem, make_robot, sphere_obstacle_problem
+
+from torchtraj import Planner, SCOSettings, SCOSolver, Status, UserTerm
+from torchtraj.optim.l1qp import SLACK_MAX, build_l1qp, objective_scale
+from torchtraj.optim.problem import Problem
+from torchtraj.optim.terms import Collision, JointVelocity
+
+
+def _problem(robot, batch=2, seed=0, n_steps=8):
+    start, goal = free_space_problem(robot, batch=batch, seed=seed)
+    return Problem(robot, start, goal, None, None, n_steps)
+
+
+def _detour(problem):
+    """Straight lines pushed 0.3 rad off in joint 0 at the middle: feasible, far from optimal."""
+    init = problem.straight_line().clone()
+    init[:, 1:-1, 0] += 0.3
+    return init
+
+
+def _floor(robot, height):
+    """An inequality: the hand z of every free waypoint >= height (a constraint the solver must meet)."""
+    hand = robot.link_index("panda_hand")
+
+    def fn(traj, problem):
+        return height - problem.robot.link_poses(traj[:, 1:-1])[..., hand, 2, 3]  # (B, T-2) <= 0
+
+    return UserTerm(fn, kind="ineq")
+
+
+class _Recorder:
+    """A check that passes the points listed in `verdicts` (per call) and records its calls."""
+
+    def __init__(self, verdict):
+        self.verdict, self.calls = verdict, []
+
+    def __call__(self, idx, traj):
+        self.calls.append((idx.tolist(), traj.clone()))
+        return torch.tensor([bool(self.verdict(len(self.calls), int(i))) for i in idx])
+
+
+def test_valid_start_stops_at_first_check():
+    robot = make_robot("panda")
+    problem = _problem(robot)
+    terms = [JointVelocity(1.0, n=robot.n)]
+    init = _detour(problem)
+    full = SCOSolver(SCOSettings(abandon_after=0)).solve(problem, terms, init)
+    assert (full.status == Status.CONVERGED).all() and (full.iterations > 2).all()
+    rec = _Recorder(lambda call, i: True)
+    res = SCOSolver(SCOSettings(polish_iters=0)).solve(problem, terms, init, check=rec)
+    # the detour is feasible (no constraints): checked once at the start, kept, stopped there
+    assert res.valid.all() and (res.status == Status.FEASIBLE).all()
+    assert (res.iterations == 0).all() and (res.qp_solves == 0).all()
+    torch.testing.assert_close(res.traj, init, atol=0, rtol=0)
+    assert len(rec.calls) == 1 and rec.calls[0][0] == [0, 1]
+
+
+def test_polish_budget_and_revert_to_kept_point():
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n)]
+    init = _detour(problem)
+    # passes the first point, refuses the polished one: back to the kept point, steps truncated
+    rec = _Recorder(lambda call, i: call == 1)
+    res = SCOSolver(SCOSettings(polish_iters=2)).solve(problem, terms, init, check=rec)
+    assert res.valid[0] and res.status[0] == Status.FEASIBLE
+    assert len(rec.calls) == 2 and res.iterations[0] == 0 and res.steps[0] == [] and len(res.history[0]) == 1
+    torch.testing.assert_close(res.traj, init, atol=0, rtol=0)
+    # a polished point that passes is kept, after exactly polish_iters accepted steps
+    rec = _Recorder(lambda call, i: True)
+    res = SCOSolver(SCOSettings(polish_iters=2)).solve(problem, terms, init, check=rec)
+    assert res.valid[0] and res.status[0] == Status.FEASIBLE and res.iterations[0] == 2
+    assert res.traj[0].equal(rec.calls[-1][1][0])
+    # with a budget larger than needed the polish converges: a KKT point again
+    res = SCOSolver(SCOSettings(polish_iters=50)).solve(problem, terms, init, check=_Recorder(lambda c, i: True))
+    assert res.status[0] == Status.CONVERGED and res.valid[0]
+
+
+def test_only_model_feasible_candidates_are_checked():
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    problem = Problem(robot, start, goal, None, world, 10)
+    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
+    terms = [JointVelocity(1.0, n=robot.n), coll]
+    rec = _Recorder(lambda call, i: True)
+    res = SCOSolver().solve(problem, terms, problem.straight_line(), check=rec)
+    assert res.valid[0] and res.status[0] in (Status.FEASIBLE, Status.CONVERGED)
+    # the straight line collides: the first check comes after some QPs, at a model-feasible point
+    assert len(rec.calls) >= 1 and res.qp_solves[0] > 0
+    first = rec.calls[0][1]
+    rows = coll.model.rows(first, world, 0.0, continuous=True, self_collision=False)
+    assert len(rows) == 0 or rows.sd.min() >= -1e-3
+
+
+def test_racing_cancels_the_other_starts():
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1).select(torch.tensor([0, 0, 0]))
+    terms = [JointVelocity(1.0, n=robot.n), _floor(robot, 0.0)]
+    init = _detour(problem)
+    rec = _Recorder(lambda call, i: i == 1)  # only start 1 passes
+    res = SCOSolver(SCOSettings(polish_iters=0)).solve(problem, terms, init, group=torch.tensor([0, 0, 0]), check=rec)
+    assert res.valid.tolist() == [False, True, False]
+    assert res.status.tolist() == [Status.CANCELLED, Status.FEASIBLE, Status.CANCELLED]
+    # without groups, every problem is its own group: nobody is cancelled
+    res = SCOSolver(SCOSettings(polish_iters=0)).solve(problem, terms, init, check=_Recorder(lambda c, i: i == 1))
+    assert Status.CANCELLED not in res.status.tolist()
+
+
+def _impossible(robot):
+    """An equality no trajectory meets: joint 0 of waypoint 1 squared equals -1."""
+    return UserTerm(lambda traj, problem: traj[:, 1, :1] ** 2 + 1.0, kind="eq")
+
+
+def test_hopeless_start_is_abandoned():
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    never = _Recorder(lambda call, i: False)
+    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), check=never)
+    assert res.status[0] == Status.ABANDONED and not res.valid[0]
+    assert 5 < int(res.qp_solves[0]) <= 12 and len(never.calls) == 0  # never model-feasible: never checked
+    # TrajOpt's loop without abandonment runs to its penalty limit, with many more QPs
+    full = SCOSolver(SCOSettings(abandon_after=0)).solve(problem, terms, problem.straight_line())
+    assert full.status[0] == Status.PENALTY_LIMIT and full.qp_solves[0] > res.qp_solves[0]
+
+
+def test_refill_restarts_an_abandoned_start():
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=2)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    given = []
+
+    def refill(rows):
+        given.append(list(rows))
+        return {r: problem.straight_line()[r] for r in rows} if len(given) == 1 else {}
+
+    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(),
+                                                         check=_Recorder(lambda c, i: False), refill=refill)
+    assert given[0] == [0, 1] and res.attempts.tolist() == [2, 2]
+    assert (res.qp_solves_all > res.qp_solves).all() and (res.status == Status.ABANDONED).all()
+
+
+def _solve_mbm_like(robot, batch_idx):
+    start, goal, world = sphere_obstacle_problem(robot)
+    starts = torch.cat([start, start + 0.05, start - 0.05])[batch_idx]
+    goals = torch.cat([goal, goal, goal + 0.05])[batch_idx]
+    planner = Planner(robot, n_steps=10, backward="none", collision="spheres", d_safe=0.02)
+    return planner(starts, goals, world)
+
+
+def test_deterministic_and_independent_of_batch_mates():
+    robot = make_robot("panda")
+    a = _solve_mbm_like(robot, [0, 1, 2])
+    b = _solve_mbm_like(robot, [0, 1, 2])
+    # the same call twice: the same decisions, trajectories equal to proxsuite's run-to-run rounding
+    # (up to 7e-12 measured on QP solutions: Eigen's alignment-dependent vector paths inside
+    # proxsuite, see torchtraj/optim/qp/proxsuite_batch.py)
+    assert a.status.equal(b.status) and a.qp_solves_all.equal(b.qp_solves_all) and a.success.equal(b.success)
+    assert a.start_index.equal(b.start_index) and a.iterations.equal(b.iterations)
+    torch.testing.assert_close(a.traj, b.traj, atol=1e-9, rtol=0)
+    # problem 2 alone and in another position: the same decisions (statuses, QP counts, seeds) and
+    # the same trajectory up to the rounding of batched torch reductions
+    alone = _solve_mbm_like(robot, [2])
+    moved = _solve_mbm_like(robot, [2, 0])
+    for other, i in ((alone, 0), (moved, 0)):
+        assert other.status[i] == a.status[2] and other.start_index[i] == a.start_index[2]
+        assert other.qp_solves_all[i] == a.qp_solves_all[2] and other.success[i] == a.success[2]
+        torch.testing.assert_close(other.traj[i], a.traj[2], atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("pad", [0, 5])
+def test_l1qp_numpy_and_torch_agree_and_differentiate(pad):
+    g = np.random.default_rng(0)
+    N, rc, re, ri = 6, 4, 2, 3
+    args = dict(cost_jac=g.normal(size=(rc, N)), cost_res=g.normal(size=rc), eq_jac=g.normal(size=(re, N)),
+                eq_val=g.normal(size=re), eq_weight=np.full(re, 200.0), ineq_jac=g.normal(size=(ri, N)),
+                ineq_val=g.normal(size=ri), ineq_weight=np.full(ri, 20.0), x=g.normal(size=N),
+                lower=np.full(N, -1.0), upper=np.full(N, 1.0))
+    qn = build_l1qp(**args, trust=0.1, pad_to=pad)
+    targs = {k: torch.tensor(v, requires_grad=k == "cost_res") for k, v in args.items()}
+    qt = build_l1qp(**targs, trust=0.1, pad_to=pad)
+    for name in ("H", "q", "A", "b", "C", "u", "lbox", "ubox"):
+        torch.testing.assert_close(getattr(qt, name).detach(), getattr(qn, name), atol=1e-14, rtol=0)
+    assert qn.scale == 200.0 == objective_scale(torch.tensor([20.0, 200.0]))
+    assert qn.C.shape[0] == max(ri, pad) and float(qn.ubox.max()) == SLACK_MAX
+    qt.q.sum().backward()  # the torch path keeps the graph (for backward="unroll")
+    torch.testing.assert_close(targs["cost_res"].grad, torch.tensor(2.0 * args["cost_jac"].sum(1) / 200.0))
+    p = qn.to_problem()
+    assert p.dims == (N + max(ri, pad) + 2 * re, re, max(ri, pad))
