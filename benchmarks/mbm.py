@@ -4,7 +4,11 @@ On the bundled development split (7 families x 50 problems; `torchtraj/data/mbm_
 
 - problems whose start or goal is invalid under the project's robot model (exact validator) are
   counted and reported, and left out of the success rates (never dropped silently);
-- torchtraj batched (one family = one batch, one `Planner` call) and solo (B = 1);
+- torchtraj with the `Planner(robot)` defaults (options override them), batched (one family =
+  one batch, one `Planner` call) and solo (B = 1), each claimed success re-checked here by the
+  exact validator and the goal test (a claim that fails is counted as "refuted");
+- a per-component time table (kinematics, collision, QP build, QP solve, validation, seeds,
+  Python), measured by wrapping the functions that do each job (exclusive times);
 - OMPL RRTConnect (PyPI `ompl`) with the exact validator as its state checker, same time budget;
 - Tesseract's TrajOpt (PyPI `tesseract-robotics`), if installed.
 
@@ -12,7 +16,9 @@ Every success is decided by `torchtraj.validate` (exact meshes, 5 mm between che
 reached exactly). Reported per family and overall: success on valid problems, median and 95th
 percentile wall time per problem, median joint-space path length of the successes.
 
-    python benchmarks/mbm.py --per-family 10 --solo-per-family 3 --baselines ompl tesseract
+    python -m benchmarks.mbm --quick                       # 5 per family, while developing
+    python -m benchmarks.mbm --per-family 50 --solo-per-family 3   # all 350
+    python -m benchmarks.mbm --baselines ompl tesseract     # with the optional baselines
 
 Writes benchmarks/results/mbm.json and mbm.png, and prints a markdown table.
 """
@@ -47,32 +53,112 @@ def _summary(rows: list) -> dict:
         "problems": len(rows),
         "invalid_problems": len(rows) - len(valid),
         "success_rate": len(ok) / len(valid) if valid else float("nan"),
+        "refuted_claims": sum(1 for r in rows if r.get("refuted", False)),
         "median_time_s": float(np.median(times)) if times.size else float("nan"),
         "p95_time_s": float(np.percentile(times, 95)) if times.size else float("nan"),
         "median_path_length": float(np.median([r["path_length"] for r in ok])) if ok else float("nan"),
     }
 
 
-def run_torchtraj(robot, problems, args, solo: bool, n_starts: int) -> list:
-    planner = torchtraj.Planner(robot, n_steps=args.n_steps, collision=args.collision, n_starts=n_starts,
-                                backward="none")
+class _Components:
+    """Exclusive wall time per component, by wrapping the functions that do each job.
+
+    Nested regions are subtracted from their parent (kinematics inside a collision call counts
+    as kinematics, not collision); "python" is the rest of the planner call.
+    """
+
+    def __init__(self):
+        self.total = {}
+        self._stack = []
+
+    def wrap(self, owner, name: str, category: str) -> None:
+        fn = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                child = self._stack.pop()
+                self.total[category] = self.total.get(category, 0.0) + dt - child
+                if self._stack:
+                    self._stack[-1] += dt
+
+        if isinstance(owner, type) and isinstance(owner.__dict__.get(name), staticmethod):
+            setattr(owner, name, staticmethod(timed))
+        else:
+            setattr(owner, name, timed)
+
+    def take(self) -> dict:
+        out, self.total = self.total, {}
+        return out
+
+
+def _instrument(planner) -> _Components:
+    import torchtraj.optim.sco as sco
+    import torchtraj.optim.seeds as seeds
+    import torchtraj.planner as plan
+
+    comp = _Components()
+    robot = planner.robot
+    for name in ("link_poses", "joint_frames", "point_jacobians"):
+        if hasattr(robot, name):
+            comp.wrap(robot, name, "kinematics")
+    model = planner.collision.model
+    for name in ("rows", "distance"):
+        comp.wrap(model, name, "collision")
+    comp.wrap(sco.SCOSolver, "_qp", "qp_build")
+    comp.wrap(sco, "_solve_qps", "qp_solve")
+    comp.wrap(plan, "validate", "validation")
+    comp.wrap(plan, "validate_states", "validation")
+    comp.wrap(seeds, "via_point_seeds", "seeds")
+    comp.wrap(plan, "via_point_seeds", "seeds")
+    return comp
+
+
+def _planner_kwargs(args) -> dict:
+    kw = {"collision": args.collision, "backward": "none"}
+    for name in ("n_steps", "n_starts", "max_starts"):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
+    return kw
+
+
+def run_torchtraj(robot, problems, args, solo: bool, planner=None, comp=None) -> list:
+    planner = planner or torchtraj.Planner(robot, **_planner_kwargs(args))
     out = []
     groups = [[p] for p in problems] if solo else [[p for p in problems if p.family == f] for f in args.families]
     for group in tqdm(groups, desc=f"torchtraj {'solo' if solo else 'batched'}", leave=False):
         if not group:
             continue
         world, start, goal = stack_problems(group)
+        if comp is not None:
+            comp.take()
         t0 = time.perf_counter()
         res = planner(start.double(), goal.double(), world)
         wall = time.perf_counter() - t0
+        parts = comp.take() if comp is not None else {}
+        if comp is not None:
+            parts["python"] = wall - sum(parts.values())
+        # every claimed success re-checked here, apart from the planner: exact validator, goal reached
+        recheck = validate(robot, world.to(torch.float64), res.traj.double()).valid
+        at_goal = (res.traj[:, -1].double() - goal.double()).abs().amax(-1) <= 1e-3
         for i, p in enumerate(group):
+            ok = bool(res.success[i])
             out.append({
                 "problem": p.name, "family": p.family,
                 "valid_problem": bool(res.valid_start[i] and res.valid_goal[i]),
-                "success": bool(res.success[i]), "status": torchtraj.Status(int(res.status[i])).name,
-                "iterations": int(res.iterations[i]), "time_s": wall / len(group),
+                "success": ok and bool(recheck[i]) and bool(at_goal[i]),
+                "refuted": ok and not (bool(recheck[i]) and bool(at_goal[i])),
+                "status": torchtraj.Status(int(res.status[i])).name,
+                "iterations": int(res.iterations[i]), "qp_solves": int(res.qp_solves[i]),
+                "qp_solves_all": int(res.qp_solves_all[i]), "start_index": int(res.start_index[i]),
+                "time_s": wall / len(group),
                 "path_length": _path_length(res.traj[i].numpy()),
                 "breakdown_s": {k: v / len(group) for k, v in res.timings.items()},
+                "components_s": {k: v / len(group) for k, v in parts.items()},
             })
     return out
 
@@ -120,57 +206,93 @@ def run_tesseract(robot, problems, valid_problem, args) -> list:
     return out
 
 
+def _machine() -> dict:
+    import platform
+
+    import proxsuite
+
+    return {"cpus": os.cpu_count(), "load_average": os.getloadavg(), "python": platform.python_version(),
+            "torch": torch.__version__, "numpy": np.__version__, "proxsuite": proxsuite.__version__,
+            "torch_threads": torch.get_num_threads()}
+
+
+def _components_table(rows: list) -> dict:
+    """Median over the batched calls of each component's share (ms per problem)."""
+    comps = {}
+    for r in rows:
+        for k, v in r.get("components_s", {}).items():
+            comps.setdefault(k, []).append(1000 * v)
+    return {k: float(np.mean(v)) for k, v in comps.items()}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-family", type=int, default=50)
+    ap.add_argument("--quick", action="store_true", help="5 problems per family, 1 solo per family")
     ap.add_argument("--families", nargs="+", default=mbm_families())
-    ap.add_argument("--n-steps", type=int, default=12)
-    ap.add_argument("--n-starts", type=int, nargs="+", default=[1, 4], help="multi-start settings to run")
+    ap.add_argument("--n-steps", type=int, default=None, help="override Planner's default n_steps")
+    ap.add_argument("--n-starts", type=int, default=None, help="override Planner's default n_starts")
+    ap.add_argument("--max-starts", type=int, default=None, help="override Planner's default max_starts")
     ap.add_argument("--collision", default="spheres", choices=["spheres", "fcl"])
     ap.add_argument("--solo-per-family", type=int, default=3, help="problems per family also planned alone (B = 1)")
-    ap.add_argument("--baselines", nargs="*", default=["ompl", "tesseract"], choices=["ompl", "tesseract"])
+    ap.add_argument("--baselines", nargs="*", default=[], choices=["ompl", "tesseract"])
     ap.add_argument("--budget", type=float, default=10.0, help="time budget per problem of the baselines (s)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "mbm"))
     args = ap.parse_args(argv)
+    if args.quick:
+        args.per_family, args.solo_per_family = 5, 1
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     robot = torchtraj.robots.panda().to(torch.float64)
     problems = [p for f in args.families for p in load_mbm_problems(f)[: args.per_family]]
-    results = {"settings": vars(args), "planners": {}}
-
+    results = {"settings": vars(args), "machine_before": _machine(), "planners": {}}
+    planner = torchtraj.Planner(robot, **_planner_kwargs(args))
+    results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
+                          "sco": repr(planner.settings)}
+    comp = _instrument(planner)
+    name = f"torchtraj Planner(robot) T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
+    batched = run_torchtraj(robot, problems, args, solo=False, planner=planner, comp=comp)
+    results["planners"][name + ", batched"] = batched
     solo_set = [p for f in args.families for p in [q for q in problems if q.family == f][: args.solo_per_family]]
-    for K in args.n_starts:
-        batched = run_torchtraj(robot, problems, args, solo=False, n_starts=K)
-        results["planners"][f"torchtraj batched, {K} start{'s' if K > 1 else ''}"] = batched
-        if solo_set:
-            results["planners"][f"torchtraj solo, {K} start{'s' if K > 1 else ''}"] = run_torchtraj(
-                robot, solo_set, args, solo=True, n_starts=K)
+    if solo_set:
+        results["planners"][name + ", solo"] = run_torchtraj(robot, solo_set, args, solo=True, planner=planner)
+    results["components_ms_per_problem"] = _components_table(batched)
+    results["seed_library"] = "not built: the defaults use no library (seeds from the problem's own scene only)"
     valid_problem = {r["problem"]: r["valid_problem"] for r in batched}
-    for name in args.baselines:
+    for bname in args.baselines:
         try:
-            fn = run_ompl if name == "ompl" else run_tesseract
-            results["planners"][{"ompl": "OMPL RRTConnect", "tesseract": "Tesseract TrajOpt"}[name]] = fn(
+            fn = run_ompl if bname == "ompl" else run_tesseract
+            results["planners"][{"ompl": "OMPL RRTConnect", "tesseract": "Tesseract TrajOpt"}[bname]] = fn(
                 robot, problems, valid_problem, args)
         except ImportError as exc:
-            results["planners"][name] = {"unavailable": str(exc)}
+            results["planners"][bname] = {"unavailable": str(exc)}
+    results["machine_after"] = _machine()
 
     # tables
     table = {}
-    for planner, rows in results["planners"].items():
+    for planner_name, rows in results["planners"].items():
         if isinstance(rows, dict):
             continue
-        table[planner] = {"overall": _summary(rows)}
+        table[planner_name] = {"overall": _summary(rows)}
         for f in args.families:
             fam = [r for r in rows if r["family"] == f]
             if fam:
-                table[planner][f] = _summary(fam)
+                table[planner_name][f] = _summary(fam)
     results["summary"] = table
-    lines = ["| planner | family | problems | invalid | success (valid) | median s | p95 s | median path (rad) |",
-             "|---|---|---|---|---|---|---|---|"]
-    for planner, fams in table.items():
+    lines = ["| planner | family | problems | invalid | success (valid) | refuted | median s | p95 s | median path (rad) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for planner_name, fams in table.items():
         for fam, s in fams.items():
-            lines.append(f"| {planner} | {fam} | {s['problems']} | {s['invalid_problems']} | {100 * s['success_rate']:.1f}% "
-                         f"| {s['median_time_s']:.3f} | {s['p95_time_s']:.3f} | {s['median_path_length']:.2f} |")
+            lines.append(f"| {planner_name} | {fam} | {s['problems']} | {s['invalid_problems']} | "
+                         f"{100 * s['success_rate']:.1f}% | {s['refuted_claims']} | {s['median_time_s']:.3f} "
+                         f"| {s['p95_time_s']:.3f} | {s['median_path_length']:.2f} |")
+    lines += ["", "| component (batched) | ms per problem |", "|---|---|"]
+    comps = results["components_ms_per_problem"]
+    for k in ("kinematics", "collision", "qp_build", "qp_solve", "validation", "seeds", "python"):
+        if k in comps:
+            lines.append(f"| {k} | {comps[k]:.1f} |")
+    lines.append(f"| total | {sum(comps.values()):.1f} |")
+    lines.append(f"\nload average before {results['machine_before']['load_average']}, "
+                 f"after {results['machine_after']['load_average']} ({results['machine_before']['cpus']} cores)")
     print("\n".join(lines))
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out + ".json", "w") as f:

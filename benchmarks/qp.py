@@ -21,6 +21,7 @@ copy), which is why `torchtraj.optim.qp` uses ``BatchQP``; and OSQP / Clarabel v
 same cold QPs (one at a time), if installed.
 
 Usage: python benchmarks/qp.py [--batches 1 16 64] [--repeats 3] [--json benchmarks/results/qp.json]
+       python benchmarks/qp.py --planner 3 --families box cage   # the planner's own QPs, replayed
 """
 from __future__ import annotations
 
@@ -212,8 +213,68 @@ def vectorqp_copy_ms(problem: QPProblem) -> float:
     return 1e3 * (time.perf_counter() - t0) / 5
 
 
+def planner_qps(families, per_family: int) -> list:
+    """The QPs `Planner(robot, backward="none")` solves on MBM problems (one family per call), in order."""
+    import torch
+
+    import torchtraj
+    import torchtraj.optim.sco as sco
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+
+    seen, orig = [], sco._solve_qps
+
+    def record(solver, qps, slots):
+        seen.extend(qps)
+        return orig(solver, qps, slots)
+
+    sco._solve_qps = record
+    try:
+        planner = torchtraj.Planner(torchtraj.robots.panda().to(torch.float64), backward="none")
+        for fam in families:
+            world, start, goal = stack_problems(load_mbm_problems(fam)[:per_family])
+            planner(start.double(), goal.double(), world)
+    finally:
+        sco._solve_qps = orig
+    return seen
+
+
+def replay_planner_qps(qps: list, rounds: int = 3) -> list:
+    """Each recorded QP solved cold by each solver, interleaved, median of `rounds` (ms per QP),
+    iterations, and verdicts (a "primal infeasible" verdict is false: the ℓ1 QPs are feasible)."""
+    from torchtraj.optim.sco import SCOSettings
+
+    base = SCOSettings().qp
+    cases = {
+        "proxsuite dense (SCO settings)": base,
+        "proxsuite dense, eps_abs 1e-6": QPSettings(**{**base.__dict__, "eps_abs": 1e-6}),
+        "proxsuite sparse (SCO settings)": QPSettings(**{**base.__dict__, "backend": "sparse"}),
+        "clarabel": QPSettings(**{**base.__dict__, "backend": "clarabel"}),
+    }
+    times = {k: [] for k in cases}
+    out = {}
+    for _ in range(rounds):
+        for name, st in cases.items():
+            solver = BatchQPSolver(st)
+            t0 = time.perf_counter()
+            res = [solver.solve([q])[0] for q in qps]  # one at a time, fresh slot: cold
+            times[name].append(1e3 * (time.perf_counter() - t0) / len(qps))
+            out[name] = res
+    rows = []
+    for name, res in out.items():
+        its = [r.iterations for r in res if r.iterations >= 0]
+        rows.append({"solver": name, "qps": len(qps), "ms_per_qp_median": statistics.median(times[name]),
+                     "iterations_median": statistics.median(its) if its else None,
+                     "solved": sum(r.solved for r in res),
+                     "primal_infeasible": sum(r.status == QPStatus.PRIMAL_INFEASIBLE for r in res),
+                     "max_iter": sum(r.status == QPStatus.MAX_ITER for r in res)})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--planner", type=int, default=0,
+                    help="only replay the planner's own QPs on this many MBM problems per family (0: skip)")
+    ap.add_argument("--families", nargs="+", default=["box", "cage"])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
     ap.add_argument("--repeats", type=int, default=3, help="seeds per case (1 for B >= 64); the median is kept")
     ap.add_argument("--others", type=int, default=8, help="QPs for the qpsolvers comparison (0: skip)")
@@ -222,6 +283,20 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=1, help="run the full grid (0: skip)")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "qp.json"))
     args = ap.parse_args()
+    if args.planner:
+        qps = planner_qps(args.families, args.planner)
+        dims = [q.dims for q in qps]
+        print(f"{len(qps)} planner QPs, median (n, me, mi) = {tuple(int(np.median([d[k] for d in dims])) for k in range(3))}")
+        rows = replay_planner_qps(qps, args.rounds)
+        for r in rows:
+            print(f"{r['solver']:32s} {r['ms_per_qp_median']:7.2f} ms/QP  iterations {r['iterations_median']}  "
+                  f"solved {r['solved']}/{r['qps']}  primal infeasible {r['primal_infeasible']}  max_iter {r['max_iter']}")
+        path = os.path.join(os.path.dirname(args.json), "qp_planner.json")
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump({"families": args.families, "per_family": args.planner, "load_avg_at_end": os.getloadavg(),
+                       "cpu_count": os.cpu_count(), "rows": rows}, f, indent=1)
+        print(f"wrote {path}")
+        return
 
     rows = []
     hdr = (f"{'backend':7s} {'thr':>3s} {'B':>3s} {'warm mode':11s} {'solve':6s} {'ms/QP':>8s} {'batch ms':>9s} "

@@ -107,9 +107,11 @@ def test_multi_start_keeps_a_valid_start():
 
 
 def test_defaults_stop_valid_and_polish():
-    """Planner(robot) defaults: 12 waypoints, 2 racing starts, first-feasible stop + polish."""
+    """Planner(robot, backward="none") defaults: 12 waypoints, 2 racing starts of up to 8,
+    first-feasible stop + polish; a differentiated planner keeps one start by default."""
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
+    assert (Planner(robot).n_starts, Planner(robot).max_starts) == (1, 1)
     planner = Planner(robot, backward="none")
     assert planner.n_steps == 12 and planner.n_starts == 2 and planner.max_starts == 8
     res = planner(start, goal, world)

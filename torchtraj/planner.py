@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -29,6 +30,14 @@ from torchtraj.optim.terms.goals import _rotation_log
 __all__ = ["Planner", "PlanResult", "Status", "BACKWARD_MODES"]
 
 BACKWARD_MODES = ("adjoint", "unroll", "none")
+# accepted steps a valid start keeps polishing its smoothness with backward="none"
+# (SCOSettings.polish_iters None); measured on 35 MBM dev problems: median path
+# 4.92 rad with 0, 4.80 with 3, 4.75 with 10, for 0.7x / 0.8x / 1x the term evaluations
+POLISH_ITERS = 10
+# (n_starts, max_starts) of a planner with backward="none". A differentiated planner defaults to
+# one start (the straight line or the given init) so that its solution is a continuous function
+# of the inputs, which is what the adjoint differentiates (a race between seeds is not).
+PLANNING_STARTS = (2, 8)
 
 
 @contextlib.contextmanager
@@ -122,15 +131,19 @@ class Planner(nn.Module):
             (learnable `nn.Parameter`s, kept as logs).
         terms: extra `Term`s (user costs and constraints).
         settings: `SCOSettings` (TrajOpt's defaults, with the first-feasible stop, polishing
-            and abandonment of `torchtraj.optim.sco`).
+            and abandonment of `torchtraj.optim.sco`). With ``polish_iters=None`` (default) a
+            valid start polishes `POLISH_ITERS` steps with ``backward="none"``, and to
+            convergence otherwise (the adjoint is exact at a KKT point only).
         collision_coeff: coefficient of the collision penalty (times mu).
-        n_starts: initial trajectories per problem and round, solved in the same batch (the
-            straight line, or `init`, is the first of round 0; the others are via-point seeds
-            ranked on the problem's scene, `torchtraj.optim.seeds`). The starts of a problem race:
-            the first whose point passes the exact validator stops the others.
+        n_starts: initial trajectories per problem solved at once (the straight line, or
+            `init`, first; the others are via-point seeds ranked on the problem's own scene,
+            `torchtraj.optim.seeds`). The starts of a problem race: the first whose point passes
+            the exact validator stops the others. Default (None): 2 with ``backward="none"``,
+            else 1 (`PLANNING_STARTS`).
         max_starts: initial trajectories per problem in all: a start that stops without passing the
             validator while its problem is unsolved is replaced by the next via-point seed, until
-            the problem has run max_starts of them.
+            the problem has run max_starts of them. Default (None): 8 with ``backward="none"``,
+            else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).
         validate_resolution: the validator's largest link-point motion between checks (m).
@@ -144,8 +157,8 @@ class Planner(nn.Module):
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
                  d_check: float = 0.04, continuous: bool = True, velocity_weight=1.0, acceleration_weight=0.0,
-                 terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int = 2,
-                 max_starts: int = 8, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
+                 terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
+                 max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None):
         super().__init__()
         if backward not in BACKWARD_MODES:
@@ -158,6 +171,11 @@ class Planner(nn.Module):
             raise TypeError(f"robot: expected a torchtraj.Robot, got {type(robot).__name__}")
         if not isinstance(n_steps, int) or n_steps < 3:
             raise ValueError(f"n_steps: expected an int >= 3 (start, at least one free waypoint, end), got {n_steps!r}")
+        planning = backward == "none"
+        if n_starts is None:
+            n_starts = PLANNING_STARTS[0] if planning else 1
+        if max_starts is None:
+            max_starts = max(PLANNING_STARTS[1], n_starts) if planning else n_starts
         if not isinstance(n_starts, int) or n_starts < 1:
             raise ValueError(f"n_starts: expected an int >= 1, got {n_starts!r}")
         if not isinstance(max_starts, int) or max_starts < n_starts:
@@ -283,7 +301,11 @@ class Planner(nn.Module):
             if problem.pose_goal is not None:
                 ok = ok & self._at_pose(robot, traj[:, -1], problem.pose_goal.select(idx))
             for j, i in enumerate(idx.tolist()):
-                cache[(i, attempt[i])] = (v, j, bool(ok[j]))
+                # the verdict of the trajectory the SCO returns: a refused polished point sends
+                # the start back to its last passing point, whose verdict is kept
+                old = cache.get((i, attempt[i]))
+                if bool(ok[j]) or old is None or not old[2]:
+                    cache[(i, attempt[i])] = (v, j, bool(ok[j]))
             return ok
 
         return check
@@ -332,7 +354,14 @@ class Planner(nn.Module):
         status0 = torch.full((B,), int(Status.RUNNING))
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
-        solver = SCOSolver(self.settings)
+        wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
+        settings = self.settings
+        if settings.polish_iters is None and self.backward == "none":
+            # a planner that is never differentiated: a valid start polishes a bounded number of
+            # steps, then stops (decided by the constructor, not by grad mode, so that a re-solve
+            # under no_grad, e.g. for finite differences, gives the same answer)
+            settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS)
+        solver = SCOSolver(settings)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K = self.n_starts
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
@@ -412,10 +441,17 @@ class Planner(nn.Module):
             init=take("init"), rows=rows, multipliers=multipliers,
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")})
         out_traj, gradient = traj, None
-        if self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms):
+        if wants_grad:
             # the problem built from the inputs themselves (not detached): what gradients flow to
             theta = Problem(robot, start, joint_goal, pose, world, self.n_steps)
-            out_traj, gradient = differentiable_traj(theta, terms, sco, torch.arange(B, device=dev), self.settings,
+            # the backward's status map predates FEASIBLE / ABANDONED / CANCELLED: they are passed
+            # to it as ITERATION_LIMIT, so that they get GradientStatus.NOT_CONVERGED (a stopped,
+            # not converged point), never OK; PlanResult.status keeps the true values
+            stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
+                                                           int(Status.CANCELLED)], device=sco.status.device))
+            sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
+                                                                sco.status))
+            out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
                                                      mode=self.backward, adjoint=self.adjoint_settings)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all

@@ -97,7 +97,9 @@ class SCOSettings:
         improve_ratio_threshold, cnt_tolerance (see the module docstring).
     Attributes (this package's):
         polish_iters: accepted steps a start may take after its first point that passed `check`
-            (smoothing the path), before it stops with `Status.FEASIBLE`.
+            (smoothing the path), before it stops with `Status.FEASIBLE`; None: no budget (it
+            polishes to convergence, within max_iter). `Planner` uses 10 for None with
+            ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
             constraint violation has not halved within its last `abandon_after` QPs; 0: never.
         qp: the `QPSettings` of the QP layer.
@@ -115,7 +117,7 @@ class SCOSettings:
     min_approx_improve_frac: float = -np.inf
     improve_ratio_threshold: float = 0.25
     cnt_tolerance: float = 1e-4
-    polish_iters: int = 10
+    polish_iters: Optional[int] = None
     abandon_after: int = 10
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
@@ -127,7 +129,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after"):
-            if int(getattr(self, name)) < 0:
+            if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
@@ -479,8 +481,8 @@ class SCOSolver:
                 p.checked, p.checks = True, p.checks + 1
                 if p.kept is None and good:
                     p.kept = (X[b].clone(), p.merit, len(p.steps), p.lin)
-                    p.polish_left = st.polish_iters
-                    if p.running and st.polish_iters == 0:
+                    p.polish_left = st.max_iter + 1 if st.polish_iters is None else st.polish_iters
+                    if p.running and p.polish_left == 0:
                         self._finish(p, Status.FEASIBLE)
                     elif not p.running and p.status != Status.CONVERGED:
                         p.status = Status.FEASIBLE  # valid, stopped by a limit before convergence
