@@ -247,6 +247,7 @@ def replay_planner_qps(qps: list, rounds: int = 3) -> list:
     cases = {
         "proxsuite dense (SCO settings)": base,
         "proxsuite dense, eps_abs 1e-6": QPSettings(**{**base.__dict__, "eps_abs": 1e-6}),
+        "proxsuite dense, no duality-gap test": QPSettings(**{**base.__dict__, "check_duality_gap": False}),
         "proxsuite sparse (SCO settings)": QPSettings(**{**base.__dict__, "backend": "sparse"}),
         "clarabel": QPSettings(**{**base.__dict__, "backend": "clarabel"}),
     }
