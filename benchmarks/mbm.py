@@ -236,6 +236,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--collision", default="spheres", choices=["spheres", "fcl"])
     ap.add_argument("--solo-per-family", type=int, default=3, help="problems per family also planned alone (B = 1)")
     ap.add_argument("--baselines", nargs="*", default=[], choices=["ompl", "tesseract"])
+    ap.add_argument("--reference", action="store_true",
+                    help="also run TrajOpt's plain loop (1 start, to convergence, no abandonment), batched")
     ap.add_argument("--budget", type=float, default=10.0, help="time budget per problem of the baselines (s)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "mbm"))
     args = ap.parse_args(argv)
@@ -256,6 +258,11 @@ def main(argv=None) -> dict:
     if solo_set:
         results["planners"][name + ", solo"] = run_torchtraj(robot, solo_set, args, solo=True, planner=planner)
     results["components_ms_per_problem"] = _components_table(batched)
+    if args.reference:
+        ref = torchtraj.Planner(robot, collision=args.collision, backward="none", n_steps=planner.n_steps, n_starts=1,
+                                max_starts=1, settings=torchtraj.SCOSettings(polish_iters=None, abandon_after=0))
+        results["planners"][f"TrajOpt loop T={planner.n_steps}, 1 start, to convergence, batched"] = run_torchtraj(
+            robot, problems, args, solo=False, planner=ref)
     results["seed_library"] = "not built: the defaults use no library (seeds from the problem's own scene only)"
     valid_problem = {r["problem"]: r["valid_problem"] for r in batched}
     for bname in args.baselines:

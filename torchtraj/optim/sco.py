@@ -82,8 +82,9 @@ class Status(enum.IntEnum):
     CANCELLED = 9  # another start of the same group passed `check` first
 
 
-# TrajOpt's constants, from trajopt/sco/src/optimizers.cpp (BasicTrustRegionSQPParameters, the
-# version of Schulman et al. 2014): improve_ratio_threshold 0.25, min_trust_box_size 1e-4,
+# TrajOpt's constants, from joschu/trajopt src/sco/optimizers.cpp (BasicTrustRegionSQP's
+# parameter defaults, the code of Schulman et al. 2014; the same values in tesseract's
+# trajopt_sco BasicTrustRegionSQPParameters and trajopt_sqp SQPParameters): improve_ratio_threshold 0.25, min_trust_box_size 1e-4,
 # min_approx_improve 1e-4, min_approx_improve_frac -inf, max_iter 50, trust_shrink_ratio 0.1,
 # trust_expand_ratio 1.5, cnt_tolerance 1e-4, max_merit_coeff_increases 5,
 # merit_coeff_increase_ratio 10, initial_merit_error_coeff 10, initial trust_box_size 1e-1.
