@@ -251,7 +251,7 @@ def main(argv=None) -> dict:
     results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
                           "sco": repr(planner.settings)}
     comp = _instrument(planner)
-    name = f"torchtraj Planner(robot) T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
+    name = f"torchtraj Planner(robot, backward='none') T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
     batched = run_torchtraj(robot, problems, args, solo=False, planner=planner, comp=comp)
     results["planners"][name + ", batched"] = batched
     solo_set = [p for f in args.families for p in [q for q in problems if q.family == f][: args.solo_per_family]]
