@@ -69,12 +69,16 @@ def test_batch_isolation_and_determinism():
     bad_goal[0, 0] = 0.6
     both = planner(torch.cat([start, start]), torch.cat([goal, bad_goal]), world)
     assert both.status[1] == Status.INVALID_GOAL and not both.success[1] and not both.valid_goal[1]
-    torch.testing.assert_close(both.traj[0], alone.traj[0], atol=1e-9, rtol=0)
+    # up to proxsuite's run-to-run rounding (see the repeat below)
+    torch.testing.assert_close(both.traj[0], alone.traj[0], atol=1e-5, rtol=0)
     assert both.status[0] == alone.status[0] and both.iterations[0] == alone.iterations[0]
     again = planner(start, goal, world)
-    # repeat runs agree to rounding (differences of 1e-16 to 1e-13 were seen between identical
-    # runs: floating-point reduction order in the QP solver / BLAS), and take the same path
-    torch.testing.assert_close(again.traj, alone.traj, atol=1e-9, rtol=0)
+    # repeat runs take the same decisions (statuses, steps, QP counts) and agree to the QP
+    # solver's accuracy, not bitwise: proxsuite's solutions vary by ~1e-11 between runs (Eigen's
+    # alignment-dependent vector paths), and a polished start stops before convergence (which
+    # would contract the difference), so the returned points differed by up to 2.8e-6 rad
+    # (measured, this problem, 1 run in 2)
+    torch.testing.assert_close(again.traj, alone.traj, atol=1e-5, rtol=0)
     assert again.iterations.equal(alone.iterations) and again.qp_solves.equal(alone.qp_solves)
 
 

@@ -39,8 +39,10 @@ Nothing depends on wall time or on the other problems of the batch: every decisi
 (steps accepted, checks, stops) uses its own numbers only. Results are reproducible to rounding,
 not bitwise: proxsuite's solutions of one QP vary by up to ~1e-11 between runs (Eigen's
 alignment-dependent vector paths, `torchtraj.optim.qp.proxsuite_batch`), and batched torch
-operations may round differently at other batch sizes; tests/test_sco.py checks that statuses,
-QP counts and chosen seeds are identical and trajectories agree to 1e-9.
+operations may round differently at other batch sizes. A start stopped before convergence
+(`Status.FEASIBLE`) does not contract these differences the way convergence does: repeated calls
+returned points up to 2.8e-6 rad apart (measured). tests/test_sco.py and tests/test_planner.py
+check that statuses, steps, QP counts and chosen seeds are identical and trajectories agree to 1e-5.
 """
 from __future__ import annotations
 
