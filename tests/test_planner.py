@@ -3,7 +3,7 @@ import pytest
 import torch
 from problems import free_space_problem, make_robot, sphere_obstacle_problem
 
-from torchtraj import Planner, PoseTarget, Status, UserTerm, World
+from torchtraj import Planner, PoseTarget, SCOSettings, Status, UserTerm, World
 
 
 def _planner(robot, **kw):
@@ -27,7 +27,8 @@ def test_free_space_straight_line_is_optimal(dtype):
 def test_sphere_obstacle_keeps_safety_distance(backend):
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
-    planner = _planner(robot, collision=backend, d_safe=0.02, n_steps=12)
+    # a polish budget above what convergence needs: the planner ends at TrajOpt's optimum
+    planner = _planner(robot, collision=backend, d_safe=0.02, n_steps=12, settings=SCOSettings(polish_iters=100))
     straight = planner.collision.model.rows(
         start[:, None] + torch.linspace(0, 1, 12, dtype=torch.float64)[None, :, None] * (goal - start)[:, None],
         world, 0.0, continuous=False, self_collision=False)
@@ -68,12 +69,16 @@ def test_batch_isolation_and_determinism():
     bad_goal[0, 0] = 0.6
     both = planner(torch.cat([start, start]), torch.cat([goal, bad_goal]), world)
     assert both.status[1] == Status.INVALID_GOAL and not both.success[1] and not both.valid_goal[1]
-    torch.testing.assert_close(both.traj[0], alone.traj[0], atol=1e-9, rtol=0)
+    # up to proxsuite's run-to-run rounding (see the repeat below)
+    torch.testing.assert_close(both.traj[0], alone.traj[0], atol=1e-5, rtol=0)
     assert both.status[0] == alone.status[0] and both.iterations[0] == alone.iterations[0]
     again = planner(start, goal, world)
-    # repeat runs agree to rounding (differences of 1e-16 to 1e-13 were seen between identical
-    # runs: floating-point reduction order in the QP solver / BLAS), and take the same path
-    torch.testing.assert_close(again.traj, alone.traj, atol=1e-9, rtol=0)
+    # repeat runs take the same decisions (statuses, steps, QP counts) and agree to the QP
+    # solver's accuracy, not bitwise: proxsuite's solutions vary by ~1e-11 between runs (Eigen's
+    # alignment-dependent vector paths), and a polished start stops before convergence (which
+    # would contract the difference), so the returned points differed by up to 2.8e-6 rad
+    # (measured, this problem, 1 run in 2)
+    torch.testing.assert_close(again.traj, alone.traj, atol=1e-5, rtol=0)
     assert again.iterations.equal(alone.iterations) and again.qp_solves.equal(alone.qp_solves)
 
 
@@ -89,8 +94,9 @@ def test_start_outside_limits_gets_a_status():
 def test_warm_start_from_solution_converges_at_once():
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
-    planner = _planner(robot, collision="fcl")
+    planner = _planner(robot, collision="fcl", settings=SCOSettings(polish_iters=100))  # polish to convergence
     cold = planner(start, goal, world)
+    assert cold.status[0] == Status.CONVERGED
     warm = planner(start, goal, world, init=cold.traj)
     assert warm.success[0] and warm.iterations[0] <= 1 < cold.iterations[0]
 
@@ -99,7 +105,23 @@ def test_multi_start_keeps_a_valid_start():
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
     res = _planner(robot, collision="fcl", n_starts=3)(start, goal, world)
-    assert res.success[0] and res.sco.traj.shape[0] == 3 and 0 <= int(res.start_index[0]) < 3
+    # res.sco holds the kept start only; the starts raced, the first valid one stopped the others
+    assert res.success[0] and res.sco.traj.shape[0] == 1 and 0 <= int(res.start_index[0]) < 3
+    assert res.qp_solves_all[0] >= res.qp_solves[0] and res.traj.equal(res.sco.traj)
+
+
+def test_defaults_stop_valid_and_polish():
+    """Planner(robot, backward="none") defaults: 12 waypoints, 2 racing starts of up to 8,
+    first-feasible stop + polish; a differentiated planner keeps one start by default."""
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    assert (Planner(robot).n_starts, Planner(robot).max_starts) == (1, 1)
+    planner = Planner(robot, backward="none")
+    assert planner.n_steps == 12 and planner.n_starts == 2 and planner.max_starts == 8
+    res = planner(start, goal, world)
+    assert res.success[0] and res.status[0] in (Status.CONVERGED, Status.FEASIBLE)
+    assert res.validation.valid[0] and res.iterations[0] == len(res.sco.steps[0])
+    assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
 
 
 def test_user_inequality_term():
