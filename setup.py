@@ -45,6 +45,7 @@ setup(
         "PyYAML>=6",
         "gymnasium>=1.0,<2",
         "tqdm>=4.60",  # progress of sphere fits and convex decompositions
+        "threadpoolctl>=3",  # BLAS limited to one thread inside a planner call (torchtraj.planner)
         "coacd>=1.0.14",  # convex decomposition of concave link meshes (cached; bundled robots ship theirs)
     ],
     extras_require={

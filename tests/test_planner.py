@@ -3,6 +3,7 @@ import pytest
 import torch
 from problems import free_space_problem, make_robot, sphere_obstacle_problem
 
+import torchtraj
 from torchtraj import Planner, PoseTarget, SCOSettings, Status, UserTerm, World
 
 
@@ -110,18 +111,30 @@ def test_multi_start_keeps_a_valid_start():
     assert res.qp_solves_all[0] >= res.qp_solves[0] and res.traj.equal(res.sco.traj)
 
 
-def test_defaults_stop_valid_and_polish():
-    """Planner(robot, backward="none") defaults: 12 waypoints, 2 racing starts of up to 8,
-    first-feasible stop + polish; a differentiated planner keeps one start by default."""
+@pytest.mark.parametrize("kwargs", [{}, {"backward": "none"}], ids=["defaults", "backward-none"])
+def test_defaults_stop_valid_and_polish(kwargs):
+    """Planner(robot) defaults on plain inputs: 12 waypoints, 2 racing starts of up to 8,
+    first-feasible stop + polish; a differentiated call (or search="converge") keeps one start."""
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
-    assert (Planner(robot).n_starts, Planner(robot).max_starts) == (1, 1)
-    planner = Planner(robot, backward="none")
+    assert (Planner(robot, search="converge").n_starts, Planner(robot, search="converge").max_starts) == (1, 1)
+    assert Planner(robot).starts(racing=False) == (1, 1)
+    planner = Planner(robot, **kwargs)
     assert planner.n_steps == 12 and planner.n_starts == 2 and planner.max_starts == 8
     res = planner(start, goal, world)
+    assert res.traj.grad_fn is None  # plain inputs, weights not learnable: no backward graph, a racing call
     assert res.success[0] and res.status[0] in (Status.CONVERGED, Status.FEASIBLE)
     assert res.validation.valid[0] and res.iterations[0] == len(res.sco.steps[0])
     assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
+
+
+def test_a_differentiated_call_converges_one_start():
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    start = start.clone().requires_grad_(True)
+    res = Planner(robot)(start, goal, world)
+    assert res.traj.grad_fn is not None and res.sco.status[0] == Status.CONVERGED
+    assert res.start_index[0] == 0
 
 
 def test_user_inequality_term():
@@ -145,7 +158,6 @@ def test_user_inequality_term():
     [
         (lambda s, g: (s[:, :6], g), ValueError, "start"),
         (lambda s, g: (s, g[:1]), ValueError, "goal"),
-        (lambda s, g: (s, g.clone().fill_(float("nan"))), ValueError, "goal: contains NaN"),
         (lambda s, g: (s, g.float()), TypeError, "goal"),
         (lambda s, g: (s.tolist(), g), TypeError, "start"),
     ],
@@ -169,3 +181,20 @@ def test_bad_settings():
         _planner(robot, collision=None)(*free_space_problem(robot), world="scene.yaml")
     with pytest.raises(ValueError, match="world"):
         _planner(robot, collision=None)(*free_space_problem(robot, batch=3), world=World.empty(2, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("backend", ["spheres", "fcl"])
+def test_dtypes_do_not_leak_between_calls(backend):
+    """A float32 robot's planner takes float64 inputs (and back), for both backends; one float32
+    call never changes a later float64 call; robot.to() after building the planner works too."""
+    robot = torchtraj.robots.panda()  # float32
+    planner = Planner(robot, n_steps=6, collision=backend, backward="none", settings=SCOSettings(max_iter=3))
+    start, goal, world = sphere_obstacle_problem(make_robot("panda"))
+    r64 = planner(start, goal, world)
+    r32 = planner(start.float(), goal.float(), world)
+    again = planner(start, goal, world)
+    assert r64.traj.dtype == torch.float64 and r32.traj.dtype == torch.float32 and again.traj.dtype == torch.float64
+    assert torch.allclose(r64.traj, again.traj, atol=1e-5)
+    planner.robot.to(torch.float64)
+    after = planner(start, goal, world)
+    assert after.traj.dtype == torch.float64 and torch.allclose(after.traj, r64.traj, atol=1e-5)

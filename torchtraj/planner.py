@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -19,25 +20,80 @@ from torch import Tensor, nn
 from torchtraj._backward.adjoint import AdjointSettings, differentiable_traj
 from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
-from torchtraj.collision.world import World, quaternion_to_matrix
+from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.seeds import via_point_seeds
 from torchtraj.optim.terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
-from torchtraj.optim.terms.goals import _rotation_log
 
-__all__ = ["Planner", "PlanResult", "Status", "BACKWARD_MODES"]
+__all__ = ["Planner", "PlanResult", "Status", "BACKWARD_MODES", "SEARCH_MODES"]
 
 BACKWARD_MODES = ("adjoint", "unroll", "none")
 # accepted steps a valid start keeps polishing its smoothness with backward="none"
 # (SCOSettings.polish_iters None); measured on 35 MBM dev problems: median path
 # 4.92 rad with 0, 4.80 with 3, 4.75 with 10, for 0.7x / 0.8x / 1x the term evaluations
 POLISH_ITERS = 10
-# (n_starts, max_starts) of a planner with backward="none". A differentiated planner defaults to
-# one start (the straight line or the given init) so that its solution is a continuous function
-# of the inputs, which is what the adjoint differentiates (a race between seeds is not).
+# (n_starts, max_starts) of a call that is not differentiated ("race"). A differentiated call
+# ("converge") defaults to one start (the straight line or the given init) polished to
+# convergence, so that its solution is a continuous function of the inputs, which is what the
+# adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
 PLANNING_STARTS = (2, 8)
+SEARCH_MODES = ("auto", "race", "converge")
+
+
+def _finite(name: str, value) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a finite number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return x
+
+
+def _positive(name: str, value) -> float:
+    x = _finite(name, value) if not (isinstance(value, float) and math.isnan(value)) else math.nan
+    if not x > 0:
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    return x
+
+
+def _nonnegative(name: str, value) -> float:
+    x = _finite(name, value)
+    if x < 0:
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return x
+
+
+def _weight(name: str, value, n: int) -> Tensor:
+    """A smoothness weight as a float64 tensor, scalar or (n,), finite and >= 0 (or an error naming it)."""
+    try:
+        w = torch.as_tensor(value.detach() if isinstance(value, Tensor) else value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name}: expected a number or a tensor of shape ({n},), got {type(value).__name__}") from None
+    if w.dim() > 1 or (w.dim() == 1 and w.shape[0] != n):
+        raise ValueError(f"{name}: expected a scalar or shape ({n},), got shape {tuple(w.shape)}")
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+        raise ValueError(f"{name}: expected finite weights >= 0, got {w.tolist()}")
+    return value if isinstance(value, Tensor) and value.requires_grad else w
+
+
+def _learnable(learn_weights: bool | None, value) -> bool:
+    if learn_weights is None:
+        return isinstance(value, Tensor) and value.requires_grad
+    if not isinstance(learn_weights, bool):
+        raise TypeError(f"learn_weights: expected True, False or None, got {learn_weights!r}")
+    return learn_weights
+
+
+def _follows(module: nn.Module | None, x: Tensor) -> bool:
+    """Whether every floating tensor of `module` has x's dtype and device (e.g. after
+    ``planner.robot.to(...)``, the collision model's own buffers may not)."""
+    if module is None:
+        return True
+    tensors = list(module.buffers()) + list(module.parameters())
+    return all(t.dtype == x.dtype and t.device == x.device for t in tensors if t.is_floating_point())
 
 
 @contextlib.contextmanager
@@ -127,23 +183,33 @@ class Planner(nn.Module):
             are left out.
         continuous: continuous-time collision rows (swept volume of each segment, which holds both
             of its waypoints) instead of rows at the waypoints.
-        velocity_weight, acceleration_weight: per-joint (n,) or scalar smoothness weights
-            (learnable `nn.Parameter`s, kept as logs).
+        velocity_weight, acceleration_weight: per-joint (n,) or scalar smoothness weights, >= 0
+            (kept as logs). Learnable (`nn.Parameter`s) when ``learn_weights`` is True, or, with
+            ``learn_weights=None`` (default), when the weight given is a tensor that requires grad.
+        learn_weights: see above. Non-learnable weights are buffers (they move with ``.to()``),
+            so a call with plain tensor inputs builds no backward graph and plans in "race" mode.
         terms: extra `Term`s (user costs and constraints).
         settings: `SCOSettings` (TrajOpt's defaults, with the first-feasible stop, polishing
             and abandonment of `torchtraj.optim.sco`). With ``polish_iters=None`` (default) a
             valid start polishes `POLISH_ITERS` steps with ``backward="none"``, and to
             convergence otherwise (the adjoint is exact at a KKT point only).
         collision_coeff: coefficient of the collision penalty (times mu).
+        search: how a call searches, "auto" (default), "race" or "converge".
+            "race": several starts per problem race (the first whose point passes the exact
+            validator stops the others), a stopped start is replaced by the next seed, and the
+            winner polishes its smoothness `POLISH_ITERS` accepted steps (with
+            ``SCOSettings.polish_iters=None``): the fastest and most successful way to plan.
+            "converge": one start (by default) polished to a KKT point, which the adjoint needs.
+            "auto": "converge" when the call builds a backward graph (``backward`` is not "none",
+            grad mode is on and an input, world tensor or term parameter requires grad), else
+            "race". `check_gradients` re-solves in "converge" mode.
         n_starts: initial trajectories per problem solved at once (the straight line, or
             `init`, first; the others are via-point seeds ranked on the problem's own scene,
-            `torchtraj.optim.seeds`). The starts of a problem race: the first whose point passes
-            the exact validator stops the others. Default (None): 2 with ``backward="none"``,
-            else 1 (`PLANNING_STARTS`).
+            `torchtraj.optim.seeds`). Default (None): 2 when racing, 1 when converging
+            (`PLANNING_STARTS`).
         max_starts: initial trajectories per problem in all: a start that stops without passing the
             validator while its problem is unsolved is replaced by the next via-point seed, until
-            the problem has run max_starts of them. Default (None): 8 with ``backward="none"``,
-            else n_starts.
+            the problem has run max_starts of them. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).
         validate_resolution: the validator's largest link-point motion between checks (m).
@@ -159,8 +225,12 @@ class Planner(nn.Module):
                  d_check: float = 0.04, continuous: bool = True, velocity_weight=1.0, acceleration_weight=0.0,
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
-                 backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None):
+                 backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
+                 search: str = "auto", learn_weights: bool | None = None):
         super().__init__()
+        if search not in SEARCH_MODES:
+            raise ValueError(f"search: expected one of {SEARCH_MODES}, got {search!r}")
+        self.search = search
         if backward not in BACKWARD_MODES:
             raise ValueError(f"backward: expected one of {BACKWARD_MODES}, got {backward!r}")
         self.backward = backward
@@ -171,25 +241,32 @@ class Planner(nn.Module):
             raise TypeError(f"robot: expected a torchtraj.Robot, got {type(robot).__name__}")
         if not isinstance(n_steps, int) or n_steps < 3:
             raise ValueError(f"n_steps: expected an int >= 3 (start, at least one free waypoint, end), got {n_steps!r}")
-        planning = backward == "none"
-        if n_starts is None:
-            n_starts = PLANNING_STARTS[0] if planning else 1
-        if max_starts is None:
-            max_starts = max(PLANNING_STARTS[1], n_starts) if planning else n_starts
-        if not isinstance(n_starts, int) or n_starts < 1:
-            raise ValueError(f"n_starts: expected an int >= 1, got {n_starts!r}")
-        if not isinstance(max_starts, int) or max_starts < n_starts:
-            raise ValueError(f"max_starts: expected an int >= n_starts = {n_starts}, got {max_starts!r}")
-        self.max_starts = max_starts
+        if n_starts is not None and (isinstance(n_starts, bool) or not isinstance(n_starts, int) or n_starts < 1):
+            raise ValueError(f"n_starts: expected an int >= 1 or None, got {n_starts!r}")
+        if max_starts is not None and (isinstance(max_starts, bool) or not isinstance(max_starts, int)
+                                       or max_starts < (n_starts or 1)):
+            raise ValueError(f"max_starts: expected an int >= n_starts = {n_starts or 1} or None, got {max_starts!r}")
+        self._n_starts, self._max_starts = n_starts, max_starts  # None: decided per call by the search mode
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise TypeError(f"seed: expected an int, got {seed!r}")
+        if settings is not None and not isinstance(settings, SCOSettings):
+            raise TypeError(f"settings: expected a torchtraj.SCOSettings or None, got {type(settings).__name__}")
+        self.validate_resolution = _positive("validate_resolution", validate_resolution)
+        _nonnegative("d_check", d_check)
+        _finite("d_safe", d_safe)
+        _positive("collision_coeff", collision_coeff)
+        if d_self is not None:
+            _finite("d_self", d_self)
         self.robot = robot
         self.n_steps = n_steps
-        self.n_starts = n_starts
-        self.seed = int(seed)
-        self.validate_resolution = float(validate_resolution)
+        self.seed = seed
         self.settings = settings or SCOSettings()
-        smooth = [JointVelocity(velocity_weight, n=robot.n)]
-        if acceleration_weight is not None and torch.as_tensor(acceleration_weight).sum() > 0:
-            smooth.append(JointAcceleration(acceleration_weight, n=robot.n))
+        smooth = [JointVelocity(_weight("velocity_weight", velocity_weight, robot.n), n=robot.n,
+                                learnable=_learnable(learn_weights, velocity_weight))]
+        if acceleration_weight is not None:
+            acc = _weight("acceleration_weight", acceleration_weight, robot.n)
+            if bool((acc > 0).any()):
+                smooth.append(JointAcceleration(acc, n=robot.n, learnable=_learnable(learn_weights, acceleration_weight)))
         self.smoothness = nn.ModuleList(smooth)
         if d_self is None:  # the sphere cover is conservative: neighbouring links may overlap a little
             d_self = -0.02 if collision == "spheres" else 0.0
@@ -204,26 +281,43 @@ class Planner(nn.Module):
             if collision is not None else None
         )
         self.pose_goal = PoseGoal()
-        self.terms = nn.ModuleList(terms or [])
-        for i, t in enumerate(self.terms):
+        for i, t in enumerate(terms or []):
             if not isinstance(t, Term):
                 raise TypeError(f"terms[{i}]: expected a torchtraj Term, got {type(t).__name__}")
+        self.terms = nn.ModuleList(terms or [])
         self._copies = {}
 
     # ------------------------------------------------------------------ helpers
+    def starts(self, racing: bool) -> tuple[int, int]:
+        """(n_starts, max_starts) of a racing or a converging call (the given values, else the defaults)."""
+        if racing:
+            k = self._n_starts or PLANNING_STARTS[0]
+            return k, self._max_starts or max(PLANNING_STARTS[1], k)
+        k = self._n_starts or 1
+        return k, self._max_starts or k
+
+    @property
+    def n_starts(self) -> int:
+        """Starts per problem of a call that is not differentiated (see ``search``)."""
+        return self.starts(self.search != "converge")[0]
+
+    @property
+    def max_starts(self) -> int:
+        return self.starts(self.search != "converge")[1]
+
     def _robot_like(self, x: Tensor) -> Robot:
         """The robot (and collision model) in x's dtype/device, converted once and cached."""
-        if self.robot.dtype == x.dtype and self.robot.device == x.device:
+        if self.robot.dtype == x.dtype and self.robot.device == x.device and _follows(self.collision, x):
             return self.robot, self.collision
-        key = (x.dtype, x.device)
+        key = (x.dtype, x.device, self.robot.dtype, self.robot.device)
         if key not in self._copies:
-            robot = copy.deepcopy(self.robot).to(device=x.device, dtype=x.dtype)
-            coll = None
-            if self.collision is not None:
-                coll = copy.copy(self.collision)
-                coll.model = copy.deepcopy(self.collision.model).to(device=x.device, dtype=x.dtype)
-                coll.model.robot = robot
-            self._copies[key] = (robot, coll)
+            # one deep copy of robot and collision term together (the term's model refers to the
+            # robot: the memo keeps that reference on the copy); a shallow copy of the term would
+            # share its submodules with the original and a later .to() would change both
+            memo = {}
+            robot = copy.deepcopy(self.robot, memo).to(device=x.device, dtype=x.dtype)
+            coll = None if self.collision is None else copy.deepcopy(self.collision, memo).to(device=x.device, dtype=x.dtype)
+            self._copies = {key: (robot, coll)}  # the copies of the robot's current dtype/device only
         return self._copies[key]
 
     def _check(self, start, goal, world, init):
@@ -240,8 +334,6 @@ class Planner(nn.Module):
                 raise ValueError(f"goal: expected shape {tuple(start.shape)} like start, got {tuple(goal.shape)}")
             if goal.dtype != start.dtype or goal.device != start.device:
                 raise TypeError(f"goal: expected {start.dtype} on {start.device} like start, got {goal.dtype} on {goal.device}")
-            if not torch.isfinite(goal).all():
-                raise ValueError("goal: contains NaN or Inf")
         elif isinstance(goal, PoseTarget):
             if goal.position.shape != (B, 3) or not torch.isfinite(goal.position).all():
                 raise ValueError(f"goal.position: expected finite (B, 3) = ({B}, 3), got {tuple(goal.position.shape)}")
@@ -262,11 +354,10 @@ class Planner(nn.Module):
             if not torch.isfinite(init).all():
                 raise ValueError("init: contains NaN or Inf")
 
-    def _seeds(self, problem: Problem, init: Tensor | None, round_: int, coll) -> Tensor:
+    def _seeds(self, problem: Problem, init: Tensor | None, K: int, coll) -> Tensor:
         """(B, K, T, n) the first initial trajectories: the given or straight-line trajectory, then
         via-point seeds 1..K-1 scored on the problem's own scene (`torchtraj.optim.seeds`)."""
         first = (problem.straight_line() if init is None else init.detach().to(problem.start))[:, None]
-        K = self.n_starts
         if K == 1:
             return first
         B = problem.batch_size
@@ -299,7 +390,7 @@ class Planner(nn.Module):
             v = validate(robot, world[idx], traj, resolution=self.validate_resolution)
             ok = v.valid.to(traj.device)
             if problem.pose_goal is not None:
-                ok = ok & self._at_pose(robot, traj[:, -1], problem.pose_goal.select(idx))
+                ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
             for j, i in enumerate(idx.tolist()):
                 # the verdict of the trajectory the SCO returns: a refused polished point sends
                 # the start back to its last passing point, whose verdict is kept
@@ -317,6 +408,8 @@ class Planner(nn.Module):
         Args:
             start: (B, n) start configurations (their dtype and device are the result's).
             goal: (B, n) joint goals, or a `PoseTarget` (link, position (B, 3), quaternion (B, 4) or None).
+                A joint-goal row with NaN/Inf gets `Status.INVALID_GOAL` (its trajectory stays at
+                its start); the other problems are planned.
             world: a `World` of batch 1 (shared) or B, or None (free space).
             init: optional (B, T, n) initial trajectories (warm start), the first start of each
                 problem; default straight lines.
@@ -325,10 +418,29 @@ class Planner(nn.Module):
             a `PlanResult`.
         """
         self._check(start, goal, world, init)
+        if start.shape[0] == 0:
+            return self._empty(start)
+        bad_goal = None
+        if isinstance(goal, Tensor):
+            # a goal row with NaN/Inf is that problem's INVALID_GOAL, planned as a stay at its start
+            # (a finite stand-in), so the rest of the batch goes on
+            bad_goal = ~torch.isfinite(goal).all(-1)  # (B,)
+            if bool(bad_goal.any()):
+                goal = torch.where(bad_goal[:, None], start.detach(), goal)
         with _thread_limits():
-            return self._forward(start, goal, world, init)
+            return self._forward(start, goal, world, init, bad_goal)
 
-    def _forward(self, start, goal, world, init) -> PlanResult:
+    def _empty(self, start: Tensor) -> PlanResult:
+        """The result of a batch of zero problems (every field empty; `sco` None)."""
+        dev = start.device
+        long = lambda: torch.zeros(0, dtype=torch.long, device=dev)  # noqa: E731
+        flag = lambda: torch.zeros(0, dtype=torch.bool, device=dev)  # noqa: E731
+        return PlanResult(traj=start.new_zeros(0, self.n_steps, self.robot.n), success=flag(), status=long(),
+                          iterations=long(), qp_solves=long(), merit=start.new_zeros(0), violation=start.new_zeros(0),
+                          valid_start=flag(), valid_goal=flag(), start_index=long(), qp_solves_all=long(), history=[],
+                          validation=None, sco=None, timings={"total": 0.0})
+
+    def _forward(self, start, goal, world, init, bad_goal=None) -> PlanResult:
         t_all = time.perf_counter()
         timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0, "check": 0.0, "seeds": 0.0}
         robot, coll = self._robot_like(start)
@@ -346,6 +458,8 @@ class Planner(nn.Module):
         free_world = world if world is not None else World.empty(B, dtype=start.dtype, device=start.device)
         valid_start = validate_states(robot, free_world, start.detach())
         valid_goal = validate_states(robot, free_world, joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
+        if bad_goal is not None:
+            valid_goal = valid_goal & ~bad_goal.to(valid_goal.device)
         t_val = time.perf_counter() - t0
 
         terms = list(self.smoothness) + ([coll] if coll is not None and world is not None else []) + list(self.terms)
@@ -355,19 +469,18 @@ class Planner(nn.Module):
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
         wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
+        racing = self.search == "race" or (self.search == "auto" and not wants_grad)
         settings = self.settings
-        if settings.polish_iters is None and self.backward == "none":
-            # a planner that is never differentiated: a valid start polishes a bounded number of
-            # steps, then stops (decided by the constructor, not by grad mode, so that a re-solve
-            # under no_grad, e.g. for finite differences, gives the same answer)
+        if settings.polish_iters is None and racing:
+            # a call that is not differentiated: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS)
         solver = SCOSolver(settings)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
-        K = self.n_starts
+        K, max_starts = self.starts(racing)
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
         big = problem.select(rep)
         t0 = time.perf_counter()
-        inits = self._seeds(problem, init, 0, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
         timings["seeds"] += time.perf_counter() - t0
         seed_of = list(range(K)) * B  # which seed of its problem each row runs
         attempt = [0] * (B * K)
@@ -376,7 +489,7 @@ class Planner(nn.Module):
 
         def refill(rows: list) -> dict:
             """New via-point seeds for the stopped starts of unsolved problems, within max_starts."""
-            give = [i for i in rows if used[i // K] < self.max_starts]
+            give = [i for i in rows if used[i // K] < max_starts]
             if not give:
                 return {}
             t0 = time.perf_counter()
@@ -391,7 +504,7 @@ class Planner(nn.Module):
 
         t0 = time.perf_counter()
         res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows, final=False,
-                           refill=refill if self.max_starts > K else None)
+                           refill=refill if max_starts > K else None)
         t_sco = time.perf_counter() - t0
         for key in ("terms", "qp_build", "qp", "check"):
             timings[key] += res.timings[key]
@@ -483,13 +596,3 @@ class Planner(nn.Module):
             tensors += [world.position, world.quaternion, world.size]
         tensors += [p for t in terms for p in t.parameters()]
         return any(t is not None and t.requires_grad for t in tensors)
-
-    @staticmethod
-    def _at_pose(robot: Robot, q: Tensor, target: PoseTarget, pos_tol: float = 5e-3, rot_tol: float = 0.05) -> Tensor:
-
-        T = robot.link_poses(q)[:, robot.link_index(target.link)]
-        ok = (T[:, :3, 3] - target.position).norm(dim=-1) <= pos_tol
-        if target.quaternion is not None:
-            err = _rotation_log(quaternion_to_matrix(target.quaternion).transpose(-1, -2) @ T[:, :3, :3]).norm(dim=-1)
-            ok = ok & (err <= rot_tol)
-        return ok
