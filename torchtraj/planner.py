@@ -22,6 +22,7 @@ from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
+from torchtraj.optim.ik import solve_ik
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.seeds import via_point_seeds
@@ -379,6 +380,17 @@ class Planner(nn.Module):
                 out[i] = paths[k]
         return torch.stack(out)
 
+    def _ik_seed_problem(self, robot: Robot, problem: Problem, start: Tensor, pose: PoseTarget, world) -> Problem:
+        """The joint-goal problem whose straight line and via-point seeds initialize a pose-goal
+        problem: its goal is the best collision-free IK solution of the target (batched
+        Levenberg-Marquardt from the start and seeded restarts, `torchtraj.optim.ik`); a target
+        without a valid solution keeps its best attempt, and the SCO and validator decide."""
+        with torch.no_grad():
+            ik = solve_ik(robot, pose,
+                          num_solutions=1, seed_q=start.detach(), world=world,
+                          generator=torch.Generator().manual_seed(self.seed))
+        return Problem(robot, start.detach(), ik.best.to(start), None, world, self.n_steps)
+
     def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
         """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
         Verdicts are cached per (row, attempt) for `PlanResult.validation` (the last one of a row
@@ -479,8 +491,11 @@ class Planner(nn.Module):
         K, max_starts = self.starts(racing)
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
         big = problem.select(rep)
+        # seeds of a pose goal run to a collision-free IK solution of it (its last waypoint stays free)
+        seed_src = self._ik_seed_problem(robot, problem, start, pose, world) if pose is not None and init is None else problem
+        big_seed = seed_src.select(rep) if seed_src is not problem else big
         t0 = time.perf_counter()
-        inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        inits = self._seeds(seed_src, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
         timings["seeds"] += time.perf_counter() - t0
         seed_of = list(range(K)) * B  # which seed of its problem each row runs
         attempt = [0] * (B * K)
@@ -498,7 +513,7 @@ class Planner(nn.Module):
                 seed_of[i] = used[i // K] - 1
                 attempt[i] += 1
             idx = torch.tensor(give, device=dev)
-            trajs = self._seed_paths(big.select(idx), [seed_of[i] for i in give], coll)
+            trajs = self._seed_paths(big_seed.select(idx), [seed_of[i] for i in give], coll)
             timings["seeds"] += time.perf_counter() - t0
             return {i: trajs[j] for j, i in enumerate(give)}
 
