@@ -27,18 +27,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # for `benchmarks.baselines`
-
-import torchtraj  # noqa: E402
-from torchtraj.collision.validate import StateValidator, validate  # noqa: E402
-from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems  # noqa: E402
+import torchtraj
+from torchtraj.collision.validate import StateValidator, validate
+from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
 
 
 def _path_length(traj: np.ndarray) -> float:
@@ -119,7 +116,7 @@ def _instrument(planner) -> _Components:
 
 
 def _planner_kwargs(args) -> dict:
-    kw = {"collision": args.collision, "backward": "none"}
+    kw = {"collision": args.collision}  # Planner(robot) defaults: plain tensor inputs make racing calls
     for name in ("n_steps", "n_starts", "max_starts"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
@@ -229,6 +226,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-family", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="5 problems per family, 1 solo per family")
+    ap.add_argument("--robot", default="panda", choices=["panda", "ur5", "fetch"])
     ap.add_argument("--families", nargs="+", default=mbm_families())
     ap.add_argument("--n-steps", type=int, default=None, help="override Planner's default n_steps")
     ap.add_argument("--n-starts", type=int, default=None, help="override Planner's default n_starts")
@@ -244,14 +242,14 @@ def main(argv=None) -> dict:
     if args.quick:
         args.per_family, args.solo_per_family = 5, 1
 
-    robot = torchtraj.robots.panda().to(torch.float64)
-    problems = [p for f in args.families for p in load_mbm_problems(f)[: args.per_family]]
+    robot = getattr(torchtraj.robots, args.robot)().to(torch.float64)
+    problems = [p for f in args.families for p in load_mbm_problems(f, joint_names=robot.joint_names, robot=args.robot)[: args.per_family]]
     results = {"settings": vars(args), "machine_before": _machine(), "planners": {}}
     planner = torchtraj.Planner(robot, **_planner_kwargs(args))
     results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
                           "sco": repr(planner.settings)}
     comp = _instrument(planner)
-    name = f"torchtraj Planner(robot, backward='none') T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
+    name = f"torchtraj Planner({args.robot}) T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
     batched = run_torchtraj(robot, problems, args, solo=False, planner=planner, comp=comp)
     results["planners"][name + ", batched"] = batched
     solo_set = [p for f in args.families for p in [q for q in problems if q.family == f][: args.solo_per_family]]
