@@ -64,13 +64,14 @@ class HandHeight(nn.Module):
 
 
 def make_planner(n_steps: int = 8, backward: str = "adjoint", user_term: bool = True, backend: str = "spheres",
-                 settings: SCOSettings | None = None, d_safe: float = 0.02) -> torchtraj.Planner:
+                 settings: SCOSettings | None = None, d_safe: float = 0.02, extra_terms=()) -> torchtraj.Planner:
     """The test planner: smoothness, the collision term above, and optionally the user cost."""
     robot = _robot_cached()
     terms = [Collision(_model_cached(backend), d_safe=d_safe, self_collision=False, continuous=False, coeff=1.0)]
     if user_term:
         module = HandHeight(robot)
         terms.append(UserTerm(module, kind="cost", modules={"hand": module}))
+    terms += list(extra_terms)
     return torchtraj.Planner(robot, n_steps=n_steps, collision=None, settings=settings or tight_settings(),
                              terms=terms, backward=backward)
 

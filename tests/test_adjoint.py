@@ -7,11 +7,11 @@ import torch
 from _adjoint_problems import loss_weights, make_inputs, make_planner, tight_settings, with_obstacle
 
 from torchtraj._backward.active_set import classify_rows
-from torchtraj._backward.adjoint import AdjointSettings, GradientStatus, differentiable_traj
+from torchtraj._backward.adjoint import AdjointSettings, GradientStatus, differentiable_traj, gradient_report
 from torchtraj._backward.gradcheck import check_gradients
 from torchtraj._backward.kkt import band_from_dense, dense_from_band, solve_banded, solve_dense
 from torchtraj.optim.problem import PoseTarget, Problem
-from torchtraj.optim.terms import Rows, Term
+from torchtraj.optim.terms import AutogradTerm, JointAcceleration, JointGoalCost, JointVelocity, Rows, Term, UserTerm
 
 T = 8
 RTOL = 1e-4
@@ -196,7 +196,7 @@ def test_unconverged_problem_gets_zero_gradient():
     assert torch.isfinite(start.grad).all() and start.grad.abs().max() > 0
 
 
-class _NaNDerivative(Term):
+class _NaNDerivative(AutogradTerm):
     """A cost whose torch code (`row_values`, what the backward pass differentiates) has a NaN
     derivative in problem 1 only; the solver's own linearization is clean."""
 
@@ -220,6 +220,7 @@ def test_nonfinite_derivative_is_isolated():
     s = start.clone().requires_grad_(True)
     res = pl(s, goal, world)
     (loss_weights(T) * res.traj).sum().backward()
+    # (through the planner's previous interface the status tensor is updated in place)
     assert int(res.gradient[1]) == GradientStatus.NONFINITE and int(res.gradient[0]) == GradientStatus.OK
     assert torch.isfinite(s.grad).all() and s.grad[1].abs().max() == 0 and s.grad[0].abs().max() > 0
     assert all(torch.isfinite(p.grad).all() for p in pl.parameters() if p.grad is not None)
@@ -228,14 +229,18 @@ def test_nonfinite_derivative_is_isolated():
 def _rows(values):
     v = torch.tensor(values, dtype=torch.float64)
     R = v.numel()
-    return Rows(torch.zeros(R, dtype=torch.long), v, torch.zeros(R, 1, dtype=torch.long), torch.ones(R, 1, 1))
+    return Rows(torch.zeros(R, dtype=torch.long), v, torch.zeros(R, 1, dtype=torch.long), torch.ones(R, 1, 1),
+                torch.arange(R))
 
 
 @pytest.mark.parametrize("kind", ["ineq", "eq"])
 def test_row_classes(kind):
-    class _T(Term):
+    class _T(AutogradTerm):
         def __init__(self):
             super().__init__(kind)
+
+        def residuals(self, traj, problem):
+            return traj[:, 0]
 
     rows = _rows([0.0, 0.0, -1e-3, 1e-3, 1e-9])
     lam = torch.tensor([0.5, 0.0, 0.2, 2.0, 1e-9], dtype=torch.float64)
@@ -270,3 +275,72 @@ def test_pose_goal_gradients():
                              loss=lambda traj: (W * traj[0]).sum(), eps=1e-5, directions=1, rtol=RTOL)
     assert int(report.gradient[0]) == GradientStatus.OK
     assert report.ok, report.summary()
+
+
+def test_backward_outcome_goes_to_a_report_not_the_users_tensor():
+    """With a `GradientReport`, the status the forward returned is never rewritten; the report
+    holds the backward's findings (NONFINITE for problem 1 here)."""
+    pl = make_planner(T)
+    pl.terms.append(_NaNDerivative())
+    start, goal, world = make_inputs(2)
+    s = start.clone().requires_grad_(True)
+    with torch.no_grad():
+        res = pl(start, goal, world)
+    theta = Problem(pl.robot, s, goal, None, world.expand(2), T)
+    terms = list(pl.smoothness) + list(pl.terms)
+    report = gradient_report()
+    traj, status = differentiable_traj(theta, terms, res.sco, torch.arange(2), pl.settings, report=report)
+    before = status.clone()
+    assert report.status is None and torch.equal(report.final, before)
+    (loss_weights(T) * traj).sum().backward()
+    assert torch.equal(status, before)  # untouched
+    assert report.backward_calls == 1
+    assert report.status.tolist() == [int(GradientStatus.OK), int(GradientStatus.NONFINITE)]
+
+
+@pytest.mark.parametrize("kind", ["cost"])
+def test_term_coeff_is_honoured(kind):
+    """A user term's coeff changes the solution (cost: coeff * sum r^2; ineq: the l1 weight), and the
+    gradient stays right: finite differences of re-solves at coeff = 100 (fails when a coeff is ignored)."""
+    robot = make_planner(T).robot
+    hand = robot.link_index("panda_hand")
+
+    def height(traj, problem):  # (B, T-2) hand height above 0.3 m at the middle waypoints
+        return robot.link_poses(traj[:, 1:-1])[..., hand, 2, 3] - 0.3
+
+    def fn(traj, problem):
+        return height(traj, problem) if kind == "cost" else -height(traj, problem) - 0.1  # ineq: z >= 0.4
+
+    start, goal, world = make_inputs()
+    out = []
+    # (an exact l1 penalty is exact above the multiplier: the ineq's weight matters below it)
+    for coeff in ((1.0, 100.0) if kind == "cost" else (1e-3, 1.0)):
+        extra = UserTerm(fn, kind=kind, coeff=coeff, constraint=False)
+        pl = make_planner(T, user_term=False, extra_terms=[extra])
+        with torch.no_grad():
+            out.append(pl(start, goal, world).traj)
+    assert (out[0] - out[1]).abs().max() > 1e-3  # the coeff moved the solution
+    if kind == "cost":
+        W = loss_weights(T)
+        extra = UserTerm(fn, kind=kind, coeff=100.0)
+        pl = make_planner(T, user_term=False, extra_terms=[extra])
+        rep = check_gradients(pl, start, goal, world, inputs=["start"], loss=lambda traj: (W * traj[0]).sum(),
+                              eps=1e-5, directions=1, rtol=RTOL)
+        assert rep.ok, rep.summary()
+
+
+def test_rows_key_is_one_type_and_terms_follow_the_contract():
+    with pytest.raises(TypeError, match="Rows.key"):
+        Rows(torch.zeros(1, dtype=torch.long), torch.zeros(1), torch.zeros(1, 1, dtype=torch.long),
+             torch.zeros(1, 1, 1), key=[0])
+    with pytest.raises(TypeError, match="abstract"):
+        Term("cost")  # two methods to implement (or AutogradTerm's one)
+    goal = JointGoalCost(goal=torch.zeros(7, dtype=torch.float64))
+    assert "goal" in dict(goal.named_buffers()) and goal.to(torch.float32).goal.dtype == torch.float32
+
+
+def test_smoothness_with_an_empty_batch():
+    for term in (JointVelocity(1.0, n=7), JointAcceleration(1.0, n=7)):
+        rows = term.linearize(torch.zeros(0, T, 7, dtype=torch.float64), None)
+        assert len(rows) == 0 and rows.jac.shape[1:] == (term.order + 1, 7)
+        assert term.residuals(torch.zeros(0, T, 7, dtype=torch.float64), None).shape == (0, (T - term.order) * 7)

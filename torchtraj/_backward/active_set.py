@@ -88,15 +88,10 @@ def active_bounds(free: Tensor, lower: Tensor, upper: Tensor, tol: float) -> Ten
 
 
 def _values(term, traj: Tensor, problem, rows, sel: Tensor) -> Tensor:
-    """``(R',)`` values of the rows ``sel``: only those are evaluated (`Term.select_rows`), or all
-    of them, indexed afterwards, for a term whose key cannot be sub-selected."""
+    """``(R',)`` values of the rows ``sel``: only those are evaluated (`Rows.select`)."""
     if bool(sel.all()):
         return term.row_values(traj, problem, rows)
-    try:
-        sub = term.select_rows(rows, sel)
-    except (TypeError, IndexError, ValueError, AttributeError):
-        return term.row_values(traj, problem, rows)[sel]
-    return term.row_values(traj, problem, sub)
+    return term.row_values(traj, problem, rows.select(sel))
 
 
 def lagrangian(traj: Tensor, problem, terms, rows, classes: RowClasses, use: Tensor):

@@ -12,12 +12,12 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
 - WEAKLY_ACTIVE: converged, with inequality rows at the boundary and a zero multiplier. The
   map has a kink there; the gradient returned is the one-sided derivative of the branch where
   those rows become inactive (they are dropped from the active set).
-- DEGENERATE (set during backward): the KKT matrix is singular (dependent active constraints,
+- DEGENERATE (found by the backward, in `GradientReport.status`): the KKT matrix is singular (dependent active constraints,
   e.g. a discrete and a continuous collision row that coincide, or a singular reduced
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:
   zero gradient for every input of that problem (the fixed start/goal waypoints included).
-- NONFINITE (set during backward): the problem's terms produced a non-finite derivative; zero
+- NONFINITE (found by the backward): the problem's terms produced a non-finite derivative; zero
   gradient. Problems are isolated: one problem's failure never reaches another's gradient.
 
 Legend: B problems returned, P = B·K problems solved (K starts each), T waypoints, n joints,
@@ -32,30 +32,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchtraj._backward.active_set import (
-    active_bounds,
-    active_jacobian,
-    classify_rows,
-    lagrangian,
-    row_slots,
-    row_supports,
-    rows_within,
-    vjp,
-    with_bounds,
-)
-from torchtraj._backward.kkt import (
-    band_from_colored,
-    band_matvec,
-    colored_seeds,
-    dense_from_band,
-    solve_banded,
-    solve_dense,
-)
+from torchtraj._backward.active_set import RowClasses, active_bounds, classify_rows
+from torchtraj._backward.system import KKTSystem, build_kkt, solve_kkt
 from torchtraj._backward.unroll import unrolled_traj
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, Status
 
-__all__ = ["GradientStatus", "AdjointSettings", "PlannerAdjoint", "differentiable_traj", "ADJOINT_SOLVERS"]
+__all__ = ["GradientStatus", "AdjointSettings", "GradientReport", "AdjointContext", "PlannerAdjoint", "differentiable_traj",
+           "gradient_report", "theta_vjp", "route", "ADJOINT_SOLVERS"]
 
 ADJOINT_SOLVERS = ("auto", "dense", "banded")
 
@@ -154,30 +138,90 @@ def _rebuild(problem: Problem, named: dict) -> Problem:
                                world=world)
 
 
-class _Saved:
-    """What the backward pass needs, held by reference (no copies in the forward)."""
+@dataclass
+class GradientReport:
+    """Per-problem outcome of the backward pass, readable after ``loss.backward()``.
 
-    def __init__(self, **kw):
-        self.__dict__.update(kw)
+    The planner's forward knows part of the outcome (`forward`: OK, WEAKLY_ACTIVE, NOT_CONVERGED,
+    INVALID, QP_FAILED); the backward adds what only the KKT solve finds (DEGENERATE, NONFINITE).
+    The backward writes here, never into a tensor the user already holds.
+
+    Attributes:
+        forward: (B,) long `GradientStatus` known after the forward.
+        status: (B,) long `GradientStatus` after the last backward (None until one ran).
+        backward_calls: how many backward passes went through this solution.
+    """
+
+    forward: Tensor
+    status: Tensor | None = None
+    backward_calls: int = 0
+
+    def record(self, degenerate: Tensor, nonfinite: Tensor) -> None:
+        """Fold one backward's findings ``(B,)`` bool into `status` (the worst outcome is kept)."""
+        st = (self.forward if self.status is None else self.status).clone()
+        soft = (st == int(GradientStatus.OK)) | (st == int(GradientStatus.WEAKLY_ACTIVE))
+        st[degenerate.to(st.device) & soft] = int(GradientStatus.DEGENERATE)
+        st[nonfinite.to(st.device)] = int(GradientStatus.NONFINITE)
+        self.status = st
+        self.backward_calls += 1
+
+    @property
+    def final(self) -> Tensor:
+        """`status` after a backward, else `forward`."""
+        return self.forward if self.status is None else self.status
+
+
+@dataclass(frozen=True)
+class AdjointContext:
+    """What the backward pass needs, held by reference (no copies in the forward).
+
+    Attributes:
+        problem: the `Problem` of the P solved problems (built from the input tensors).
+        terms, rows: the terms and their final `Rows` (one per term).
+        classes: `classify_rows` output at the solution.
+        x_star: (P, T, n) the solutions.
+        pick: (B,) long, the kept problem of each returned trajectory.
+        use: (P,) bool, the problems whose gradient is computed.
+        names: names of the problem tensors in θ (`_theta`); params: the term parameters.
+        bounds: (P, F, n) bool, joint limits held at the solution.
+        settings: `AdjointSettings`.
+        report: the `GradientReport` the backward writes into.
+        legacy_status: (B,) tensor also updated in place (None: never; see `differentiable_traj`).
+    """
+
+    problem: Problem
+    terms: tuple
+    rows: tuple
+    classes: RowClasses
+    x_star: Tensor
+    pick: Tensor
+    use: Tensor
+    names: tuple
+    params: tuple
+    bounds: Tensor
+    settings: AdjointSettings
+    report: GradientReport
+    legacy_status: Tensor | None = None
 
 
 class PlannerAdjoint(torch.autograd.Function):
-    """``(saved, traj*, *θ) -> traj*``: the SCO solution attached to the graph of θ.
+    """``(context, traj*, *θ) -> traj*``: the SCO solution attached to the graph of θ.
 
     ``θ`` = start, goal (joint, or pose position/quaternion), world position/quaternion/size,
     then every parameter of the terms. The forward returns the solution unchanged.
     """
 
     @staticmethod
-    def forward(ctx, saved: _Saved, traj: Tensor, *theta: Tensor) -> Tensor:
-        ctx.saved = saved
+    def forward(ctx, context: AdjointContext, traj: Tensor, *theta: Tensor) -> Tensor:
+        ctx.context = context
         ctx.save_for_backward(*theta)
         return traj.clone()
 
     # Derivation. Notation: x the free waypoints of one problem (N = F·n), θ everything the
-    # problem is built from, f(x;θ) = Σ_cost r², c the eq/ineq rows with multipliers λ (final
-    # QP, Lagrangian f + λᵀc), A the active rows (active_set.py), Lag = f + λᵀc over the
-    # active and violated rows (violated rows: λ fixed at ±coeff·mu, the ℓ1 slope).
+    # problem is built from, f(x;θ) = Σ_cost r² (cost rows already scaled by √coeff), c the
+    # eq/ineq rows with multipliers λ (final QP, Lagrangian f + λᵀc), A the active rows
+    # (active_set.py), Lag = f + λᵀc over the active and violated rows (violated rows: λ fixed
+    # at ±coeff·mu, the ℓ1 slope).
     # At the converged ℓ1-penalty optimum (exact penalty: mu > |λ|), x* is a KKT point of
     #     min f(x;θ) + Σ_violated λ c   s.t.  c_A(x;θ) = 0   (and the joint limits held there):
     #     F(x, λ_A; θ) = [∇ₓLag(x, λ; θ); c_A(x; θ)] = 0.
@@ -188,109 +232,80 @@ class PlannerAdjoint(torch.autograd.Function):
     #     [H J_Aᵀ; J_A 0] [w; y] = [-g; 0],
     # then gᵀdx = [w; y]ᵀ[∂_θ∇ₓLag; ∂_θ c_A] dθ, i.e.
     #     dL/dθ = ∂/∂θ [ wᵀ∇ₓLag(x*, λ*; θ) + yᵀ c_A(x*; θ) ]   with x*, λ*, w, y fixed,
-    # one autograd call on the terms' own torch code (`Term.row_values`). H and J_A come from
-    # the same code by reverse-over-reverse autograd: (2b+1)·n colored Hessian-vector products
-    # when the rows couple waypoints at most b apart (checked with one random probe), else N
-    # identity ones; each product covers all problems at once (they are independent), so the
-    # count does not grow with B or T. The system is solved densely or by the costate sweep
-    # (torchtraj._backward.kkt), both for every problem of the batch together. A joint limit held at x*
-    # adds a row e_k to J_A; its value does not depend on θ, so it adds nothing to dL/dθ.
-    # The fixed waypoints (start, joint goal) are outputs too: their incoming gradient passes
-    # straight to start and goal, and they enter Lag through the terms.
+    # one autograd call on the terms' own torch code (`Term.row_values`). Every dependence of
+    # the rows on θ is in that code: the fixed start/goal waypoints, the obstacle tensors, the
+    # end-pose clearance that relaxes end-segment collision rows (`Collision._endpoint_caps`),
+    # self pairs, the split of continuous rows between waypoints (the closest point of a swept
+    # sphere is a function of x and θ: its curvature belongs to H, see `CollisionModel.distance`).
+    # A joint limit held at x* adds a row e_k to J_A; its value does not depend on θ, so it adds
+    # nothing to dL/dθ. The fixed waypoints (start, joint goal) are outputs too: their incoming
+    # gradient passes straight to start and goal.
+    # The four steps: build the KKT system (system.build_kkt), solve it (system.solve_kkt),
+    # the vector-Jacobian product above (theta_vjp), route the results to θ's slots (route).
     @staticmethod
     def backward(ctx, grad_traj: Tensor):
-        sv = ctx.saved
+        c: AdjointContext = ctx.context
         theta = ctx.saved_tensors
         needs = ctx.needs_input_grad[2:]
-        n_named = len(sv.names)
-        named = {name: t.detach().requires_grad_(bool(need)) for name, t, need in zip(sv.names, theta[:n_named], needs)}
-        params = [p for p, need in zip(sv.params, needs[n_named:]) if need]
-        problem = _rebuild(sv.problem, named)
-        P, T, n = sv.x_star.shape
-        use = sv.use.clone()  # (P,) bool
+        n_named = len(c.names)
+        named = {name: t.detach().requires_grad_(bool(need)) for name, t, need in zip(c.names, theta[:n_named], needs)}
+        params = [p for p, need in zip(c.params, needs[n_named:]) if need]
+        problem = _rebuild(c.problem, named)
+        P, T, n = c.x_star.shape
         g = grad_traj.new_zeros(P, T, n)
-        g[sv.pick] = grad_traj  # (P, T, n)
-        g[~use] = 0.0
+        g[c.pick] = grad_traj  # (P, T, n)
+        g[~c.use] = 0.0
         times = problem.free_times
-        F = len(times)
-        N = F * n
-        grads = [None] * len(theta)
         with torch.enable_grad():
-            x = problem.free_part(sv.x_star).detach().requires_grad_(True)  # (P, F, n)
-            traj = problem.assemble(x)  # (P, T, n)
-            L, cA, prob = lagrangian(traj, problem, sv.terms, sv.rows, sv.classes, use)
-            gL = torch.autograd.grad(L, x, create_graph=True, allow_unused=True)[0] if L.requires_grad else None
-            gL = torch.zeros_like(x) if gL is None else gL  # (P, F, n): ∇ₓLag
-            slot, M_c = row_slots(prob, P)
-            # Hessian-vector products: colored seeds (band storage, (2b+1)·n products, checked
-            # against one random probe) unless solver="dense" (N identity seeds, no assumption)
-            b = row_supports(sv.terms, sv.rows, sv.classes, use, times)
-            J = active_jacobian(cA, prob, slot, M_c, x)  # (P, M_c, F, n)
-            bounds = sv.bounds & use[:, None, None]  # (P, F, n)
-            J, row_mask, row_time = with_bounds(J, prob, slot, M_c, bounds, P)
-            colored = F > 2 * b + 1 and sv.settings.solver != "dense" and rows_within(J, row_mask, row_time, b)
-            band = H = None
-            if colored:
-                C = 2 * b + 1
-                seeds = colored_seeds(C, F, n, P, x)  # (C*n, P, F, n)
-                probe = torch.randn(P, F, n, dtype=x.dtype, device=x.device, generator=torch.Generator(x.device).manual_seed(0))
-                Hv = vjp(gL, x, torch.cat([seeds, probe[None]]))  # (C*n + 1, P, F, n)
-                band = band_from_colored(Hv[:-1], C, F, n)  # (P, F, C, n, n)
-                err = (band_matvec(band, probe) - Hv[-1]).abs().amax()
-                if not bool(err <= 1e-9 * (1.0 + Hv[-1].abs().amax())):
-                    band = None  # the coupling is wider than the rows said: dense
-            if band is None:
-                eye = torch.eye(N, dtype=x.dtype, device=x.device).reshape(N, 1, F, n).expand(N, P, F, n)
-                H = vjp(gL, x, eye).reshape(N, P, N).transpose(0, 1)  # (P, N, N)
-                H = 0.5 * (H + H.transpose(1, 2))
-            sweep = band is not None and (sv.settings.solver == "banded" or N > sv.settings.dense_max)
-            if band is not None and not sweep:
-                H = dense_from_band(band)  # (P, N, N)
-            rhs = -g[:, times].reshape(P, N)  # (P, N)
-            with torch.no_grad():
-                Jf = J.reshape(P, -1, N)
-                # a problem whose terms gave a non-finite ∇ₓLag, H or J_A is left out (NONFINITE)
-                mat = band.reshape(P, -1) if sweep else H.reshape(P, -1)
-                ok = torch.isfinite(gL).reshape(P, -1).all(1) & torch.isfinite(mat).all(1) & torch.isfinite(Jf).reshape(P, -1).all(1)
-                if sweep:
-                    w, y, degenerate = solve_banded(torch.where(ok[:, None, None, None, None], band, 0.0), Jf.nan_to_num(),
-                                                    row_mask, row_time, rhs)
-                else:
-                    w, y, degenerate = solve_dense(torch.where(ok[:, None, None], H, 0.0), Jf.nan_to_num(), row_mask, rhs)
-                w[~ok], y[~ok] = 0.0, 0.0
-            y_rows = y[prob, slot] if prob.numel() else cA.new_zeros(0)  # (R_A,)
-            w = w.reshape(P, F, n)
-            s_vec = (w * gL).sum((1, 2))  # (P,)
-            if prob.numel():
-                s_vec = s_vec.index_add(0, prob, y_rows * cA)
-            wanted = [named[k] for k, need in zip(sv.names, needs) if need] + params
-            good = use & ok
-            finite, out = _theta_grads(s_vec, wanted, good) if wanted else (torch.ones(P, dtype=torch.bool), [])
-        bad = use & ~(finite.to(use.device) & ok)
-        # status updates (in place: the PlanResult's gradient tensor)
-        st = sv.status  # (B,) long
-        picked_bad = bad[sv.pick]
-        picked_deg = (degenerate & use)[sv.pick]
-        soft = (st == int(GradientStatus.OK)) | (st == int(GradientStatus.WEAKLY_ACTIVE))
-        st[picked_deg & soft] = int(GradientStatus.DEGENERATE)
-        st[picked_bad] = int(GradientStatus.NONFINITE)
+            kkt = build_kkt(problem, c.terms, c.rows, c.classes, c.use, c.x_star, c.bounds,
+                            solver=c.settings.solver, dense_max=c.settings.dense_max)  # step 1
+            w, y, degenerate = solve_kkt(kkt, -g[:, times].reshape(P, -1))  # step 2: (P, F, n), (P, M)
+            wanted = [named[k] for k, need in zip(c.names, needs) if need] + params
+            finite, out = theta_vjp(kkt, w, y, wanted, c.use & kkt.ok)  # step 3
+        bad = c.use & ~(finite.to(c.use.device) & kkt.ok)  # (P,)
         g[bad] = 0.0
-        it = iter(out)
-        for i, (name, need) in enumerate(zip(sv.names, needs[:n_named])):
-            if not need:
-                continue
-            gi = next(it)
-            gi = torch.zeros_like(theta[i]) if gi is None else gi
-            if name == "start":
-                gi = gi + g[:, 0]
-            elif name == "goal":
-                gi = gi + g[:, -1]
-            grads[i] = gi
-        for j, need in enumerate(needs[n_named:]):
-            if need:
-                gj = next(it)
-                grads[n_named + j] = torch.zeros_like(sv.params[j]) if gj is None else gj
-        return (None, None, *grads)
+        c.report.record((degenerate & c.use)[c.pick], bad[c.pick])
+        if c.legacy_status is not None:
+            c.legacy_status.copy_(c.report.final)
+        return (None, None, *route(c, theta, needs, out, g))  # step 4
+
+
+def theta_vjp(kkt: KKTSystem, w: Tensor, y: Tensor, wanted: list, use: Tensor):
+    """Step 3: ``d/dθ Σ_p [w_pᵀ ∇ₓLag_p + y_pᵀ c_A,p]`` for the problems ``use (P,)``.
+
+    Returns (finite (P,) bool, list of gradients, None where θ does not enter).
+    """
+    P = w.shape[0]
+    if not wanted:
+        return torch.ones(P, dtype=torch.bool), []
+    s_vec = (w * kkt.grad_lag).sum((1, 2))  # (P,)
+    if kkt.prob.numel():
+        y_rows = y[kkt.prob, kkt.slot]  # (R_A,)
+        s_vec = s_vec.index_add(0, kkt.prob, y_rows * kkt.c_active)
+    return _theta_grads(s_vec, wanted, use)
+
+
+def route(c: AdjointContext, theta: tuple, needs: tuple, out: list, g: Tensor) -> list:
+    """Step 4: one gradient per θ slot (None where not needed); the incoming gradient of the fixed
+    waypoints ``g (P, T, n)`` goes straight to start (waypoint 0) and the joint goal (T - 1)."""
+    n_named = len(c.names)
+    grads = [None] * len(theta)
+    it = iter(out)
+    for i, (name, need) in enumerate(zip(c.names, needs[:n_named])):
+        if not need:
+            continue
+        gi = next(it)
+        gi = torch.zeros_like(theta[i]) if gi is None else gi
+        if name == "start":
+            gi = gi + g[:, 0]
+        elif name == "goal":
+            gi = gi + g[:, -1]
+        grads[i] = gi
+    for j, need in enumerate(needs[n_named:]):
+        if need:
+            gj = next(it)
+            grads[n_named + j] = torch.zeros_like(c.params[j]) if gj is None else gj
+    return grads
 
 
 def _theta_grads(s_vec: Tensor, wanted: list, use: Tensor):
@@ -314,7 +329,8 @@ def _theta_grads(s_vec: Tensor, wanted: list, use: Tensor):
 
 
 def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tensor, settings: SCOSettings,
-                        mode: str = "adjoint", adjoint: AdjointSettings | None = None) -> tuple[Tensor, Tensor]:
+                        mode: str = "adjoint", adjoint: AdjointSettings | None = None,
+                        report: GradientReport | None = None) -> tuple[Tensor, Tensor]:
     """The kept trajectories ``(B, T, n)`` with a graph to everything ``theta`` is built from.
 
     Args:
@@ -326,10 +342,12 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
         settings: the `SCOSettings` of the solve.
         mode: "adjoint" (KKT system at the solution) or "unroll" (replayed iterations).
         adjoint: `AdjointSettings` (defaults when None).
+        report: a `GradientReport` (from `gradient_report`) the backward fills; the returned
+            status is then never modified. Without one (the previous interface), the backward
+            also writes DEGENERATE / NONFINITE into the returned status tensor in place.
 
     Returns:
-        traj (B, T, n) and the gradient status (B,) long (`GradientStatus`; DEGENERATE and
-        NONFINITE are written into this tensor during backward).
+        traj (B, T, n) and the gradient status (B,) long (`GradientStatus`) known at the forward.
     """
     if mode not in ("adjoint", "unroll"):
         raise ValueError(f"mode: expected 'adjoint' or 'unroll', got {mode!r}")
@@ -349,14 +367,24 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
     use = torch.zeros(P, dtype=torch.bool, device=pick.device)
     use[pick] = compute[pick]
     status = status_p[pick].clone()  # (B,)
+    legacy = None
+    if report is None:
+        report, legacy = GradientReport(status.clone()), status
+    else:
+        report.forward = status.clone()
     if mode == "unroll":
-
         return unrolled_traj(theta, terms, res, pick, settings, use), status
     names, tensors, params = _theta(theta, terms)
     robot = theta.robot
     free = theta.free_part(res.traj)  # (P, F, n)
     bounds = active_bounds(free, robot.lower.to(free), robot.upper.to(free), tol)
-    saved = _Saved(problem=theta, terms=terms, rows=res.rows, classes=classes, x_star=res.traj, pick=pick, use=use,
-                   status=status, names=names, params=params, bounds=bounds, settings=adjoint)
-    traj = PlannerAdjoint.apply(saved, res.traj[pick], *tensors, *params)
+    context = AdjointContext(problem=theta, terms=tuple(terms), rows=tuple(res.rows), classes=classes, x_star=res.traj,
+                             pick=pick, use=use, names=tuple(names), params=tuple(params), bounds=bounds,
+                             settings=adjoint, report=report, legacy_status=legacy)
+    traj = PlannerAdjoint.apply(context, res.traj[pick], *tensors, *params)
     return traj, status
+
+
+def gradient_report() -> GradientReport:
+    """An empty `GradientReport` to pass to `differentiable_traj` (filled by the forward and backward)."""
+    return GradientReport(torch.zeros(0, dtype=torch.long))

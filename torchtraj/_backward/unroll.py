@@ -39,13 +39,12 @@ def _row_jacobian(v: Tensor, batch: Tensor, x: Tensor) -> Tensor:
         return x.new_zeros(R, x[0].numel())
     slot, S = row_slots(batch, P)  # (R,), rows per problem
     seeds = (slot[None, :] == torch.arange(S, device=x.device)[:, None]).to(v.dtype)  # (S, R)
-    try:
-        g = torch.autograd.grad(v, x, seeds, retain_graph=True, create_graph=True, is_grads_batched=True,
-                                allow_unused=True)[0]
-    except RuntimeError:
-        g = torch.stack([torch.autograd.grad(v, x, s, retain_graph=True, create_graph=True)[0] for s in seeds])
-    if g is None:
+    # one reverse pass per slot (as `active_set.vjp`; `is_grads_batched` vmaps the double-backward
+    # graph and fails on some ops, so it is not used)
+    parts = [torch.autograd.grad(v, x, s, retain_graph=True, create_graph=True, allow_unused=True)[0] for s in seeds]
+    if parts[0] is None:
         return x.new_zeros(R, x[0].numel())
+    g = torch.stack(parts)  # (S, P, F, n)
     return g[slot, batch].reshape(R, -1)  # (R, F*n)
 
 

@@ -11,21 +11,28 @@ eq/ineq terms are constraints (`constraint=True`: ℓ1 penalty `mu * coeff * |h|
 `mu * coeff * max(g, 0)` in the merit, mu escalated by the SCO loop, counted in the violation)
 or exact-penalty costs (`constraint=False`: `coeff * |h|` / `coeff * max(g, 0)`, never escalated).
 
-Every term supplies two things:
+The contract: every term implements two methods,
 
-- `residuals(traj, problem)` -> `(B, m)`: a plain, differentiable torch function of the whole
-  trajectory `(B, T, n)` and of everything the problem is built from; the backward pass
-  differentiates it (`row_values`), so any term written in torch is differentiable for free.
-- `linearize(traj, problem)` -> `Rows`: values and Jacobian rows at `traj`. The default uses
-  autograd on `residuals`; terms with structure (smoothness, collision) override it.
+- `linearize(traj, problem)` -> `Rows`: the rows at a point (values, Jacobian blocks, one `key`
+  per row naming it in the term's enumeration), what the SCO convexifies;
+- `row_values(traj, problem, rows)` -> `(R,)`: the values of those same rows at any trajectory,
+  a plain differentiable torch function of the trajectory and of everything the problem and the
+  term are made of; the backward pass differentiates it (twice), so any term written in torch is
+  differentiable for free.
+
+`AutogradTerm` derives both from one batched function `residuals(traj, problem) -> (B, m)`
+(`UserTerm`, the goals and the smoothness terms are AutogradTerms; smoothness overrides
+`linearize` with its known structure). `coeff` is applied by the term: a cost is
+`coeff * sum r^2` (its rows come scaled by `sqrt(coeff)`), an eq/ineq term's rows get the ℓ1
+weight `coeff` (times mu for constraints) in the SCO.
 """
 from __future__ import annotations
 
 # the interface
-from torchtraj.optim.terms.base import TERM_KINDS, Rows, Term, autograd_rows
+from torchtraj.optim.terms.base import TERM_KINDS, AutogradTerm, Rows, Term, autograd_rows
 
 # terms
-from torchtraj.optim.terms.collision import Collision
+from torchtraj.optim.terms.collision import Collision, CollisionTermRows
 from torchtraj.optim.terms.goals import JointGoalCost, PoseGoal
 from torchtraj.optim.terms.smoothness import JointAcceleration, JointVelocity
 from torchtraj.optim.terms.user import UserTerm
@@ -34,6 +41,7 @@ __all__ = [
     # the interface
     "Rows",
     "Term",
+    "AutogradTerm",
     "autograd_rows",
     "TERM_KINDS",
     # terms
@@ -42,5 +50,6 @@ __all__ = [
     "JointGoalCost",
     "PoseGoal",
     "Collision",
+    "CollisionTermRows",
     "UserTerm",
 ]

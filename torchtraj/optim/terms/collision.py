@@ -1,13 +1,16 @@
 """TrajOpt's collision term on top of a `CollisionModel` (torchtraj.collision)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
+from torchtraj.collision.base import CollisionRows
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.terms.base import Rows, Term
 
-__all__ = ["Collision"]
+__all__ = ["Collision", "CollisionTermRows"]
 
 
 class Collision(Term):
@@ -50,7 +53,7 @@ class Collision(Term):
 
     def _margin(self, part) -> Tensor:
         """(R,) the safety distance of each row: d_safe for obstacles, d_self for self pairs."""
-        return torch.where(part.other < 0, self.d_self, self.d_safe).to(part.sd)
+        return torch.full_like(part.sd, self.d_safe).masked_fill(part.other < 0, self.d_self)
 
     def _fine(self, traj: Tensor) -> Tensor:
         """`(B, (T-1)k + 1, n)`: each segment cut into k = substeps pieces (differentiable)."""
@@ -92,78 +95,124 @@ class Collision(Term):
         keep = order[first]
         return part.select(keep), t[keep], jac[keep]
 
-    def _endpoint_margins(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor) -> Tensor:
-        """Relax the margin of rows on the first and last segment to the clearance of the fixed
+    def _endpoint_caps(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor):
+        """Rows of the first and last segment whose margin is relaxed to the clearance of the fixed
         start (and joint goal) pose of the same pair.
 
         A swept volume holds its end poses: when a fixed end pose is itself closer than d_safe to
         something (a conservative sphere cover puts some MotionBenchMaker goals in contact), no
         trajectory satisfies the row, and the penalty would only distort the path. Such rows ask
-        for the clearance the end pose has instead. The relaxed margins are data, not
-        differentiated.
+        for the clearance the end pose has instead: ``sd_end(start or goal; θ) - sd_swept <= 0``.
+        The relaxed margin is a function of the start/goal and the world, recomputed (and so
+        differentiated) by `row_values` from the end pose's own pair (`CollisionTermRows.end_rows`).
+
+        Returns:
+            end_rows (discrete `CollisionRows` of the end poses, time 0 = start, 1 = goal, or None),
+            end_index (R,) long (the end pair of each relaxed row, -1 elsewhere), end_times.
         """
         B, T, _ = traj.shape
         L = problem.robot.num_links
         fixed = [(0, 0)] + ([(T - 1, T - 2)] if problem.fixed_end else [])  # (waypoint, its segment)
-        on = [(t == seg) for _, seg in fixed]
-        if not any(bool(o.any()) for o in on):
-            return margin
+        end_times = tuple(wp for wp, _ in fixed)
+        end_index = torch.full_like(t, -1)
+        if not any(bool((t == seg).any()) for _, seg in fixed):
+            return None, end_index, end_times
         # one query for both end poses: waypoint index 0 = start, 1 = goal
-        ends = self.model.rows(traj[:, [wp for wp, _ in fixed]], problem.world, float(margin.max()) + 1e-9,
+        ends = self.model.rows(traj[:, list(end_times)], problem.world, float(margin.max()) + 1e-9,
                                continuous=False, self_collision=self.self_collision)
         if len(ends) == 0:
-            return margin
+            return None, end_index, end_times
         K = int(problem.world.num_slots)
-        table = torch.full((len(fixed), B, L, L + K), float("inf"), dtype=margin.dtype, device=margin.device)
-        table[ends.time, ends.batch, ends.link, ends.other + L] = ends.sd.to(margin)
-        for i, o in enumerate(on):
-            cap = table[i, part.batch, part.link, part.other + L]  # (R,)
-            margin = torch.where(o, torch.minimum(margin, cap), margin)
-        return margin
+        table = torch.full((len(fixed), B, L, L + K), -1, dtype=torch.long, device=t.device)
+        table[ends.time, ends.batch, ends.link, ends.other + L] = torch.arange(len(ends), device=t.device)
+        for i, (_, seg) in enumerate(fixed):
+            j = table[i, part.batch, part.link, part.other + L]  # (R,)
+            cap = ends.sd.to(margin)[j.clamp_min(0)]
+            end_index = torch.where((t == seg) & (j >= 0) & (cap < margin), j, end_index)
+        return ends, end_index, end_times
 
-    def linearize(self, traj: Tensor, problem: Problem) -> Rows:
+    def linearize(self, traj: Tensor, problem: Problem) -> "CollisionTermRows":
         n = traj.shape[-1]
         if problem.world is None:
             z = traj.new_zeros(0)
-            return Rows(z.long(), z, z.long().reshape(0, 2), traj.new_zeros(0, 2, n), key=[])
+            zl = z.long()
+            return CollisionTermRows(zl, z, zl.reshape(0, 2), traj.new_zeros(0, 2, n), zl, margin=z, end_index=zl)
         traj = traj.detach()
         d_max = max(self.d_safe, self.d_self) + self.d_check
-        parts, times, jacs, values = [], [], [], []
+        batches, times, jacs, values, margins, ends_idx = [], [], [], [], [], []
+        disc = cont = end_rows = None
+        end_times = ()
         if self.discrete:
-            p = self.model.rows(traj, problem.world, d_max, continuous=False, self_collision=self.self_collision)
-            m = self._margin(p)
-            parts.append(("discrete", p, m))
-            times.append(torch.stack([p.time, p.time], -1))  # the second block is zero
-            jacs.append(p.jac)
-            values.append(m - p.sd)
+            disc = self.model.rows(traj, problem.world, d_max, continuous=False, self_collision=self.self_collision)
+            m = self._margin(disc)
+            batches.append(disc.batch)
+            times.append(torch.stack([disc.time, disc.time], -1))  # the second block is zero
+            jacs.append(disc.jac)
+            values.append(m - disc.sd)
+            margins.append(m)
+            ends_idx.append(torch.full_like(disc.time, -1))
         if self.continuous:
-            p, t, jac = self._segment_rows(traj, problem.world)
-            m = self._endpoint_margins(traj, problem, p, t, self._margin(p)) if len(p) else self._margin(p)
-            parts.append(("continuous", p, m))
+            cont, t, jac = self._segment_rows(traj, problem.world)
+            m = self._margin(cont)
+            e = torch.full_like(t, -1)
+            if len(cont):
+                end_rows, e, end_times = self._endpoint_caps(traj, problem, cont, t, m)
+            eff = m if end_rows is None else torch.where(e >= 0, end_rows.sd.to(m)[e.clamp_min(0)], m)
+            batches.append(cont.batch)
             times.append(torch.stack([t, t + 1], -1))
             jacs.append(jac)
-            values.append(m - p.sd)
-        batch = torch.cat([p.batch for _, p, _ in parts])
-        return Rows(batch, torch.cat(values), torch.cat(times), -torch.cat(jacs), key=parts)
+            values.append(eff - cont.sd)
+            margins.append(m)
+            ends_idx.append(e)
+        batch = torch.cat(batches)
+        return CollisionTermRows(batch, torch.cat(values), torch.cat(times), -torch.cat(jacs),
+                                 torch.arange(batch.shape[0], device=batch.device), discrete=disc, continuous=cont,
+                                 margin=torch.cat(margins), end_rows=end_rows, end_index=torch.cat(ends_idx),
+                                 end_times=end_times)
 
-    def residuals(self, traj: Tensor, problem: Problem) -> Tensor:
-        raise NotImplementedError("Collision has a varying set of rows: use linearize / row_values")
-
-    def select_rows(self, rows: Rows, mask: Tensor) -> Rows:
-        idx = torch.nonzero(mask).flatten()
-        key, offset = [], 0
-        for kind, p, margin in rows.key:
-            m = mask[offset : offset + len(p)]
-            offset += len(p)
-            if bool(m.any()):
-                key.append((kind, p.select(m), margin[m]))
-        return Rows(rows.batch[idx], rows.value[idx], rows.time[idx], rows.jac[idx], key=key)
-
-    def row_values(self, traj: Tensor, problem: Problem, rows: Rows) -> Tensor:
-        if not rows.key:
+    def row_values(self, traj: Tensor, problem: Problem, rows: "CollisionTermRows") -> Tensor:
+        """``margin - sd`` of the pairs named by ``rows.key``, every part recomputed at ``traj``:
+        the pair's signed distance (discrete at its waypoint, continuous on its sub-segment) and,
+        for relaxed end-segment rows, the margin itself (the end pose's clearance)."""
+        R = len(rows)
+        if R == 0:
             return traj.new_zeros(0)
-        out = []
-        for kind, p, margin in rows.key:
-            x = self._fine(traj) if kind == "continuous" else traj
-            out.append(margin.to(traj) - self.model.distance(x, problem.world, p))
-        return torch.cat(out)
+        world = problem.world
+        key = rows.key
+        Rd = 0 if rows.discrete is None else len(rows.discrete)
+        margin = rows.margin[key].to(traj)  # (R,)
+        e = rows.end_index[key]
+        relaxed = torch.nonzero(e >= 0).flatten()
+        if relaxed.numel():
+            cap = self.model.distance(traj[:, list(rows.end_times)], world, rows.end_rows.select(e[relaxed]))
+            margin = margin.index_put((relaxed,), cap)
+        sd = traj.new_zeros(R)
+        i = torch.nonzero(key < Rd).flatten()
+        if i.numel():
+            sd = sd.index_put((i,), self.model.distance(traj, world, rows.discrete.select(key[i])))
+        i = torch.nonzero(key >= Rd).flatten()
+        if i.numel():
+            sd = sd.index_put((i,), self.model.distance(self._fine(traj), world, rows.continuous.select(key[i] - Rd)))
+        return margin - sd
+
+
+@dataclass
+class CollisionTermRows(Rows):
+    """`Rows` of the `Collision` term: `key` indexes the tables below (discrete entries first).
+
+    Attributes:
+        discrete: the pairs at the waypoints (Rd entries), or None.
+        continuous: the pairs of the sub-segments (Rc entries, times on the fine trajectory), or None.
+        margin: (Rd + Rc,) the safety distance of each entry (d_safe, or d_self for self pairs).
+        end_rows: discrete pairs at the fixed end poses (time 0 = start, 1 = goal), or None.
+        end_index: (Rd + Rc,) long, the `end_rows` entry whose sd replaces the margin of a relaxed
+            end-segment row (`Collision._endpoint_caps`), -1 elsewhere.
+        end_times: the waypoints of the end poses (0 and, with a joint goal, T - 1).
+    """
+
+    discrete: CollisionRows | None = None
+    continuous: CollisionRows | None = None
+    margin: Tensor | None = None
+    end_rows: CollisionRows | None = None
+    end_index: Tensor | None = None
+    end_times: tuple = ()

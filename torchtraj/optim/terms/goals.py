@@ -6,23 +6,32 @@ from torch import Tensor, nn
 
 from torchtraj.collision.world import quaternion_to_matrix
 from torchtraj.optim.problem import Problem
-from torchtraj.optim.terms.base import Rows, Term, _positive, autograd_rows
+from torchtraj.optim.terms.base import AutogradTerm, Rows, _positive, autograd_rows
 
 __all__ = ["JointGoalCost", "PoseGoal"]
 
 
-class JointGoalCost(Term):
-    """A soft joint goal on the last waypoint: `w * |q[T-1] - goal|^2` (goal from the problem or given)."""
+class JointGoalCost(AutogradTerm):
+    """A soft joint goal on the last waypoint: `coeff * w * |q[T-1] - goal|^2`.
 
-    def __init__(self, weight: float = 1.0, goal: Tensor | None = None):
-        super().__init__("cost")
+    Args:
+        weight: w, learnable (kept as `log_weight`).
+        goal: optional `(n,)` or `(B, n)` goal (a buffer: `.to()` moves it); default the problem's.
+        coeff: multiplier of the cost.
+    """
+
+    def __init__(self, weight: float = 1.0, goal: Tensor | None = None, coeff: float = 1.0):
+        super().__init__("cost", coeff=coeff)
         self.log_weight = nn.Parameter(_positive("weight", weight, None).log())
-        self.goal = goal
+        if goal is not None and not isinstance(goal, Tensor):
+            raise TypeError(f"goal: expected a torch.Tensor (n,) or (B, n) or None, got {type(goal).__name__}")
+        self.register_buffer("goal", None if goal is None else goal.detach().clone())
 
     def residuals(self, traj: Tensor, problem: Problem) -> Tensor:
         goal = self.goal if self.goal is not None else problem.goal
         if goal is None:
             raise ValueError("JointGoalCost: no goal given and the problem has no joint goal")
+        goal = goal.to(traj)
         return (traj[:, -1] - goal) * self.log_weight.exp().to(traj).sqrt()
 
 
@@ -35,7 +44,7 @@ def _rotation_log(R: Tensor) -> Tensor:
     return w * scale[..., None]
 
 
-class PoseGoal(Term):
+class PoseGoal(AutogradTerm):
     """The pose of a link at the last waypoint: position error (m) and orientation error (rad).
 
     Args:
@@ -67,6 +76,6 @@ class PoseGoal(Term):
         # only the last waypoint matters: differentiate with respect to it alone
         B, T, n = traj.shape
         head = traj[:, :-1].detach()
-        rows = autograd_rows(lambda last: self.residuals(torch.cat([head, last], 1), problem), traj[:, -1:].detach())
+        rows = autograd_rows(lambda last: self.scaled_residuals(torch.cat([head, last], 1), problem), traj[:, -1:].detach())
         rows.time = torch.full_like(rows.time, T - 1)
         return rows

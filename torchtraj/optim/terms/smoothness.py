@@ -5,12 +5,12 @@ import torch
 from torch import Tensor, nn
 
 from torchtraj.optim.problem import Problem
-from torchtraj.optim.terms.base import Rows, Term, _positive
+from torchtraj.optim.terms.base import AutogradTerm, Rows, _positive
 
 __all__ = ["JointVelocity", "JointAcceleration"]
 
 
-class _Difference(Term):
+class _Difference(AutogradTerm):
     """Finite differences of the trajectory, weighted per joint: `sqrt(w_j) * (Δ^order q)_t,j`.
 
     Weights are kept as `log_weight` (an `nn.Parameter`), so learning keeps them positive.
@@ -18,8 +18,8 @@ class _Difference(Term):
 
     order = 1
 
-    def __init__(self, weight=1.0, n: int | None = None, learnable: bool = True):
-        super().__init__("cost")
+    def __init__(self, weight=1.0, n: int | None = None, learnable: bool = True, coeff: float = 1.0):
+        super().__init__("cost", coeff=coeff)
         w = _positive("weight", weight, n).log()
         if learnable:
             self.log_weight = nn.Parameter(w)
@@ -31,25 +31,26 @@ class _Difference(Term):
         """Per-joint weights `(n,)` (or a scalar)."""
         return self.log_weight.exp()
 
-    def _stencil(self, traj: Tensor) -> list[float]:
+    def _stencil(self) -> list[float]:
         return [-1.0, 1.0] if self.order == 1 else [1.0, -2.0, 1.0]
 
     def residuals(self, traj: Tensor, problem: Problem) -> Tensor:
         B, T, n = traj.shape
-        c = self._stencil(traj)
+        c = self._stencil()
         k = len(c)
-        d = sum(ci * traj[:, i : T - k + 1 + i] for i, ci in enumerate(c))  # (B, T-k+1, n)
+        S = max(T - k + 1, 0)
+        d = sum(ci * traj[:, i : i + S] for i, ci in enumerate(c))  # (B, S, n)
         sw = self.weight.to(traj).sqrt().expand(n)  # (n,)
-        return (d * sw).reshape(B, -1)
+        return (d * sw).reshape(B, S * n)
 
     def linearize(self, traj: Tensor, problem: Problem) -> Rows:
         B, T, n = traj.shape
-        c = torch.tensor(self._stencil(traj), dtype=traj.dtype, device=traj.device)  # (k,)
+        c = torch.tensor(self._stencil(), dtype=traj.dtype, device=traj.device)  # (k,)
         k = c.shape[0]
-        S = T - k + 1
+        S = max(T - k + 1, 0)
         with torch.no_grad():
-            value = self.residuals(traj, problem).reshape(-1)  # (B*S*n,)
-            sw = self.weight.to(traj).sqrt().expand(n)  # (n,)
+            value = self.scaled_residuals(traj, problem).reshape(-1)  # (B*S*n,)
+            sw = self.weight.to(traj).sqrt().expand(n) * self.row_scale  # (n,)
             eye = torch.eye(n, dtype=traj.dtype, device=traj.device)  # (n, n)
             # row (step s, joint j) depends on joint j of waypoints s .. s+k-1 with stencil c
             jac = c[None, :, None] * (sw[:, None] * eye)[:, None, :]  # (n, k, n)
@@ -67,6 +68,7 @@ class JointVelocity(_Difference):
         weight: a scalar or per-joint weights `(n,)` (positive).
         n: number of joints (expands a scalar weight to per-joint weights).
         learnable: keep the weights as an `nn.Parameter`.
+        coeff: multiplier of the whole cost.
     """
 
     order = 1

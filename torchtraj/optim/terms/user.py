@@ -6,19 +6,19 @@ from typing import Callable
 from torch import Tensor, nn
 
 from torchtraj.optim.problem import Problem
-from torchtraj.optim.terms.base import Term
+from torchtraj.optim.terms.base import AutogradTerm
 
 __all__ = ["UserTerm"]
 
 
-class UserTerm(Term):
+class UserTerm(AutogradTerm):
     """Any torch function of the trajectory as a term, linearized with autograd.
 
     Args:
         fn: `fn(traj (B, T, n), problem) -> (B, m)` (may use this module's parameters, or
             modules passed as `modules`).
-        kind: "cost" (residuals, squared), "eq" or "ineq".
-        constraint, coeff: as in `Term`.
+        kind: "cost" (residuals r, cost ``coeff * sum r^2``), "eq" or "ineq".
+        constraint, coeff: as in `Term` (for a cost, the rows are scaled by ``sqrt(coeff)``).
         modules: optional `nn.Module`s whose parameters `fn` uses (registered, so they are
             found by `.parameters()` and moved by `.to()`).
     """
