@@ -94,3 +94,61 @@ def with_obstacle(world, position=None, size=None):
 def loss_weights(n_steps: int, seed: int = 0) -> torch.Tensor:
     """(T, 7) fixed random weights of the test loss ``Σ W * traj``."""
     return torch.randn(n_steps, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+
+
+# ---------------------------------------------------------------------------- the defaults
+def exact_sweep_sd_segment(orig):
+    """STAND-IN for a change proposed to torchtraj/collision/shapes.py (owned by another
+    engineer): `sd_segment` with the closest point of a swept sphere found to round-off (Newton
+    after the bisection) and differentiated implicitly, ``s(x) = s* - phi(x, s*) / phi_s`` with
+    ``phi = d sd / d s`` (first and second derivatives of the swept distance exact).
+
+    Measured on the bundled MotionBenchMaker problems at the Planner defaults (float64, FD
+    settings): with the 14-step bisection the closest point is quantized to 2**-14 of a
+    sub-segment, each continuous row's derivative is off by up to about 6e-5 relative, the SCO
+    stops with |grad Lag| about 7.6e-4 (bookshelf_tall) and the adjoint misses the curvature of
+    the closest point (envelope theorem: right first derivative, wrong Hessian). The tests that
+    use this stand-in check everything else of the backward at the defaults; remove it once
+    shapes.py has the change.
+    """
+    from torchtraj.collision.shapes import sd_primitive
+
+    def phi(a, d, s, kind, size, planes):
+        with torch.enable_grad():
+            s = s.detach().requires_grad_(True)
+            sd, _ = sd_primitive(a + s.unsqueeze(-1) * d, kind, size, planes)
+            g = torch.autograd.grad(sd.sum(), s, create_graph=True)[0]
+            h = torch.autograd.grad(g.sum(), s)[0]
+        return g.detach(), h.detach()
+
+    def sd_segment(a, b, kind, size, planes=None, iterations=18):
+        _, s, _ = orig(a.detach(), b.detach(), kind, size, planes, iterations)
+        d = b - a
+        inner = (s > 0) & (s < 1)
+        for _ in range(4):  # Newton on phi(s) = 0 (sd is convex along the segment)
+            g, h = phi(a.detach(), d.detach(), s, kind, size, planes)
+            s = (s - torch.where(inner & (h > 1e-12), g / h.clamp_min(1e-12), torch.zeros_like(g))).clamp(0, 1)
+        _, h = phi(a.detach(), d.detach(), s, kind, size, planes)
+        _, n0 = sd_primitive(a + s.unsqueeze(-1) * d, kind, size, planes)
+        p = (n0 * d).sum(-1)  # phi with a graph to a, b
+        ok = inner & (h > 1e-12)
+        s_imp = torch.where(ok, s - (p - p.detach()) / h.clamp_min(1e-12), s)
+        sd, n = sd_primitive(a + s_imp.unsqueeze(-1) * d, kind, size, planes)
+        return sd, s_imp.detach(), n
+
+    return sd_segment
+
+
+def default_planner(robot=None, **kw) -> torchtraj.Planner:
+    """`Planner(robot)` at its defaults, with the tolerances finite differences need."""
+    from torchtraj._backward.gradcheck import fd_settings
+
+    return torchtraj.Planner(robot or _robot_cached(), settings=fd_settings(), **kw)
+
+
+def mbm_case(family: str, index: int = 0):
+    """start (1, 7), goal (1, 7), world of the bundled MotionBenchMaker problem, float64."""
+    from torchtraj.data.mbm import load_mbm_problems
+
+    p = load_mbm_problems(family)[index]
+    return p.start[None].double(), p.goal[None].double(), p.world.to(dtype=torch.float64)

@@ -29,12 +29,13 @@ class Collision(Term):
             exact validator still checks the meshes).
         discrete: rows at the waypoints (continuous rows already hold both end poses).
         substeps: continuous rows are computed on each segment cut into this many pieces
-            (see `_segment_rows`), one row per (segment, link, other) kept.
+            (see `_segment_rows`), one row per (segment, link, other) kept, plus the other
+            sub-segments of that pair within `tie` (m) of the closest one.
     """
 
     def __init__(self, model, d_safe: float = 0.01, d_check: float = 0.04, continuous: bool = True,
                  constraint: bool = True, coeff: float = 20.0, self_collision: bool = True, discrete: bool = True,
-                 d_self: float = 0.0, substeps: int = 4):
+                 d_self: float = 0.0, substeps: int = 4, tie: float = 0.0):
         super().__init__("ineq", constraint=constraint, coeff=coeff)
         if not (d_safe >= 0 and d_check >= 0):
             raise ValueError(f"d_safe and d_check must be >= 0, got {d_safe}, {d_check}")
@@ -50,6 +51,9 @@ class Collision(Term):
         if not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps: expected an int >= 1, got {substeps!r}")
         self.substeps = substeps
+        if not tie >= 0:
+            raise ValueError(f"tie: expected >= 0, got {tie!r}")
+        self.tie = float(tie)
 
     def _margin(self, part) -> Tensor:
         """(R,) the safety distance of each row: d_safe for obstacles, d_self for self pairs."""
@@ -86,13 +90,16 @@ class Collision(Term):
         s1 = ((j + 1 - t * k).to(part.sd) / k)[:, None]  # (R, 1) of fine point j + 1 (in (0, 1])
         J0, J1 = part.jac[:, 0], part.jac[:, 1]  # (R, n) each
         jac = torch.stack([J0 * (1 - s0) + J1 * (1 - s1), J0 * s0 + J1 * s1], 1)  # (R, 2, n) on q_t, q_{t+1}
-        # keep the closest sub-segment of each (batch, segment, link, other)
+        # keep the closest sub-segment of each (batch, segment, link, other), and every other one
+        # within `tie` of it: the pair's swept distance is the min over its sub-segments, a kink
+        # where two of them are equally close; a single row there is a model the SCO cannot
+        # converge on (its linearization misses the other piece), and the adjoint would miss a
+        # constraint of the KKT system. Both rows, each smooth, describe the same feasible set.
         key = torch.stack([part.batch, t, part.link, part.other], 1)  # (R, 4)
-        order = torch.argsort(part.sd, stable=True)
-        _, group = torch.unique(key[order], dim=0, return_inverse=True)
-        first = torch.full((int(group.max()) + 1,), len(order), dtype=torch.long, device=order.device)
-        first = first.scatter_reduce(0, group, torch.arange(len(order), device=order.device), reduce="amin")
-        keep = order[first]
+        _, group = torch.unique(key, dim=0, return_inverse=True)  # (R,)
+        best = torch.full((int(group.max()) + 1,), float("inf"), dtype=part.sd.dtype, device=part.sd.device)
+        best = best.scatter_reduce(0, group, part.sd, reduce="amin")
+        keep = torch.nonzero(part.sd <= best[group] + self.tie).flatten()
         return part.select(keep), t[keep], jac[keep]
 
     def _endpoint_caps(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor):

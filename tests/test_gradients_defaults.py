@@ -1,0 +1,77 @@
+"""Gradients at the configuration users run: `Planner(robot)` defaults (continuous rows,
+self-collision, collision coeff 20, sphere model, the default n_steps / n_starts) on the bundled
+MotionBenchMaker problems, float64, with the tolerances finite differences need (`fd_settings`)
+and every solve Newton-polished on its active set (`check_gradients(polish=True)`).
+
+The swept-sphere closest point of the current sphere backend is found by a 14-step bisection and
+not differentiated (see `exact_sweep_sd_segment`): the tests marked ``exact_sweep`` install the
+proposed exact version; `test_bisection_sweep_limits_the_gradient` measures the current one.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from _adjoint_problems import default_planner, exact_sweep_sd_segment, mbm_case
+
+import torchtraj.collision.shapes as shapes
+import torchtraj.collision.spheres as spheres
+from torchtraj._backward.adjoint import GradientStatus
+from torchtraj._backward.gradcheck import check_gradients
+from torchtraj.data.mbm import mbm_families
+
+RTOL = 1e-6
+
+
+@pytest.fixture
+def exact_sweep(monkeypatch):
+    fn = exact_sweep_sd_segment(shapes.sd_segment)
+    monkeypatch.setattr(spheres, "sd_segment", fn)
+    monkeypatch.setattr(shapes, "sd_segment", fn)
+
+
+def _loss(T):
+    W = torch.randn(T, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    return lambda traj: (W * traj[0]).sum()
+
+
+def _check(family, inputs, eps=1e-4):
+    pl = default_planner()
+    start, goal, world = mbm_case(family)
+    rep = check_gradients(pl, start, goal, world, inputs=inputs, loss=_loss(pl.n_steps), eps=eps, directions=1,
+                          rtol=RTOL)
+    return pl, rep
+
+
+def test_default_gradient_table_under_pick(exact_sweep):
+    """In the default suite: start and obstacle position at the defaults, to 1e-6 relative."""
+    pl, rep = _check("table_under_pick", ["start", "world.position"])
+    assert int(rep.gradient[0]) == GradientStatus.OK
+    assert rep.residual < 1e-10  # the polished solves are KKT points to round-off
+    assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
+    assert all(a.abs().max() > 1e-3 for a in rep.analytic.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", mbm_families())
+def test_default_gradients_every_family(exact_sweep, family):
+    """Start, joint goal, obstacle position / orientation / size and the smoothness weights. A
+    problem the planner does not solve gets NOT_CONVERGED and a zero gradient (policy); a family
+    where the map is not smooth at the step is reported as such, never as a pass."""
+    inputs = ["start", "goal", "world.position", "world.quaternion", "world.size", "smoothness.0.log_weight"]
+    pl, rep = _check(family, inputs)
+    st = int(rep.gradient[0])
+    if st in (GradientStatus.NOT_CONVERGED, GradientStatus.INVALID, GradientStatus.QP_FAILED):
+        assert all(a.abs().max() == 0 for a in rep.analytic.values())
+        pytest.xfail(f"{family}: the planner did not converge here ({GradientStatus(st).name}): zero gradient by policy")
+    rough = [k for k, v in rep.nonsmooth.items() if v]
+    assert rep.ok, rep.summary()
+    if rough:
+        pytest.xfail(f"{family}: solution map not smooth at eps for {rough}\n{rep.summary()}")
+
+
+@pytest.mark.slow
+def test_bisection_sweep_limits_the_gradient():
+    """Measured without the stand-in: the adjoint at the current sphere backend is off by more than
+    1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing)."""
+    pl, rep = _check("bookshelf_tall", ["start"])
+    assert not rep.ok or any(rep.nonsmooth.values()), rep.summary()
