@@ -40,7 +40,6 @@ from torch import Tensor
 from torchtraj._backward.adjoint import differentiable_traj, gradient_report
 from torchtraj._backward.polish import polish as polish_solution
 from torchtraj.optim.problem import PoseTarget, Problem
-from torchtraj.optim.qp import QPSettings
 from torchtraj.optim.sco import SCOSettings, Status
 
 __all__ = ["GradCheckResult", "check_gradients", "GRADCHECK_INPUTS", "FD_SETTINGS", "fd_settings"]
