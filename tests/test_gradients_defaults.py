@@ -16,7 +16,7 @@ from _adjoint_problems import default_planner, exact_sweep_sd_segment, mbm_case
 import torchtraj.collision.shapes as shapes
 import torchtraj.collision.spheres as spheres
 from torchtraj._backward.adjoint import GradientStatus
-from torchtraj._backward.gradcheck import check_gradients
+from torchtraj._backward.gradcheck import _polished, check_gradients
 from torchtraj.data.mbm import mbm_families
 
 RTOL = 1e-6
@@ -75,3 +75,31 @@ def test_bisection_sweep_limits_the_gradient():
     1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing)."""
     pl, rep = _check("bookshelf_tall", ["start"])
     assert not rep.ok or any(rep.nonsmooth.values()), rep.summary()
+
+
+def test_warm_resolve_reaches_the_perturbed_optimum(exact_sweep):
+    """A 1e-6 perturbation of the start / obstacle, re-solved warm from the solution and polished,
+    moves the solution by the derivative times the perturbation, to 1e-3 relative (the SCO alone
+    stops about 1e-7 short: see torchtraj._backward.polish)."""
+    pl = default_planner()
+    start, goal, world = mbm_case("table_under_pick")
+    loss = _loss(pl.n_steps)
+    s = start.clone().requires_grad_(True)
+    pos = world.position.clone().requires_grad_(True)
+    import dataclasses
+
+    traj0, res0, ok0, report, _ = _polished(pl, start, goal, world, None,
+                                            theta_inputs=(s, goal, dataclasses.replace(world, position=pos)))
+    assert ok0 and res0 < 1e-10 and int(report.final[0]) == GradientStatus.OK
+    gs, gp = torch.autograd.grad(loss(traj0), [s, pos])
+    gen = torch.Generator().manual_seed(5)
+    for name, grad in (("start", gs), ("world.position", gp)):
+        v = torch.randn(grad.shape, generator=gen, dtype=torch.float64)
+        eps = 1e-6
+        args = (start + eps * v, goal, world) if name == "start" else \
+            (start, goal, dataclasses.replace(world, position=world.position + eps * v))
+        traj1, r1, ok1, _, _ = _polished(pl, *args, traj0.detach())
+        assert ok1 and r1 < 1e-10
+        moved = float(loss(traj1) - loss(traj0.detach())) / eps
+        predicted = float((grad * v).sum())
+        assert abs(moved - predicted) <= 1e-3 * abs(predicted), (name, moved, predicted)
