@@ -99,7 +99,22 @@ class Collision(Term):
         _, group = torch.unique(key, dim=0, return_inverse=True)  # (R,)
         best = torch.full((int(group.max()) + 1,), float("inf"), dtype=part.sd.dtype, device=part.sd.device)
         best = best.scatter_reduce(0, group, part.sd, reduce="amin")
-        keep = torch.nonzero(part.sd <= best[group] + self.tie).flatten()
+        keep = part.sd <= best[group] + self.tie  # (R,)
+        # a closest point at a shared fine point (s = 1 on sub-segment j, s = 0 on j + 1, the two
+        # sides of a waypoint) is one constraint met twice: the same sphere at the same pose. Keep
+        # one: a duplicated row counts its penalty twice and makes the KKT system singular.
+        at = torch.where(part.alpha >= 1, j, torch.where(part.alpha <= 0, j + 1, torch.full_like(j, -1)))  # (R,)
+        dup = keep & (at >= 0)
+        if bool(dup.any()):
+            ids = torch.nonzero(dup).flatten()
+            pk = torch.stack([part.batch[ids], part.link[ids], part.other[ids], at[ids]], 1)
+            _, g2 = torch.unique(pk, dim=0, return_inverse=True)
+            first = torch.full((int(g2.max()) + 1,), len(ids), dtype=torch.long, device=ids.device)
+            first = first.scatter_reduce(0, g2, torch.arange(len(ids), device=ids.device), reduce="amin")
+            drop = torch.ones(len(ids), dtype=torch.bool, device=ids.device)
+            drop[first] = False
+            keep[ids[drop]] = False
+        keep = torch.nonzero(keep).flatten()
         return part.select(keep), t[keep], jac[keep]
 
     def _endpoint_caps(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor):
