@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 import torchtraj
-from torchtraj._backward.adjoint import GradientStatus
+from torchtraj._backward.adjoint import COMPUTED
 
 START = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 NOMINAL_GOAL = [1.2, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
@@ -99,7 +99,7 @@ def main(steps: int = 60, batch: int = 16, n_steps: int = 10, lr: float = 1e-2, 
         opt.step()
         losses.append(float(loss.detach()))
         if step % 10 == 0 or step == steps - 1:
-            ok = int((res.gradient <= int(GradientStatus.DEGENERATE)).sum())
+            ok = int(torch.isin(res.gradient, torch.tensor([int(c) for c in COMPUTED])).sum())
             print(f"step {step:3d} loss {losses[-1]:.4f} reach {float(reach.detach().mean()) * 100:.1f} cm "
                   f"gradient computed for {ok}/{batch}", flush=True)
     wall = time.perf_counter() - t0

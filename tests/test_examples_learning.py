@@ -50,7 +50,8 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     loss, res = batch_loss()
     net.zero_grad()
     loss.backward()
-    assert (res.gradient == 0).all()  # OK for every problem
+    # computed for every problem (APPROXIMATE: active continuous rows of the bisection sweep model)
+    assert all(int(g) in (0, 7) for g in res.gradient), res.gradient
     grads = [p.grad.clone() for p in net.parameters()]
     g2 = sum(float((g * g).sum()) for g in grads)
     assert g2 > 0 and all(torch.isfinite(g).all() for g in grads)

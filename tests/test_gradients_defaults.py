@@ -13,6 +13,7 @@ import pytest
 import torch
 from _adjoint_problems import default_planner, exact_sweep_sd_segment, mbm_case
 
+import torchtraj
 import torchtraj.collision.shapes as shapes
 import torchtraj.collision.spheres as spheres
 from torchtraj._backward.adjoint import GradientStatus
@@ -27,6 +28,7 @@ def exact_sweep(monkeypatch):
     fn = exact_sweep_sd_segment(shapes.sd_segment)
     monkeypatch.setattr(spheres, "sd_segment", fn)
     monkeypatch.setattr(shapes, "sd_segment", fn)
+    monkeypatch.setattr(spheres.SphereCollisionModel, "exact_sweep", True, raising=False)
 
 
 def _loss(T):
@@ -72,8 +74,10 @@ def test_default_gradients_every_family(exact_sweep, family):
 @pytest.mark.slow
 def test_bisection_sweep_limits_the_gradient():
     """Measured without the stand-in: the adjoint at the current sphere backend is off by more than
-    1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing)."""
+    1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing), and
+    the status says so (APPROXIMATE, not OK)."""
     pl, rep = _check("bookshelf_tall", ["start"])
+    assert int(rep.gradient[0]) == GradientStatus.APPROXIMATE
     assert not rep.ok or any(rep.nonsmooth.values()), rep.summary()
 
 
@@ -103,3 +107,47 @@ def test_warm_resolve_reaches_the_perturbed_optimum(exact_sweep):
         moved = float(loss(traj1) - loss(traj0.detach())) / eps
         predicted = float((grad * v).sum())
         assert abs(moved - predicted) <= 1e-3 * abs(predicted), (name, moved, predicted)
+
+
+@pytest.mark.slow
+def test_gradient_status_on_the_bundled_problems():
+    """How often each `GradientStatus` occurs at the Planner defaults (default tolerances) on the
+    first problem of every family, and that each one holds for the reason it names.
+
+    Measured (this test's batch, and benchmarks/backward.py on the first 4 problems): before the
+    duplicate continuous rows at shared fine points were merged, DEGENERATE on 3 of 4 (dependent,
+    identical rows); after, OK 2, WEAKLY_ACTIVE 2 (rows 2 to 70 µm inside the boundary with a zero
+    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0.
+    """
+    from torchtraj._backward.active_set import classify_rows
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+    from torchtraj.optim.sco import Status
+
+    pl = torchtraj.Planner(default_planner().robot)
+    problems = [load_mbm_problems(f)[0] for f in mbm_families()]
+    world, start, goal = stack_problems(problems)
+    s = start.double().clone().requires_grad_(True)
+    res = pl(s, goal.double(), world.to(dtype=torch.float64))
+    (res.traj ** 2).sum().backward()
+    grad = res.gradient
+    counts = {GradientStatus(int(k)).name: int(v) for k, v in zip(*torch.unique(grad, return_counts=True))}
+    print("gradient status counts:", counts)
+    terms = list(pl.smoothness) + [pl.collision]
+    tol = max(pl.settings.cnt_tolerance, 1e-6)
+    cl = classify_rows(terms, res.sco.rows, res.sco.multipliers, tol, 1e-7)
+    weak = torch.zeros(len(problems), dtype=torch.bool)
+    for r, w in zip(res.sco.rows, cl.weak):
+        weak[r.batch[w]] = True
+    for b, st in enumerate(grad.tolist()):
+        if st == GradientStatus.OK:
+            assert int(res.status[b]) == Status.CONVERGED and not weak[b]
+        if st == GradientStatus.DEGENERATE:
+            assert int(res.status[b]) == Status.CONVERGED
+        if st in (GradientStatus.WEAKLY_ACTIVE, GradientStatus.APPROXIMATE):
+            assert int(res.status[b]) == Status.CONVERGED
+        if st == GradientStatus.WEAKLY_ACTIVE:
+            assert int(res.status[b]) == Status.CONVERGED and weak[b]
+        if st == GradientStatus.NOT_CONVERGED:
+            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
+            assert s.grad[b].abs().max() == 0
+    assert sum(counts.values()) == len(problems)

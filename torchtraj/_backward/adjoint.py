@@ -17,6 +17,12 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:
   zero gradient for every input of that problem (the fixed start/goal waypoints included).
+- APPROXIMATE: converged, and a dependence is treated approximately: an active continuous
+  collision row of a backend whose swept closest point is not differentiated (a collision model
+  without ``exact_sweep = True``: its distance re-searches the closest point without gradient,
+  the envelope theorem gives the row's first derivative but H misses the closest point's
+  curvature, and a bisection's resolution limits the first derivative too; measured on the
+  bundled problems: relative errors 1e-4 to 1, see tests/test_gradients_defaults.py).
 - NONFINITE (found by the backward): the problem's terms produced a non-finite derivative; zero
   gradient. Problems are isolated: one problem's failure never reaches another's gradient.
 
@@ -38,7 +44,7 @@ from torchtraj._backward.unroll import unrolled_traj
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, Status
 
-__all__ = ["GradientStatus", "AdjointSettings", "GradientReport", "AdjointContext", "PlannerAdjoint", "differentiable_traj",
+__all__ = ["GradientStatus", "COMPUTED", "AdjointSettings", "GradientReport", "AdjointContext", "PlannerAdjoint", "differentiable_traj",
            "gradient_report", "theta_vjp", "route", "ADJOINT_SOLVERS"]
 
 ADJOINT_SOLVERS = ("auto", "dense", "banded")
@@ -54,6 +60,11 @@ class GradientStatus(enum.IntEnum):
     INVALID = 4
     QP_FAILED = 5
     NONFINITE = 6
+    APPROXIMATE = 7
+
+
+#: statuses whose problems get a computed (non-zero) gradient
+COMPUTED = (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE, GradientStatus.DEGENERATE, GradientStatus.APPROXIMATE)
 
 
 _ZERO = (GradientStatus.NOT_CONVERGED, GradientStatus.INVALID, GradientStatus.QP_FAILED, GradientStatus.NONFINITE)
@@ -159,7 +170,8 @@ class GradientReport:
     def record(self, degenerate: Tensor, nonfinite: Tensor) -> None:
         """Fold one backward's findings ``(B,)`` bool into `status` (the worst outcome is kept)."""
         st = (self.forward if self.status is None else self.status).clone()
-        soft = (st == int(GradientStatus.OK)) | (st == int(GradientStatus.WEAKLY_ACTIVE))
+        soft = (st == int(GradientStatus.OK)) | (st == int(GradientStatus.WEAKLY_ACTIVE)) \
+            | (st == int(GradientStatus.APPROXIMATE))
         st[degenerate.to(st.device) & soft] = int(GradientStatus.DEGENERATE)
         st[nonfinite.to(st.device)] = int(GradientStatus.NONFINITE)
         self.status = st
@@ -361,6 +373,9 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
         if wk.any():
             weak[r.batch[wk].to(pick.device)] = True
     status_p[(status_p == int(GradientStatus.OK)) & weak] = int(GradientStatus.WEAKLY_ACTIVE)
+    approx = _approximate_rows(terms, res.rows, classes, P, pick.device)
+    status_p[((status_p == int(GradientStatus.OK)) | (status_p == int(GradientStatus.WEAKLY_ACTIVE))) & approx] = \
+        int(GradientStatus.APPROXIMATE)
     compute = ~torch.isin(status_p, torch.tensor([int(s) for s in _ZERO], device=pick.device))
     if adjoint.unconverged == "adjoint":
         compute |= status_p == int(GradientStatus.NOT_CONVERGED)
@@ -383,6 +398,22 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
                              settings=adjoint, report=report, legacy_status=legacy)
     traj = PlannerAdjoint.apply(context, res.traj[pick], *tensors, *params)
     return traj, status
+
+
+def _approximate_rows(terms, rows, classes: RowClasses, P: int, device) -> Tensor:
+    """``(P,)`` bool: problems with an active (or violated, fixed-λ) continuous collision row of a
+    model that does not declare ``exact_sweep`` (see the module doc, APPROXIMATE)."""
+    out = torch.zeros(P, dtype=torch.bool, device=device)
+    for term, r, lam, act in zip(terms, rows, classes.lam, classes.active):
+        model = getattr(term, "model", None)
+        cont = getattr(r, "continuous", None)
+        if model is None or cont is None or len(r) == 0 or getattr(model, "exact_sweep", False):
+            continue
+        Rd = 0 if r.discrete is None else len(r.discrete)
+        hit = (r.key >= Rd) & (act | (lam != 0))
+        if bool(hit.any()):
+            out[r.batch[hit].to(device)] = True
+    return out
 
 
 def gradient_report() -> GradientReport:
