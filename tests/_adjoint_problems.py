@@ -9,6 +9,8 @@ and a large ℓ1 weight coeff·mu makes the trust region crawl near the solution
 effect), so the collision term uses coeff = 1 and mu starts at 1 (still an exact penalty: the
 multipliers are about 0.1). Collision rows are discrete (waypoints only) and without
 self-collision pairs: see the report of issue 5 for what the default Collision term did here.
+The tests at the `Planner(robot)` defaults (continuous rows, self-collision, coeff 20) use
+`default_planner`, `mbm_case` and `exact_sweep_sd_segment` below (tests/test_gradients_defaults.py).
 """
 from __future__ import annotations
 
