@@ -1,0 +1,153 @@
+"""Gradients at the configuration users run: `Planner(robot)` defaults (continuous rows,
+self-collision, collision coeff 20, sphere model, the default n_steps / n_starts) on the bundled
+MotionBenchMaker problems, float64, with the tolerances finite differences need (`fd_settings`)
+and every solve Newton-polished on its active set (`check_gradients(polish=True)`).
+
+The swept-sphere closest point of the current sphere backend is found by a 14-step bisection and
+not differentiated (see `exact_sweep_sd_segment`): the tests marked ``exact_sweep`` install the
+proposed exact version; `test_bisection_sweep_limits_the_gradient` measures the current one.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from _adjoint_problems import default_planner, exact_sweep_sd_segment, mbm_case
+
+import torchtraj
+import torchtraj.collision.shapes as shapes
+import torchtraj.collision.spheres as spheres
+from torchtraj._backward.adjoint import GradientStatus
+from torchtraj._backward.gradcheck import _polished, check_gradients
+from torchtraj.data.mbm import mbm_families
+
+RTOL = 1e-6
+
+
+@pytest.fixture
+def exact_sweep(monkeypatch):
+    fn = exact_sweep_sd_segment(shapes.sd_segment)
+    monkeypatch.setattr(spheres, "sd_segment", fn)
+    monkeypatch.setattr(shapes, "sd_segment", fn)
+    monkeypatch.setattr(spheres.SphereCollisionModel, "exact_sweep", True, raising=False)
+
+
+def _loss(T):
+    W = torch.randn(T, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    return lambda traj: (W * traj[0]).sum()
+
+
+def _check(family, inputs, eps=1e-4):
+    pl = default_planner()
+    start, goal, world = mbm_case(family)
+    rep = check_gradients(pl, start, goal, world, inputs=inputs, loss=_loss(pl.n_steps), eps=eps, directions=1,
+                          rtol=RTOL)
+    return pl, rep
+
+
+def test_default_gradient_table_under_pick(exact_sweep):
+    """In the default suite: start and obstacle position at the defaults, to 1e-6 relative."""
+    pl, rep = _check("table_under_pick", ["start", "world.position"])
+    assert int(rep.gradient[0]) == GradientStatus.OK
+    assert rep.residual < 1e-10  # the polished solves are KKT points to round-off
+    assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
+    assert all(a.abs().max() > 1e-3 for a in rep.analytic.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", mbm_families())
+def test_default_gradients_every_family(exact_sweep, family):
+    """Start, joint goal, obstacle position / orientation / size and the smoothness weights. A
+    problem the planner does not solve gets NOT_CONVERGED and a zero gradient (policy); a family
+    where the map is not smooth at the step is reported as such, never as a pass."""
+    inputs = ["start", "goal", "world.position", "world.quaternion", "world.size", "smoothness.0.log_weight"]
+    pl, rep = _check(family, inputs)
+    st = int(rep.gradient[0])
+    if st in (GradientStatus.NOT_CONVERGED, GradientStatus.INVALID, GradientStatus.QP_FAILED):
+        assert all(a.abs().max() == 0 for a in rep.analytic.values())
+        pytest.xfail(f"{family}: the planner did not converge here ({GradientStatus(st).name}): zero gradient by policy")
+    rough = [k for k, v in rep.nonsmooth.items() if v]
+    assert rep.ok, rep.summary()
+    if rough:
+        pytest.xfail(f"{family}: solution map not smooth at eps for {rough}\n{rep.summary()}")
+
+
+@pytest.mark.slow
+def test_bisection_sweep_limits_the_gradient():
+    """Measured without the stand-in: the adjoint at the current sphere backend is off by more than
+    1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing), and
+    the status says so (APPROXIMATE, not OK)."""
+    pl, rep = _check("bookshelf_tall", ["start"])
+    assert int(rep.gradient[0]) == GradientStatus.APPROXIMATE
+    assert not rep.ok or any(rep.nonsmooth.values()), rep.summary()
+
+
+def test_warm_resolve_reaches_the_perturbed_optimum(exact_sweep):
+    """A 1e-6 perturbation of the start / obstacle, re-solved warm from the solution and polished,
+    moves the solution by the derivative times the perturbation, to 1e-3 relative (the SCO alone
+    stops about 1e-7 short: see torchtraj._backward.polish)."""
+    pl = default_planner()
+    start, goal, world = mbm_case("table_under_pick")
+    loss = _loss(pl.n_steps)
+    s = start.clone().requires_grad_(True)
+    pos = world.position.clone().requires_grad_(True)
+    import dataclasses
+
+    traj0, res0, ok0, report, _ = _polished(pl, start, goal, world, None,
+                                            theta_inputs=(s, goal, dataclasses.replace(world, position=pos)))
+    assert ok0 and res0 < 1e-10 and int(report.final[0]) == GradientStatus.OK
+    gs, gp = torch.autograd.grad(loss(traj0), [s, pos])
+    gen = torch.Generator().manual_seed(5)
+    for name, grad in (("start", gs), ("world.position", gp)):
+        v = torch.randn(grad.shape, generator=gen, dtype=torch.float64)
+        eps = 1e-6
+        args = (start + eps * v, goal, world) if name == "start" else \
+            (start, goal, dataclasses.replace(world, position=world.position + eps * v))
+        traj1, r1, ok1, _, _ = _polished(pl, *args, traj0.detach())
+        assert ok1 and r1 < 1e-10
+        moved = float(loss(traj1) - loss(traj0.detach())) / eps
+        predicted = float((grad * v).sum())
+        assert abs(moved - predicted) <= 1e-3 * abs(predicted), (name, moved, predicted)
+
+
+@pytest.mark.slow
+def test_gradient_status_on_the_bundled_problems():
+    """How often each `GradientStatus` occurs at the Planner defaults (default tolerances) on the
+    first problem of every family, and that each one holds for the reason it names.
+
+    Measured (this test's batch, and benchmarks/backward.py on the first 4 problems): before the
+    duplicate continuous rows at shared fine points were merged, DEGENERATE on 3 of 4 (dependent,
+    identical rows); after, OK 2, WEAKLY_ACTIVE 2 (rows 2 to 70 µm inside the boundary with a zero
+    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0.
+    """
+    from torchtraj._backward.active_set import classify_rows
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+    from torchtraj.optim.sco import Status
+
+    pl = torchtraj.Planner(default_planner().robot)
+    problems = [load_mbm_problems(f)[0] for f in mbm_families()]
+    world, start, goal = stack_problems(problems)
+    s = start.double().clone().requires_grad_(True)
+    res = pl(s, goal.double(), world.to(dtype=torch.float64))
+    (res.traj ** 2).sum().backward()
+    grad = res.gradient
+    counts = {GradientStatus(int(k)).name: int(v) for k, v in zip(*torch.unique(grad, return_counts=True))}
+    print("gradient status counts:", counts)
+    terms = list(pl.smoothness) + [pl.collision]
+    tol = max(pl.settings.cnt_tolerance, 1e-6)
+    cl = classify_rows(terms, res.sco.rows, res.sco.multipliers, tol, 1e-7)
+    weak = torch.zeros(len(problems), dtype=torch.bool)
+    for r, w in zip(res.sco.rows, cl.weak):
+        weak[r.batch[w]] = True
+    for b, st in enumerate(grad.tolist()):
+        if st == GradientStatus.OK:
+            assert int(res.status[b]) == Status.CONVERGED and not weak[b]
+        if st == GradientStatus.DEGENERATE:
+            assert int(res.status[b]) == Status.CONVERGED
+        if st in (GradientStatus.WEAKLY_ACTIVE, GradientStatus.APPROXIMATE):
+            assert int(res.status[b]) == Status.CONVERGED
+        if st == GradientStatus.WEAKLY_ACTIVE:
+            assert int(res.status[b]) == Status.CONVERGED and weak[b]
+        if st == GradientStatus.NOT_CONVERGED:
+            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
+            assert s.grad[b].abs().max() == 0
+    assert sum(counts.values()) == len(problems)
