@@ -75,7 +75,7 @@ def make_planner(n_steps: int = 8, backward: str = "adjoint", user_term: bool = 
         terms.append(UserTerm(module, kind="cost", modules={"hand": module}))
     terms += list(extra_terms)
     return torchtraj.Planner(robot, n_steps=n_steps, collision=None, settings=settings or tight_settings(),
-                             terms=terms, backward=backward)
+                             terms=terms, backward=backward, learn_weights=True)
 
 
 def make_inputs(batch: int = 1, obstacle=OBSTACLE, radius: float = RADIUS):

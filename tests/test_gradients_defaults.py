@@ -3,32 +3,22 @@ self-collision, collision coeff 20, sphere model, the default n_steps / n_starts
 MotionBenchMaker problems, float64, with the tolerances finite differences need (`fd_settings`)
 and every solve Newton-polished on its active set (`check_gradients(polish=True)`).
 
-The swept-sphere closest point of the current sphere backend is found by a 14-step bisection and
-not differentiated (see `exact_sweep_sd_segment`): the tests marked ``exact_sweep`` install the
-proposed exact version; `test_bisection_sweep_limits_the_gradient` measures the current one.
+A differentiated ("converge") call makes the sphere backend find swept closest points to
+round-off and differentiate them (`SphereCollisionModel.exact_sweep`, `shapes._exact_closest`);
+racing calls keep the 14-step bisection.
 """
 from __future__ import annotations
 
 import pytest
 import torch
-from _adjoint_problems import default_planner, exact_sweep_sd_segment, mbm_case
+from _adjoint_problems import default_planner, mbm_case
 
 import torchtraj
-import torchtraj.collision.shapes as shapes
-import torchtraj.collision.spheres as spheres
 from torchtraj._backward.adjoint import GradientStatus
 from torchtraj._backward.gradcheck import _polished, check_gradients
 from torchtraj.data.mbm import mbm_families
 
 RTOL = 1e-6
-
-
-@pytest.fixture
-def exact_sweep(monkeypatch):
-    fn = exact_sweep_sd_segment(shapes.sd_segment)
-    monkeypatch.setattr(spheres, "sd_segment", fn)
-    monkeypatch.setattr(shapes, "sd_segment", fn)
-    monkeypatch.setattr(spheres.SphereCollisionModel, "exact_sweep", True, raising=False)
 
 
 def _loss(T):
@@ -44,7 +34,7 @@ def _check(family, inputs, eps=1e-4):
     return pl, rep
 
 
-def test_default_gradient_table_under_pick(exact_sweep):
+def test_default_gradient_table_under_pick():
     """In the default suite: start and obstacle position at the defaults, to 1e-6 relative."""
     pl, rep = _check("table_under_pick", ["start", "world.position"])
     assert int(rep.gradient[0]) == GradientStatus.OK
@@ -55,7 +45,7 @@ def test_default_gradient_table_under_pick(exact_sweep):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("family", mbm_families())
-def test_default_gradients_every_family(exact_sweep, family):
+def test_default_gradients_every_family(family):
     """Start, joint goal, obstacle position / orientation / size and the smoothness weights. A
     problem the planner does not solve gets NOT_CONVERGED and a zero gradient (policy); a family
     where the map is not smooth at the step is reported as such, never as a pass."""
@@ -71,17 +61,17 @@ def test_default_gradients_every_family(exact_sweep, family):
         pytest.xfail(f"{family}: solution map not smooth at eps for {rough}\n{rep.summary()}")
 
 
-@pytest.mark.slow
-def test_bisection_sweep_limits_the_gradient():
-    """Measured without the stand-in: the adjoint at the current sphere backend is off by more than
-    1e-6 on bookshelf_tall (its closest points are quantized and their curvature is missing), and
-    the status says so (APPROXIMATE, not OK)."""
-    pl, rep = _check("bookshelf_tall", ["start"])
-    assert int(rep.gradient[0]) == GradientStatus.APPROXIMATE
-    assert not rep.ok or any(rep.nonsmooth.values()), rep.summary()
+def test_converging_calls_use_the_exact_sweep_and_racing_calls_the_bisection():
+    start, goal, world = mbm_case("table_pick")
+    pl = torchtraj.Planner(default_planner().robot, n_steps=6, settings=torchtraj.SCOSettings(max_iter=2))
+    pl(start.clone().requires_grad_(True), goal, world)
+    assert pl.collision.model.exact_sweep
+    with torch.no_grad():
+        pl(start, goal, world)
+    assert not pl.collision.model.exact_sweep
 
 
-def test_warm_resolve_reaches_the_perturbed_optimum(exact_sweep):
+def test_warm_resolve_reaches_the_perturbed_optimum():
     """A 1e-6 perturbation of the start / obstacle, re-solved warm from the solution and polished,
     moves the solution by the derivative times the perturbation, to 1e-3 relative (the SCO alone
     stops about 1e-7 short: see torchtraj._backward.polish)."""

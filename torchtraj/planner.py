@@ -486,6 +486,15 @@ class Planner(nn.Module):
         if settings.polish_iters is None and racing:
             # a call that is not differentiated: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS)
+        if not racing:
+            # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
+            # the adjoint differentiates; no first-valid stop (the exact validator judges the
+            # kept point afterwards) and no abandonment
+            settings = dataclasses.replace(settings, abandon_after=0)
+        if coll is not None and hasattr(coll.model, "exact_sweep"):
+            # the sphere model's swept closest points: exact and differentiated for a converging
+            # call and its backward (read again by loss.backward()), the bisection when racing
+            coll.model.exact_sweep = not racing
         solver = SCOSolver(settings)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K, max_starts = self.starts(racing)
@@ -518,7 +527,8 @@ class Planner(nn.Module):
             return {i: trajs[j] for j, i in enumerate(give)}
 
         t0 = time.perf_counter()
-        res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows, final=False,
+        res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows if racing else None,
+                           final=False,
                            refill=refill if max_starts > K else None)
         t_sco = time.perf_counter() - t0
         for key in ("terms", "qp_build", "qp", "check"):

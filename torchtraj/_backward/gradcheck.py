@@ -128,10 +128,16 @@ def _polished(planner, start: Tensor, goal, world, init, theta_inputs=None):
     set held, and -- with ``theta_inputs`` (start, goal, world built from leaves) -- the
     trajectories attached to the graph of those inputs by the planner's adjoint at that point.
     """
-    with torch.no_grad():
-        res = planner(start, goal, world, init=init)
+    saved_search, planner.search = planner.search, "converge"  # the search of a differentiated call
+    try:
+        with torch.no_grad():
+            res = planner(start, goal, world, init=init)
+    finally:
+        planner.search = saved_search
+    if getattr(getattr(planner.collision, "model", None), "exact_sweep", None) is not None:
+        planner._robot_like(start)[1].model.exact_sweep = True  # the backward below reads it too
     robot, coll = planner._robot_like(start)
-    B, K = start.shape[0], planner.n_starts
+    B, K = start.shape[0], 1  # PlanResult.sco holds the kept start of each problem
 
     def problem_of(s, g, w):
         if w is not None:
@@ -144,7 +150,7 @@ def _polished(planner, start: Tensor, goal, world, init, theta_inputs=None):
     terms = list(planner.smoothness) + ([coll] if coll is not None and world is not None else []) + list(planner.terms)
     if isinstance(goal, PoseTarget):
         terms.append(planner.pose_goal)
-    pick = (torch.arange(B) * K + res.start_index.cpu()).to(start.device)
+    pick = torch.arange(B, device=start.device)
     use = torch.zeros(B * K, dtype=torch.bool, device=start.device)
     use[pick] = res.sco.status.to(start.device)[pick] == int(Status.CONVERGED)
     problem = problem_of(start.detach(), goal, world)
@@ -163,13 +169,17 @@ def _polished(planner, start: Tensor, goal, world, init, theta_inputs=None):
 
 @contextlib.contextmanager
 def _tight(planner, on: bool):
-    saved = planner.settings
+    """During the check: the FD settings when asked, and always ``search="converge"``, so that the
+    no-grad re-solves run the same search as the differentiated call (one start polished to a KKT
+    point; a racing call would stop at the first valid point of whichever seed wins)."""
+    saved, saved_search = planner.settings, planner.search
     if on:
         planner.settings = fd_settings(saved)
+    planner.search = "converge"
     try:
         yield
     finally:
-        planner.settings = saved
+        planner.settings, planner.search = saved, saved_search
 
 
 def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | None = None,

@@ -331,9 +331,10 @@ def _dyadic_search(up_at, a: Tensor, d: Tensor, iterations: int) -> Tensor:
 
 def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tensor, planes: Tensor | None = None,
                       mesh: Tensor | None = None, iterations: int = 18,
-                      cylinders: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                      cylinders: bool | None = None, exact: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """`sd_segment` with the per-point parameters of `sd_params` (shapes ``(N, 3)``, ``(N,)``,
-    planes ``(N, F, 4)``; ``cylinders`` as there)."""
+    planes ``(N, F, 4)``; ``cylinders`` as there). ``exact``: the closest point refined by Newton
+    and differentiated through the implicit function theorem (`_exact_closest`)."""
     if cylinders is None:
         cylinders = bool(cyl.any())
     with torch.no_grad():
@@ -353,8 +354,66 @@ def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tens
         sdc, _ = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
                            None if mesh is None else ex(mesh), normal=False, cylinders=cylinders)
         s = torch.gather(cand, -1, sdc.argmin(-1, keepdim=True)).squeeze(-1)
+    if exact:
+        s = _exact_closest(a, b, s, half, rad, cyl, planes, mesh, cylinders)
     sd, n = sd_params(a + s.unsqueeze(-1) * (b - a), half, rad, cyl, planes, mesh, cylinders=cylinders)
-    return sd, s, n
+    return sd, s.detach(), n
+
+
+def _exact_closest(a: Tensor, b: Tensor, s: Tensor, half, rad, cyl, planes, mesh, cylinders, steps: int = 4) -> Tensor:
+    """The closest point of each swept point to round-off, differentiable (implicit function).
+
+    Along the segment ``p(s) = a + s (b - a)`` the point sd is convex, so its minimizer solves
+    ``phi(s) = n(p(s)) . (b - a) = 0`` (n the unit normal, the gradient of sd) at an interior s.
+    Newton on phi from the bisection's estimate (``phi_s = (b - a)^T Hess_sd (b - a) > 0``)
+    finds s* to round-off in a few steps. The implicit function theorem then gives
+    ``ds*/dx = -phi_x / phi_s`` for everything x the segment and the shape depend on; written as
+    ``s(x) = s* - (phi(x, s*) - phi(x*, s*)) / phi_s`` it carries exactly that first derivative
+    (and the second derivative of sd(p(s(x))) it implies) into autograd. The envelope theorem
+    alone (sd evaluated at a fixed s*) gives the right gradient but drops the closest point's
+    curvature from the Hessian, which the adjoint needs; and a bisection's s is quantized to
+    ``2**-iterations`` of the segment, off by up to 6e-5 relative in each row's derivative
+    (measured on the MotionBenchMaker Panda problems at the Planner defaults). End points and
+    flat directions (phi_s ~ 0) keep the bisection's s.
+    """
+    d0, a0 = (b - a).detach(), a.detach()
+    inner = (s > 0) & (s < 1)
+
+    def phi(s_, a_, d_, keep_graph):
+        with torch.enable_grad():
+            s_ = s_.detach().requires_grad_(True) if not keep_graph else s_
+            _, n = sd_params(a_ + s_.unsqueeze(-1) * d_, half, rad, cyl, planes, mesh, cylinders=cylinders)
+            g = (n * d_).sum(-1)
+            if keep_graph:
+                return g, None
+            h = torch.autograd.grad(g.sum(), s_, allow_unused=True)[0]
+            return g.detach(), (torch.zeros_like(g) if h is None else h.detach())
+
+    for _ in range(steps):
+        g, h = phi(s, a0, d0, False)
+        ok = inner & (h > 1e-12)
+        s = torch.where(ok, (s - g / h.clamp_min(1e-12)).clamp(0.0, 1.0), s)
+    _, h = phi(s, a0, d0, False)
+    ok = inner & (h > 1e-12) & (s > 0) & (s < 1)
+    if not torch.is_grad_enabled():
+        return s
+    g, _ = phi(s.detach(), _FiniteGrad.apply(a), _FiniteGrad.apply(b - a), True)  # a graph to a, b, the shape
+    return torch.where(ok, s.detach() - (g - g.detach()) / h.clamp_min(1e-12), s.detach())
+
+
+class _FiniteGrad(torch.autograd.Function):
+    """Identity whose backward zeroes non-finite entries (differentiably, so it holds at every
+    order). The implicit derivative of the closest point needs third derivatives of the point sd;
+    its piecewise formulas (`sd_params`: branches selected by `torch.where`) give 0 * inf = NaN in
+    the branches not taken, which are zero contributions."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        return _FiniteGrad.apply(torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0))
 
 
 def sd_segment(a: Tensor, b: Tensor, kind: Tensor, size: Tensor, planes: Tensor | None = None,
@@ -396,7 +455,9 @@ def segment_closest_to_origin(d0: Tensor, d1: Tensor) -> Tensor:
     """
     e = d1 - d0  # (..., 3)
     ee = (e * e).sum(-1)
-    return (-(d0 * e).sum(-1) / ee.clamp_min(1e-30)).clamp(0, 1)  # (...)
+    moving = ee > 1e-20  # no relative motion: s = 0, with a finite (zero) derivative
+    s = -(d0 * e).sum(-1) / torch.where(moving, ee, torch.ones_like(ee))
+    return torch.where(moving, s, torch.zeros_like(s)).clamp(0, 1)  # (...)
 
 
 def _unique_planes(planes: np.ndarray) -> np.ndarray:

@@ -141,12 +141,13 @@ class ObstacleTable:
         sd, n = sd_params(loc, *self.params(slot), normal=normal, cylinders=self.cylinders)
         return sd, (torch.bmm(n, R.transpose(1, 2)) if normal else None)
 
-    def segment_sd(self, a: Tensor, e: Tensor, slot: Tensor, iterations: int):
+    def segment_sd(self, a: Tensor, e: Tensor, slot: Tensor, iterations: int, exact: bool = False):
         """Swept points ``a -> e (Q, 3)`` of slots ``(Q,)``: sd (Q,), s (Q,), world normal (Q, 3)."""
         la, R = self.local(a.unsqueeze(1), slot)
         le, _ = self.local(e.unsqueeze(1), slot)
         half, rad, cyl, planes, mesh = (None if x is None else x.squeeze(1) for x in self.params(slot))
-        sd, s, n = sd_segment_params(la[:, 0], le[:, 0], half, rad, cyl, planes, mesh, iterations, self.cylinders)
+        sd, s, n = sd_segment_params(la[:, 0], le[:, 0], half, rad, cyl, planes, mesh, iterations, self.cylinders,
+                                     exact=exact)
         return sd, s, torch.bmm(n.unsqueeze(1), R.transpose(1, 2))[:, 0]
 
 
@@ -185,6 +186,10 @@ class SphereCollisionModel(CollisionModel):
             raise ValueError(f"bisection_iterations: expected >= 1, received {bisection_iterations}")
         self.fit = fit
         self.iterations = int(bisection_iterations)
+        # the closest point of swept spheres refined to round-off and differentiated implicitly
+        # (`shapes._exact_closest`): what gradients need; the planner sets it for its
+        # differentiated ("converge") calls, racing calls keep the faster bisection
+        self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
@@ -360,7 +365,8 @@ class SphereCollisionModel(CollisionModel):
             if i.shape[0] > 0:
                 slot_i = slot.unsqueeze(1).expand(N, M).reshape(-1).index_select(0, i)
                 sd_i, s_i, n_i = W.segment_sd(ca.reshape(-1, 3).index_select(0, i),
-                                              ce.reshape(-1, 3).index_select(0, i), slot_i, self.iterations)
+                                              ce.reshape(-1, 3).index_select(0, i), slot_i, self.iterations,
+                                              self.exact_sweep)
                 sd_p = sd_p.reshape(-1).index_copy(0, i, sd_i).reshape(N, M)
                 s = s.reshape(-1).index_copy(0, i, s_i).reshape(N, M)
                 nrm = nrm.reshape(-1, 3).index_copy(0, i, n_i).reshape(N, M, 3)
@@ -424,7 +430,8 @@ class SphereCollisionModel(CollisionModel):
             if continuous:
                 ce = self.gather(c, bti + 1, idx)
                 sd_p, _, _ = W.segment_sd(ca.reshape(-1, 3), ce.reshape(-1, 3),
-                                          slot.unsqueeze(1).expand(N, M).reshape(-1), self.iterations)
+                                          slot.unsqueeze(1).expand(N, M).reshape(-1), self.iterations,
+                                          self.exact_sweep)
                 sd_p = sd_p.reshape(N, M)
             else:
                 sd_p, _ = W.sd(ca, slot, normal=False)
@@ -438,7 +445,9 @@ class SphereCollisionModel(CollisionModel):
             d0 = self.gather(c, bti, ia)[:, :, None] - self.gather(c, bti, ib)[:, None]  # (N, M, M, 3)
             if continuous:
                 d1 = self.gather(c, bti + 1, ia)[:, :, None] - self.gather(c, bti + 1, ib)[:, None]
-                s = segment_closest_to_origin(d0.detach(), d1.detach())
+                # closed form: differentiable as it is when the sweep is exact (its curvature reaches
+                # the Hessian), else detached (the envelope theorem: the same first derivative)
+                s = segment_closest_to_origin(d0, d1) if self.exact_sweep else segment_closest_to_origin(d0.detach(), d1.detach())
                 d0 = d0 + s[..., None] * (d1 - d0)
             sd = torch.sqrt((d0 * d0).sum(-1).clamp_min(1e-30)) - self.sphere_radius[ia][:, :, None] \
                 - self.sphere_radius[ib][:, None]
