@@ -63,7 +63,8 @@ def make_planner(robot, weights, margin: float, n_steps: int) -> torchtraj.Plann
     settings = SCOSettings(min_approx_improve=1e-7, cnt_tolerance=1e-6, initial_merit_coeff=1.0,
                            qp=QPSettings(backend="dense", eps_abs=1e-10, num_threads=1))
     planner = torchtraj.Planner(robot, n_steps=n_steps, collision=None, velocity_weight=weights, terms=[term],
-                                settings=settings, learn_weights=True)
+                                settings=settings, learn_weights=True, search="converge")
+    # search="converge": demonstrations are optima of the hidden cost (also under no_grad)
     planner.clearance = clearance
     return planner
 

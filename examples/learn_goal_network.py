@@ -74,7 +74,8 @@ def evaluate(robot, planner, net, targets, obs, start, world):
 def main(steps: int = 60, batch: int = 16, n_steps: int = 10, lr: float = 1e-2, out: str | None = None,
          n_test: int = 32) -> dict:
     robot = torchtraj.robots.panda().to(torch.float64)
-    planner = torchtraj.Planner(robot, n_steps=n_steps, collision="spheres", d_safe=0.02)
+    # search="converge": evaluation under no_grad solves the same way as training (one start to a KKT point)
+    planner = torchtraj.Planner(robot, n_steps=n_steps, collision="spheres", d_safe=0.02, search="converge")
     world1 = torchtraj.World.from_obstacles([{"kind": "sphere", "size": [0.08], "position": OBSTACLE}], dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     center = robot.link_poses(torch.tensor(NOMINAL_GOAL, dtype=torch.float64))[robot.link_index("panda_hand"), :3, 3]

@@ -35,7 +35,7 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     torch = pytest.importorskip("torch")
     ex = _load("learn_goal_network")
     robot = ex.torchtraj.robots.panda().to(torch.float64)
-    planner = ex.torchtraj.Planner(robot, n_steps=8, collision="spheres", d_safe=0.02)
+    planner = ex.torchtraj.Planner(robot, n_steps=8, collision="spheres", d_safe=0.02, search="converge")
     world = ex.torchtraj.World.from_obstacles([{"kind": "sphere", "size": [0.08], "position": ex.OBSTACLE}],
                                               dtype=torch.float64)
     center = robot.link_poses(torch.tensor(ex.NOMINAL_GOAL, dtype=torch.float64))[robot.link_index("panda_hand"), :3, 3]
@@ -50,8 +50,8 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     loss, res = batch_loss()
     net.zero_grad()
     loss.backward()
-    # computed for every problem (APPROXIMATE: active continuous rows of the bisection sweep model)
-    assert all(int(g) in (0, 7) for g in res.gradient), res.gradient
+    # computed for every problem (OK: the converging call used the exact swept closest points)
+    assert all(int(g) == 0 for g in res.gradient), res.gradient
     grads = [p.grad.clone() for p in net.parameters()]
     g2 = sum(float((g * g).sum()) for g in grads)
     assert g2 > 0 and all(torch.isfinite(g).all() for g in grads)
