@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _adjoint_problems import loss_weights, make_inputs, make_planner, tight_settings, with_obstacle
+from tests.helpers.adjoint import loss_weights, make_inputs, make_planner, tight_settings, with_obstacle
 
 from torchtraj._backward.active_set import classify_rows
 from torchtraj._backward.adjoint import AdjointSettings, GradientStatus, differentiable_traj, gradient_report

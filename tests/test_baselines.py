@@ -6,16 +6,13 @@ independent of torchtraj's validator.
 """
 from __future__ import annotations
 
-import os
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # repo root: benchmarks/
 
-from _baselines_problems import FclChecker, mbm_problem, panda64  # noqa: E402
+from tests.helpers.baselines import FclChecker, mbm_problem, panda64  # noqa: E402
 
 from benchmarks.baselines import BaselineResult, path_length  # noqa: E402
 from benchmarks.baselines.ompl_rrtconnect import densify  # noqa: E402

@@ -7,7 +7,7 @@ import torch
 
 fcl = pytest.importorskip("fcl")
 
-from _fcl_problems import arm, one_obstacle, pair, slider  # noqa: E402
+from tests.helpers.fcl import arm, one_obstacle, pair, slider  # noqa: E402
 
 from torchtraj.collision import make_collision_model  # noqa: E402
 from torchtraj.collision.fcl_backend import FCLCollisionModel, FCLRows  # noqa: E402

@@ -16,14 +16,12 @@ from gymnasium.error import ResetNeeded
 import envs  # noqa: F401  (registers the ids)
 from envs.panda_reach import PandaReachEnv, PandaReachVectorEnv
 from envs.pendulum_mpc import PendulumMPCEnv, PendulumMPCVectorEnv
-from torchtraj import robots
 from torchtraj.data import load_mbm_problems
 
 
 @pytest.fixture(scope="module")
-def reach_data():
-    robot = robots.panda().to(torch.float64)
-    return robot, load_mbm_problems("table_pick", joint_names=robot.joint_names, dtype=torch.float64)[:2]
+def reach_data(panda64):
+    return panda64, load_mbm_problems("table_pick", joint_names=panda64.joint_names, dtype=torch.float64)[:2]
 
 
 BAD_REACH = [

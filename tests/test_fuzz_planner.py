@@ -11,15 +11,14 @@ import math
 import pytest
 import torch
 
-import torchtraj
 from torchtraj import Planner, PoseTarget, Status, World
 
 F64 = torch.float64
 
 
 @pytest.fixture(scope="module")
-def panda():
-    return torchtraj.robots.panda().to(F64)
+def panda(panda64):
+    return panda64
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _adjoint_problems import default_planner, mbm_case
+from tests.helpers.adjoint import default_planner, mbm_case
 
 import torchtraj
 from torchtraj._backward.adjoint import GradientStatus

@@ -1,7 +1,7 @@
 """Planner: known answers, goals, batch isolation, determinism, dtypes, bad input."""
 import pytest
 import torch
-from problems import free_space_problem, make_robot, sphere_obstacle_problem
+from tests.helpers.problems import free_space_problem, make_robot, sphere_obstacle_problem
 
 import torchtraj
 from torchtraj import Planner, PoseTarget, SCOSettings, Status, UserTerm, World

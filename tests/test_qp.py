@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _qp_problems import infeasible_qp, perturbed, random_qp, with_extra_row
+from tests.helpers.qp import infeasible_qp, perturbed, random_qp, with_extra_row
 
 from torchtraj.optim.qp import (
     BatchQPSolver,

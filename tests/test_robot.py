@@ -4,7 +4,7 @@ import os
 
 import pytest
 import torch
-from problems import make_robot, random_q, write_tree_robot
+from tests.helpers.problems import make_robot, random_q, write_tree_robot
 
 from torchtraj import Robot
 from torchtraj.kinematics.robots import PANDA_URDF

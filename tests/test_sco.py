@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from problems import free_space_problem, make_robot, sphere_obstacle_problem
+from tests.helpers.problems import free_space_problem, make_robot, sphere_obstacle_problem
 
 from torchtraj import Planner, SCOSettings, SCOSolver, Status, UserTerm
 from torchtraj.optim.l1qp import SLACK_MAX, build_l1qp, objective_scale

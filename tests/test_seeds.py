@@ -1,7 +1,7 @@
 """Seeds: via-point paths, batch independence of the draws, scene ranking; seeds from elsewhere
 are never trusted without the exact validator."""
 import torch
-from problems import free_space_problem, make_robot, sphere_obstacle_problem
+from tests.helpers.problems import free_space_problem, make_robot, sphere_obstacle_problem
 
 from torchtraj import Planner, World, make_collision_model, validate
 from torchtraj.optim.problem import Problem

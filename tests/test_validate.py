@@ -7,7 +7,7 @@ import torch
 
 pytest.importorskip("fcl")
 
-from _fcl_problems import one_obstacle, pair, slider  # noqa: E402
+from tests.helpers.fcl import one_obstacle, pair, slider  # noqa: E402
 
 from torchtraj.collision.fcl_backend import FCLCollisionModel  # noqa: E402
 from torchtraj.collision.validate import StateValidator, _substeps, validate, validate_states  # noqa: E402

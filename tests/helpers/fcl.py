@@ -8,13 +8,13 @@
 """
 from __future__ import annotations
 
-import functools
 import os
-import tempfile
+
 import textwrap
 
 import torch
 
+from tests.helpers import scratch
 from torchtraj import Robot
 from torchtraj.collision.world import World
 
@@ -66,9 +66,8 @@ _SRDF_PAIR = """\
 """
 
 
-@functools.lru_cache(maxsize=None)
 def _folder() -> str:
-    return tempfile.mkdtemp(prefix="torchtraj_fcl_")
+    return scratch.folder("fcl")
 
 
 def _robot(name: str, urdf: str, srdf: str | None = None) -> Robot:

@@ -10,6 +10,7 @@ import textwrap
 
 import torch
 
+from tests.helpers import scratch
 from torchtraj import Robot
 from torchtraj.kinematics.robots import PANDA_URDF, panda
 
@@ -61,16 +62,22 @@ def write_tree_robot(folder) -> str:
     return path
 
 
-@functools.lru_cache(maxsize=None)
+# Robots parsed once per session (URDF parsing and sphere fits take seconds); the one cache of
+# the test helpers: tests get copies (`make_robot`) or the session fixtures of tests/conftest.py.
+@functools.cache
 def _panda_cached() -> Robot:
     return panda()
 
 
-@functools.lru_cache(maxsize=None)
-def _tree_cached() -> Robot:
-    import tempfile
+@functools.cache
+def panda64() -> Robot:
+    """The bundled Panda in float64, shared by the session (do not modify it; copy with make_robot)."""
+    return panda().to(torch.float64)
 
-    return Robot.from_urdf(write_tree_robot(tempfile.mkdtemp(prefix="torchtraj_tree_")))
+
+@functools.cache
+def _tree_cached() -> Robot:
+    return Robot.from_urdf(write_tree_robot(scratch.folder("tree")))
 
 
 def make_robot(name: str, dtype: torch.dtype = torch.float64) -> Robot:

@@ -22,7 +22,7 @@ from torch import nn
 
 import torchtraj
 from torchtraj.collision.base import make_collision_model
-from torchtraj.kinematics.robots import panda
+from tests.helpers.problems import panda64
 from torchtraj.optim.qp import QPSettings
 from torchtraj.optim.sco import SCOSettings
 from torchtraj.optim.terms import Collision, UserTerm
@@ -33,12 +33,11 @@ OBSTACLE = [0.42, 0.29, 0.38]
 RADIUS = 0.08
 
 
-@functools.lru_cache(maxsize=None)
 def _robot_cached():
-    return panda().to(torch.float64)
+    return panda64()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model_cached(backend: str):
     return make_collision_model(_robot_cached(), backend)
 

@@ -6,18 +6,19 @@ from __future__ import annotations
 import functools
 import os
 import tarfile
+from importlib import resources
 
 import numpy as np
 import torch
 import yaml
 
-from torchtraj.kinematics.robots import panda
+from tests.helpers.problems import panda64  # noqa: F401  (re-exported for the baseline tests)
 
-ARCHIVE = os.path.join(os.path.dirname(__file__), "..", "torchtraj", "data", "mbm_panda", "problems_dev.tar.bz2")
+ARCHIVE = os.fspath(resources.files("torchtraj.data").joinpath("mbm_panda", "problems_dev.tar.bz2"))
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _archive_members() -> dict:
     out = {}
     with tarfile.open(ARCHIVE, "r:bz2") as tar:
@@ -38,11 +39,6 @@ def mbm_problem(family: str, index: int):
     goal_map = {c["joint_name"]: c["position"] for c in request["goal_constraints"][0]["joint_constraints"]}
     goal = np.array([goal_map[j] for j in JOINTS], dtype=np.float64)
     return scene, start, goal
-
-
-@functools.lru_cache(maxsize=None)
-def panda64():
-    return panda().to(torch.float64)
 
 
 def _quat_xyzw_to_matrix(q) -> np.ndarray:
