@@ -9,7 +9,7 @@ kinematics -> collision -> optim -> _backward -> planner; control and data stand
 from torchtraj import control, data
 
 # gradients
-from torchtraj._backward.adjoint import AdjointSettings, GradientStatus
+from torchtraj._backward.adjoint import AdjointSettings, GradientReport, GradientStatus
 from torchtraj._backward.gradcheck import GradCheckResult, check_gradients
 from torchtraj.collision.base import COLLISION_BACKENDS, CollisionModel, CollisionRows, make_collision_model
 from torchtraj.collision.validate import StateValidator, ValidationResult, validate, validate_states
@@ -74,6 +74,7 @@ __all__ = [
     # gradients
     "AdjointSettings",
     "GradientStatus",
+    "GradientReport",
     "check_gradients",
     "GradCheckResult",
     # bundled data

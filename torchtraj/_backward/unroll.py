@@ -23,11 +23,11 @@ from torch import Tensor
 
 from torchtraj._backward.active_set import row_slots
 from torchtraj._backward.kkt import solve_dense
-from torchtraj.optim.qp import BatchQPSolver, QPProblem
+from torchtraj.optim.l1qp import build_l1qp
+from torchtraj.optim.qp import BatchQPSolver
 
 __all__ = ["unrolled_traj"]
 
-_SLACK_MAX = 1e4  # as torchtraj.optim.sco: the finite upper bound of the ℓ1 slacks
 
 
 def _row_jacobian(v: Tensor, batch: Tensor, x: Tensor) -> Tensor:
@@ -77,29 +77,14 @@ def _gather(parts, b: int, x: Tensor, mu: float):
 
 
 def _step(lin, b: int, x: Tensor, lo: Tensor, hi: Tensor, s: float, mu: float):
-    """The torch QP of problem ``b`` (as `torchtraj.optim.sco`) and its numpy `QPProblem`."""
-    N = x[0].numel()
+    """The torch QP of problem ``b`` (the SCO's own builder, `torchtraj.optim.l1qp`) and its numpy
+    `QPProblem`. The SCO pads inequality rows (never active, weight 1), which leaves the solution
+    and the objective scale unchanged, so the unrolled QP needs no padding."""
     r, Jc, _ = _gather(lin["cost"], b, x, mu)
     h, A, we = _gather(lin["eq"], b, x, mu)
     g, G, wi = _gather(lin["ineq"], b, x, mu)
-    ri, re = g.shape[0], h.shape[0]
-    nv = N + ri + 2 * re
-    dt, dev = x.dtype, x.device
-    scale = max(1.0, float(torch.cat([wi, we, x.new_ones(1)]).max()))  # as torchtraj.optim.sco: largest weight 1
-    H = x.new_zeros(nv, nv)
-    H[:N, :N] = 2.0 * Jc.T @ Jc / scale
-    q = torch.cat([2.0 * Jc.T @ r, wi, we, we]) / scale  # (nv,)
-    C = torch.cat([G, -torch.eye(ri, dtype=dt, device=dev), x.new_zeros(ri, 2 * re)], 1)  # (ri, nv)
-    Aq = torch.cat([A, x.new_zeros(re, ri), -torch.eye(re, dtype=dt, device=dev), torch.eye(re, dtype=dt, device=dev)], 1)
-    xb = x[b].reshape(-1)  # (N,)
-    lbox = torch.cat([torch.maximum(lo - xb, torch.full_like(xb, -s)), x.new_zeros(ri + 2 * re)])
-    ubox = torch.cat([torch.minimum(hi - xb, torch.full_like(xb, s)), x.new_full((ri + 2 * re,), _SLACK_MAX)])
-    lbox = torch.cat([torch.minimum(lbox[:N], ubox[:N]), lbox[N:]])
-    npf = lambda t: t.detach().double().cpu().numpy()  # noqa: E731
-    qp = QPProblem(H=npf(H), g=npf(q), lbox=npf(lbox), ubox=npf(ubox), A=npf(Aq) if re else None,
-                   b=npf(-h) if re else None, C=npf(C) if ri else None,
-                   l=np.full(ri, -np.inf) if ri else None, u=npf(-g) if ri else None)
-    return (H, q, Aq, -h, C, -g, lbox, ubox), qp
+    q = build_l1qp(Jc, r, A, h, we, G, g, wi, x[b].reshape(-1), lo, hi, s)
+    return (q.H, q.q, q.A, q.b, q.C, q.u, q.lbox, q.ubox), q.to_problem()
 
 
 def _differentiable_solution(data, z_num: np.ndarray, tol: float) -> Tensor:
