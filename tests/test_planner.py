@@ -198,3 +198,17 @@ def test_dtypes_do_not_leak_between_calls(backend):
     planner.robot.to(torch.float64)
     after = planner(start, goal, world)
     assert after.traj.dtype == torch.float64 and torch.allclose(after.traj, r64.traj, atol=1e-5)
+
+
+def test_state_dict_holds_the_robot_once_and_loads_into_both_references():
+    """The collision model refers to the planner's Robot: saved once ("robot.*"), loaded into both,
+    and `.to()` after `load_state_dict` keeps the loaded values."""
+    planner = Planner(torchtraj.robots.panda())
+    sd = planner.state_dict()
+    assert not any(k.startswith("collision.model.robot.") for k in sd) and "robot.upper" in sd
+    sd["robot.upper"] = sd["robot.upper"] - 0.5
+    other = Planner(torchtraj.robots.panda())
+    other.load_state_dict(sd)
+    other.to(torch.float64)
+    assert torch.allclose(other.robot.upper, sd["robot.upper"].double(), atol=1e-6)
+    assert other.collision.model.robot is other.robot

@@ -97,6 +97,24 @@ def _follows(module: nn.Module | None, x: Tensor) -> bool:
     return all(t.dtype == x.dtype and t.device == x.device for t in tensors if t.is_floating_point())
 
 
+_SHARED_ROBOT = "collision.model.robot."
+
+
+def _drop_shared_robot(module, state_dict, prefix, local_metadata) -> None:
+    """state_dict without the second copy of the robot (the collision model's reference to it)."""
+    if module.collision is not None and getattr(module.collision.model, "robot", None) is module.robot:
+        for key in [k for k in state_dict if k.startswith(prefix + _SHARED_ROBOT)]:
+            del state_dict[key]
+
+
+def _fill_shared_robot(module, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                       error_msgs) -> None:
+    """load_state_dict: the collision model's robot entries from the "robot.*" ones (one robot)."""
+    if module.collision is not None and getattr(module.collision.model, "robot", None) is module.robot:
+        for key in [k for k in state_dict if k.startswith(prefix + "robot.")]:
+            state_dict.setdefault(prefix + _SHARED_ROBOT + key[len(prefix + "robot."):], state_dict[key])
+
+
 @contextlib.contextmanager
 def _thread_limits():
     """BLAS at one thread for the duration of a planner call (restored after), if threadpoolctl
@@ -287,6 +305,9 @@ class Planner(nn.Module):
                 raise TypeError(f"terms[{i}]: expected a torchtraj Term, got {type(t).__name__}")
         self.terms = nn.ModuleList(terms or [])
         self._copies = {}
+        # the collision model refers to the same Robot: its buffers are saved once, as "robot.*"
+        self.register_state_dict_post_hook(_drop_shared_robot)
+        self.register_load_state_dict_pre_hook(_fill_shared_robot)
 
     # ------------------------------------------------------------------ helpers
     def starts(self, racing: bool) -> tuple[int, int]:
