@@ -141,9 +141,11 @@ def exact_sweep_sd_segment(orig):
 
 
 def default_planner(robot=None, **kw) -> torchtraj.Planner:
-    """`Planner(robot)` at its defaults, with the tolerances finite differences need."""
+    """`Planner(robot)` at its defaults, with the tolerances finite differences need and learnable
+    smoothness weights (the solution is the same; the weights become differentiable inputs)."""
     from torchtraj._backward.gradcheck import fd_settings
 
+    kw.setdefault("learn_weights", True)  # the smoothness weights are inputs of the checks too
     return torchtraj.Planner(robot or _robot_cached(), settings=fd_settings(), **kw)
 
 
