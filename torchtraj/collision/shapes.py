@@ -379,10 +379,10 @@ def _exact_closest(a: Tensor, b: Tensor, s: Tensor, half, rad, cyl, planes, mesh
     d0, a0 = (b - a).detach(), a.detach()
     inner = (s > 0) & (s < 1)
 
-    def phi(s_, a_, d_, keep_graph):
+    def phi(s_, a_, d_, keep_graph, shape=(half, rad, cyl, planes, mesh)):
         with torch.enable_grad():
             s_ = s_.detach().requires_grad_(True) if not keep_graph else s_
-            _, n = sd_params(a_ + s_.unsqueeze(-1) * d_, half, rad, cyl, planes, mesh, cylinders=cylinders)
+            _, n = sd_params(a_ + s_.unsqueeze(-1) * d_, *shape, cylinders=cylinders)
             g = (n * d_).sum(-1)
             if keep_graph:
                 return g, None
@@ -397,7 +397,9 @@ def _exact_closest(a: Tensor, b: Tensor, s: Tensor, half, rad, cyl, planes, mesh
     ok = inner & (h > 1e-12) & (s > 0) & (s < 1)
     if not torch.is_grad_enabled():
         return s
-    g, _ = phi(s.detach(), _FiniteGrad.apply(a), _FiniteGrad.apply(b - a), True)  # a graph to a, b, the shape
+    fin = lambda t: t if t is None or not t.requires_grad else _FiniteGrad.apply(t)  # noqa: E731
+    shape = tuple(fin(t) for t in (half, rad, cyl, planes, mesh))
+    g, _ = phi(s.detach(), fin(a), fin(b - a), True, shape)  # a graph to a, b and the shape's parameters
     return torch.where(ok, s.detach() - (g - g.detach()) / h.clamp_min(1e-12), s.detach())
 
 
