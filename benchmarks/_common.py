@@ -10,7 +10,8 @@ import json
 import os
 import platform
 import time
-from importlib import metadata
+
+from torchtraj.distributed import versions
 
 
 def add_common_args(parser: argparse.ArgumentParser, default_out: str, repeats: int | None = None) -> None:
@@ -34,13 +35,6 @@ def output_path(args: argparse.Namespace) -> str:
     return args._default_out
 
 
-def _version(name: str) -> str | None:
-    try:
-        return metadata.version(name)
-    except metadata.PackageNotFoundError:
-        return None
-
-
 def machine_info() -> dict:
     """Cores, load average, thread settings and package versions at the time of the run."""
     import torch
@@ -54,8 +48,7 @@ def machine_info() -> dict:
         "torch_threads": torch.get_num_threads(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "versions": {n: _version(n) for n in ("torch", "torchtraj", "proxsuite", "python-fcl", "pytorch-kinematics",
-                                              "numpy", "gymnasium", "clarabel", "ray")},
+        "versions": versions(),  # the same record as the distributed runs' manifests
     }
 
 

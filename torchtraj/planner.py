@@ -54,8 +54,11 @@ def _finite(name: str, value) -> float:
 
 
 def _positive(name: str, value) -> float:
-    x = _finite(name, value) if not (isinstance(value, float) and math.isnan(value)) else math.nan
-    if not x > 0:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a finite number > 0, got {value!r}") from None
+    if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
     return x
 
