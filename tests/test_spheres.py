@@ -23,6 +23,7 @@ from torchtraj.collision.shapes import (
 )
 from torchtraj.collision.sphere_self import self_pair_floor
 from torchtraj.collision.sphere_fit import fit_hull_spheres, fit_link_spheres
+from torchtraj.collision.spheres import tangent_bound
 from torchtraj.collision.world import ObstacleKind, World
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
@@ -411,6 +412,51 @@ def test_dyadic_search_reproduces_sequential_bisection(count):
     a, b, kind, size, planes = _mixed_points(count, 7)
     _, s, _ = sd_segment(a, b, kind, size, planes, iterations=14)
     assert torch.equal(s, _sequential_segment(a, b, kind, size, planes, 14))
+
+
+@pytest.mark.parametrize("swept", [False, True])
+def test_tangent_bound_never_exceeds_the_distance_it_bounds(swept):
+    """`tangent_bound` (the sphere-level cull of obstacle rows) is a lower bound of the point sd,
+    or of its minimum along a segment, for every kind, from reference points anywhere."""
+    count, P = 2000, 6
+    a, e, kind, size, planes = _mixed_points(count, 11)
+    g = torch.Generator().manual_seed(12)
+    ref = a[:, None] + 0.3 * torch.randn(count, 2, 3, generator=g, dtype=F64)  # (N, E, 3) the ball centres
+    pts = a[:, None] + 0.2 * torch.randn(count, P, 3, generator=g, dtype=F64)  # (N, M, 3) sphere centres
+    ends = pts + 0.3 * torch.randn(count, P, 3, generator=g, dtype=F64)
+    E = 2 if swept else 1
+    sd_b, n_b = sd_primitive(ref[:, :E], kind[:, None], size[:, None], planes[:, None])  # (N, E), (N, E, 3)
+    lo = tangent_bound(sd_b, n_b, ref[:, :E], pts, ends if swept else None)  # (N, M)
+    s = torch.linspace(0, 1, 201, dtype=F64) if swept else torch.zeros(1, dtype=F64)
+    x = pts[:, :, None] + s[:, None] * (ends - pts)[:, :, None]  # (N, M, S, 3)
+    true = sd_primitive(x, kind[:, None, None], size[:, None, None], planes[:, None, None])[0].amin(-1)
+    if swept:  # the exact minimum along the segment is below every sample: use the search too
+        sd_s, _, _ = sd_segment(pts, ends, kind[:, None], size[:, None], planes[:, None], iterations=30)
+        true = torch.minimum(true, sd_s)
+    assert bool((lo <= true + 1e-12).all())
+    assert float((true - lo).median()) < 0.5  # and not vacuous
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_sphere_cull_gives_the_rows_of_measuring_every_sphere(robot64, mixed_world, continuous):
+    """The fused path (spheres culled by `tangent_bound`) equals the reference path that measures
+    every sphere of every candidate link (cull margin infinite), on straight lines and random
+    configurations of the MBM scenes plus one scene of every kind."""
+    world, start, goal = mixed_world
+    fused = make_collision_model(robot64, "spheres")
+    full = make_collision_model(robot64, "spheres")
+    full._CULL_MARGIN = float("inf")
+    g = torch.Generator().manual_seed(13)
+    traj = torch.cat([_straight(start, goal, 9), robot64.random_configurations(
+        world.batch_size * 6, generator=g).reshape(world.batch_size, 6, 7)], 1)
+    for d_max in (0.0, 0.05, 0.2):
+        a = fused.rows(traj, world, d_max, continuous=continuous, self_collision=False).sort()
+        b = full.rows(traj, world, d_max, continuous=continuous, self_collision=False).sort()
+        assert a.num_rows == b.num_rows > 20
+        for f in ("batch", "time", "link", "other"):
+            assert torch.equal(getattr(a, f), getattr(b, f)), f
+        for f in ("sd", "normal", "point_robot", "point_other", "alpha", "jac"):
+            assert torch.allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-12), f
 
 
 # ---------------------------------------------------------------------- rows vs a dense reference

@@ -44,7 +44,7 @@ from torchtraj.collision.sphere_fit import SphereFit, fit_link_spheres
 from torchtraj.collision.sphere_self import self_collision_rows, self_pair_floor
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable"]
+__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "tangent_bound"]
 
 _PLANE_CACHE: dict = {}  # hull planes by vertex bytes: a world is linearized many times
 _PLANE_CACHE_SIZE = 4096
@@ -151,6 +151,30 @@ class ObstacleTable:
         return sd, s, torch.bmm(n.unsqueeze(1), R.transpose(1, 2))[:, 0]
 
 
+def tangent_bound(sd_b: Tensor, n_b: Tensor, pb: Tensor, a: Tensor, e: Tensor | None = None) -> Tensor:
+    """Lower bound ``(N, M)`` of the point sd of an obstacle at points ``a (N, M, 3)`` (or, with ``e``,
+    its minimum along the segments ``a -> e``), from the sd ``sd_b (N, E)`` and the normal ``n_b (N, E, 3)``
+    at the reference points ``pb (N, E, 3)`` (E = 1, or 2 with ``e``: the ends of a link ball's sweep).
+
+    Every obstacle's sd here (each primitive kind, and the max of planes of a mesh) is convex and
+    its normal is its gradient (a subgradient on the medial axis), so the tangent plane at a
+    reference point is a global lower bound: ``sd(x) >= h_j(x) := sd_b_j + n_j . (x - pb_j)``.
+    Along ``x(s) = (1 - s) a + s e`` both ``h_j`` are affine in s, so
+    ``min_s sd(x(s)) >= min_{s in [0, 1]} max(h_0(x(s)), h_1(x(s)))``, attained at s = 0, s = 1 or
+    where the two lines cross. Cost: one small product, no distance evaluation.
+    """
+    pts = a.unsqueeze(1) if e is None else torch.stack([a, e], 1)  # (N, E, M, 3)
+    h = torch.einsum("nkd,nemd->nkem", n_b, pts) + (sd_b - (n_b * pb).sum(-1))[..., None, None]  # (N, E, E, M)
+    if e is None:
+        return h[:, 0, 0]
+    u0, u1, v0, v1 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 0], h[:, 1, 1]  # (N, M): h_0, h_1 at a and e
+    w0, w1 = u0 - v0, u1 - v1
+    cross = (w0 * w1) < 0  # the lines cross inside the segment
+    sx = (w0 / torch.where(cross, w0 - w1, torch.ones_like(w0))).clamp(0, 1)
+    lo = torch.minimum(torch.maximum(u0, v0), torch.maximum(u1, v1))
+    return torch.where(cross, torch.minimum(lo, u0 + sx * (u1 - u0)), lo)
+
+
 class SphereCollisionModel(CollisionModel):
     """Batched torch collision rows from a sphere cover of the robot (see module doc).
 
@@ -170,6 +194,8 @@ class SphereCollisionModel(CollisionModel):
         self_pair_floor: ``(P,)`` lower bound of each self pair's sphere distance over the
             joint limits (``-inf`` where none was certified).
     """
+
+    _CULL_MARGIN = 1e-4  # m: far above the round-off of the bounds it guards (float32 included)
 
     def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14,
                  cull_self_pairs: bool = True, **fit_options) -> None:
@@ -335,51 +361,62 @@ class SphereCollisionModel(CollisionModel):
         keep = (lb < d_max).nonzero().squeeze(1)
         if keep.shape[0] == 0:
             return None
-        b, t, l, k, bt, slot = (x.index_select(0, keep) for x in (b, t, l, k, bt, slot))
-        # stage 3: the link's spheres (N, M), both ends of a sweep in one call (N, E*M)
+        b, t, l, k, bt, slot, sd_b, pb = (x.index_select(0, keep) for x in (b, t, l, k, bt, slot, sd_b, pb))
+        n_b = W.sd(pb, slot)[1]  # (N, E, 3) the balls' normals, for the kept pairs only
+        # stage 3: the link's spheres (N, M); both ends of a sweep gathered at once
         idx = self.pad_index.index_select(0, l)  # (N, M)
         valid = self.pad_valid.index_select(0, l)
         r = self.sphere_radius[idx]  # (N, M)
         N, M = idx.shape
         ca = self.gather(c, bt, idx)  # (N, M, 3)
+        ce = self.gather(c, bt + 1, idx) if continuous else ca  # (N, M, 3)
+        # spheres whose bound (`tangent_bound`) minus radius is >= d_max (+ a margin far above
+        # round-off) can neither make a row nor beat one that does: only the others are measured.
+        # Same rows, sd, normals and Jacobians as measuring every sphere.
+        lo = tangent_bound(sd_b, n_b, pb, ca, ce if continuous else None)  # (N, M)
+        i = (valid & (lo - r < d_max + self._CULL_MARGIN)).reshape(-1).nonzero().squeeze(1)  # (Nc,)
+        if i.shape[0] == 0:
+            return None
+        a_i = ca.reshape(-1, 3).index_select(0, i)  # (Nc, 3)
+        e_i = ce.reshape(-1, 3).index_select(0, i)
+        slot_c = slot.unsqueeze(1).expand(N, M).reshape(-1).index_select(0, i)  # (Nc,)
+        r_i = r.reshape(-1).index_select(0, i)
         if not continuous:  # normals below, for the winning spheres only
-            sd_p, nrm = W.sd(ca, slot, normal=False)  # (N, M)
-            s = torch.zeros_like(sd_p)
-            ce = ca
+            sd_c, _ = W.sd(a_i.unsqueeze(1), slot_c, normal=False)
+            sd_c, s_c, n_c = sd_c[:, 0], torch.zeros_like(r_i), None
         else:
-            ce = self.gather(c, bt + 1, idx)  # (N, M, 3)
-            sd2, n2 = W.sd(torch.cat([ca, ce], 1), slot)  # (N, 2M), (N, 2M, 3)
-            sa, se, na, ne = sd2[:, :M], sd2[:, M:], n2[:, :M], n2[:, M:]
+            sd2, n2 = W.sd(torch.stack([a_i, e_i], 1), slot_c)  # (Nc, 2), (Nc, 2, 3)
+            sa, se, na, ne = sd2[:, 0], sd2[:, 1], n2[:, 0], n2[:, 1]
             # sd is convex along the sweep: the end points decide unless it dips in between
             # (slope < 0 at a and > 0 at e); the tangents at both ends bound that dip below
-            dseg = ce - ca  # (N, M, 3)
+            dseg = e_i - a_i  # (Nc, 3)
             ga, ge = (na * dseg).sum(-1), (ne * dseg).sum(-1)  # slopes d sd / d s at s = 0, 1
             dip = (ga < 0) & (ge > 0)
             s_x = ((sa - se + ge) / (ge - ga).clamp_min(1e-12)).clamp(0, 1)
-            near = valid & dip & (sa + ga * s_x - r < d_max)
+            near = dip & (sa + ga * s_x - r_i < d_max)
             later = se < sa
-            sd_p = torch.minimum(sa, se)
-            s = later.to(sa.dtype)
-            nrm = torch.where(later.unsqueeze(-1), ne, na)
-            i = near.reshape(-1).nonzero().squeeze(1)
-            if i.shape[0] > 0:
-                slot_i = slot.unsqueeze(1).expand(N, M).reshape(-1).index_select(0, i)
-                sd_i, s_i, n_i = W.segment_sd(ca.reshape(-1, 3).index_select(0, i),
-                                              ce.reshape(-1, 3).index_select(0, i), slot_i, self.iterations,
-                                              self.exact_sweep)
-                sd_p = sd_p.reshape(-1).index_copy(0, i, sd_i).reshape(N, M)
-                s = s.reshape(-1).index_copy(0, i, s_i).reshape(N, M)
-                nrm = nrm.reshape(-1, 3).index_copy(0, i, n_i).reshape(N, M, 3)
-        sd = (sd_p - r).masked_fill(~valid, float("inf"))  # (N, M)
+            sd_c = torch.minimum(sa, se)
+            s_c = later.to(sa.dtype)
+            n_c = torch.where(later.unsqueeze(-1), ne, na)
+            j = near.nonzero().squeeze(1)
+            if j.shape[0] > 0:
+                sd_j, s_j, n_j = W.segment_sd(a_i.index_select(0, j), e_i.index_select(0, j),
+                                              slot_c.index_select(0, j), self.iterations, self.exact_sweep)
+                sd_c, s_c, n_c = sd_c.index_copy(0, j, sd_j), s_c.index_copy(0, j, s_j), n_c.index_copy(0, j, n_j)
+        sd = r.new_full((N * M,), float("inf")).index_copy(0, i, sd_c - r_i).reshape(N, M)  # (N, M)
         best, m = sd.min(1)  # (N,)
         row = (best < d_max).nonzero().squeeze(1)  # (R,)
         if row.shape[0] == 0:
             return None
+        pos = torch.full((N * M,), -1, dtype=torch.long, device=i.device).index_copy(
+            0, i, torch.arange(i.shape[0], device=i.device))  # (N*M,) measured sphere -> its index in i
         b, t, l, k, bt, m, best = (x.index_select(0, row) for x in (b, t, l, k, bt, m, best))
+        jw = pos.index_select(0, row * M + m)  # (R,) the winners (always measured: see above)
+        s = s_c.index_select(0, jw)  # (R,)
+        a0, e0 = a_i.index_select(0, jw), e_i.index_select(0, jw)  # (R, 3) the sphere's centre at t and t + 1
+        nrm = W.sd(a0.unsqueeze(1), slot.index_select(0, row), normal=True)[1][:, 0] if n_c is None \
+            else n_c.index_select(0, jw)
         sph = idx[row, m]  # (R,) sphere index
-        a0, e0 = ca[row, m], ce[row, m]  # (R, 3) the sphere's centre at t and t + 1
-        s = s[row, m]  # (R,)
-        nrm = W.sd(a0.unsqueeze(1), slot.index_select(0, row), normal=True)[1][:, 0] if nrm is None else nrm[row, m]
         ctr = a0 + s[:, None] * (e0 - a0)  # (R, 3) swept centre at s
         rad = self.sphere_radius[sph]
         link = self.link_ids[l]
