@@ -10,19 +10,23 @@ initialization, so many pairs are near or in contact); rows for every pair withi
 - ``continuous``: ``rows(traj, continuous=True)`` (swept spheres, segments t -> t + 1);
 - ``planner``: what ``Collision.linearize`` asks with the Planner defaults: continuous rows
   of the trajectory cut into 4 substeps per segment (``(T - 1) * 4 + 1`` waypoints) plus the
-  discrete rows of its two end poses.
+  discrete rows of its two end poses (one linearization);
+- ``obstacles`` / ``self``: the ``planner`` calls with only the obstacle rows (no self pairs) /
+  only the self pairs (an empty world): the two shares of a linearization.
 
-The baseline is the sphere backend as it was before the vectorization (files
+The baseline is the sphere backend of another commit (files
 ``torchtraj/collision/{shapes,sphere_self,spheres}.py`` of ``--baseline``, read with
-``git show`` and loaded as private modules; the rest of the package is this tree's). For every
+``git show`` and loaded as private modules; the rest of the package is this tree's): by
+default the backend before the sphere-level culls (``BASELINE``); ``--baseline 27cc31f``
+gives the one before the first vectorization. For every
 case both run on the same inputs, interleaved repeat by repeat; the table gives the median
 wall time of each, the ratio, the number of torch operations one call dispatches (counted
 with a ``TorchDispatchMode``), and the largest difference of the outputs (rows sorted; sd,
 normals, points, alpha, Jacobians) or the number of rows that differ.
 
 Usage: python -m benchmarks.collision [--quick] [--repeats 5] [--threads 1 2]
-       [--dtypes float32 float64] [--batches 1 10 64] [--waypoints 12 24]
-       [--modes discrete continuous planner] [--baseline REF] [--out FILE]
+       [--dtypes float32 float64] [--batches 1 10 100] [--waypoints 12 24]
+       [--modes discrete continuous planner obstacles self] [--baseline REF] [--out FILE]
 """
 from __future__ import annotations
 
@@ -39,12 +43,13 @@ import types
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from torchtraj.collision import make_collision_model
+from torchtraj.collision import World, make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
 
-# the last commit before the vectorized backend (issue 11)
-BASELINE = "27cc31fa68e8bb5c9fa40a5b4912a82f832fbea0"
+# the backend before the sphere-level culls (tangent-plane bound, sum3; issue 11, second pass);
+# 27cc31fa68e8bb5c9fa40a5b4912a82f832fbea0 is the one before the first vectorization
+BASELINE = "e9120a4dac9fd4bdf00a9a1ca2cad2d0cca47803"
 _FILES = ("shapes", "sphere_self", "spheres")
 
 
@@ -101,7 +106,11 @@ def _call(model, mode: str, traj, world, d_max: float):
         return [model.rows(traj, world, d_max)]
     if mode == "continuous":
         return [model.rows(traj, world, d_max, continuous=True)]
-    return [model.rows(_fine(traj), world, d_max, continuous=True), model.rows(traj[:, [0, -1]], world, d_max)]
+    sc = mode != "obstacles"
+    if mode == "self":
+        world = World.empty(traj.shape[0], dtype=traj.dtype, device=traj.device)
+    return [model.rows(_fine(traj), world, d_max, continuous=True, self_collision=sc),
+            model.rows(traj[:, [0, -1]], world, d_max, self_collision=sc)]
 
 
 def _compare(a, b) -> str:
@@ -135,12 +144,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="B = 1 and 10, T = 12, float32, 1 thread, 3 repeats")
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--threads", type=int, nargs="+", default=[1])
     ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 10, 64])
-    ap.add_argument("--waypoints", type=int, nargs="+", default=[12, 24])
-    ap.add_argument("--modes", nargs="+", default=["discrete", "continuous", "planner"],
-                    choices=["discrete", "continuous", "planner"])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 10, 100])
+    ap.add_argument("--waypoints", type=int, nargs="+", default=[12])
+    ap.add_argument("--modes", nargs="+", default=["discrete", "continuous", "planner", "obstacles", "self"],
+                    choices=["discrete", "continuous", "planner", "obstacles", "self"])
     ap.add_argument("--d-max", type=float, default=0.05)
     ap.add_argument("--baseline", default=BASELINE, help="git ref of the baseline backend files")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "collision.json"))

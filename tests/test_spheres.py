@@ -20,6 +20,7 @@ from torchtraj.collision.shapes import (
     sd_segment,
     sd_sphere,
     segment_closest_to_origin,
+    sum3,
 )
 from torchtraj.collision.sphere_self import self_pair_floor
 from torchtraj.collision.sphere_fit import fit_hull_spheres, fit_link_spheres
@@ -414,6 +415,15 @@ def test_dyadic_search_reproduces_sequential_bisection(count):
     assert torch.equal(s, _sequential_segment(a, b, kind, size, planes, 14))
 
 
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("rows", [10, 5000, 100_000])  # below and above the size where sum3 adds components
+def test_sum3_equals_sum_bitwise(dtype, rows):
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(rows, 2, 3, generator=g, dtype=dtype) * torch.logspace(-8, 8, 3, dtype=dtype)
+    assert torch.equal(sum3(x), x.sum(-1))
+    assert torch.equal(sum3(x.transpose(0, 1)), x.transpose(0, 1).sum(-1))  # strided too
+
+
 @pytest.mark.parametrize("swept", [False, True])
 def test_tangent_bound_never_exceeds_the_distance_it_bounds(swept):
     """`tangent_bound` (the sphere-level cull of obstacle rows) is a lower bound of the point sd,
@@ -439,9 +449,10 @@ def test_tangent_bound_never_exceeds_the_distance_it_bounds(swept):
 
 @pytest.mark.parametrize("continuous", [False, True])
 def test_sphere_cull_gives_the_rows_of_measuring_every_sphere(robot64, mixed_world, continuous):
-    """The fused path (spheres culled by `tangent_bound`) equals the reference path that measures
-    every sphere of every candidate link (cull margin infinite), on straight lines and random
-    configurations of the MBM scenes plus one scene of every kind."""
+    """The fused path (obstacle spheres culled by `tangent_bound`, self sphere pairs by the
+    separating-axis bound of `self_collision_rows`) equals the reference path that measures every
+    sphere of every candidate (cull margin infinite), on straight lines and random configurations
+    of the MBM scenes plus one scene of every kind, self pairs included."""
     world, start, goal = mixed_world
     fused = make_collision_model(robot64, "spheres")
     full = make_collision_model(robot64, "spheres")
@@ -450,9 +461,9 @@ def test_sphere_cull_gives_the_rows_of_measuring_every_sphere(robot64, mixed_wor
     traj = torch.cat([_straight(start, goal, 9), robot64.random_configurations(
         world.batch_size * 6, generator=g).reshape(world.batch_size, 6, 7)], 1)
     for d_max in (0.0, 0.05, 0.2):
-        a = fused.rows(traj, world, d_max, continuous=continuous, self_collision=False).sort()
-        b = full.rows(traj, world, d_max, continuous=continuous, self_collision=False).sort()
-        assert a.num_rows == b.num_rows > 20
+        a = fused.rows(traj, world, d_max, continuous=continuous).sort()
+        b = full.rows(traj, world, d_max, continuous=continuous).sort()
+        assert a.num_rows == b.num_rows > 20 and bool((a.other < 0).any()) and bool((a.other >= 0).any())
         for f in ("batch", "time", "link", "other"):
             assert torch.equal(getattr(a, f), getattr(b, f)), f
         for f in ("sd", "normal", "point_robot", "point_other", "alpha", "jac"):

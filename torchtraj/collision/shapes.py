@@ -45,15 +45,32 @@ __all__ = [
     "hull_planes",
     "segment_closest_to_origin",
     "closest_point_triangle",
+    "sum3",
 ]
 
 _BOX, _SPHERE, _CYLINDER, _CAPSULE, _MESH = 0, 1, 2, 3, 4
 _SEARCH_POINTS = 1 << 12  # points tested per round of `_dyadic_search` (see there)
 
 
+_SUM3_MIN = 1 << 12  # from this many sums on, `sum3` adds the components (below, one sum op dispatches faster)
+
+
+def sum3(x: Tensor) -> Tensor:
+    """``x.sum(-1)`` over a last axis of length 3, with the same values.
+
+    Torch's reduction over a short last axis runs a slow strided kernel (3-4x the time of the
+    three-operand sum on 3e5 rows, measured float32 and float64), while ``x0 + x1 + x2`` is two
+    vectorized adds; both add in the same order ``(x0 + x1) + x2``, so the values are bitwise
+    equal (tests/test_spheres.py checks it), and so are all derivatives.
+    """
+    if x.shape[-1] != 3 or x.numel() < 3 * _SUM3_MIN:
+        return x.sum(-1)
+    return x[..., 0] + x[..., 1] + x[..., 2]
+
+
 def _norm(v: Tensor, tiny: float = 1e-30) -> Tensor:
     """Euclidean norm over the last axis with a gradient that stays finite at 0."""
-    return torch.sqrt((v * v).sum(-1).clamp_min(tiny))  # (...)
+    return torch.sqrt(sum3(v * v).clamp_min(tiny))  # (...)
 
 
 def _sign(x: Tensor) -> Tensor:
@@ -151,7 +168,7 @@ def sd_convex(p: Tensor, planes: Tensor, scale: Tensor | None = None) -> tuple[T
         length = torch.sqrt((m * m).sum(-1).clamp_min(1e-30))  # (..., F)
         n = m / length.unsqueeze(-1)
         d = d / length
-    val = (n * p.unsqueeze(-2)).sum(-1) - d  # (..., F)
+    val = sum3(n * p.unsqueeze(-2)) - d  # (..., F)
     sd, i = val.max(-1)  # (...)
     normal = torch.gather(n.expand(val.shape + (3,)), -2, i[..., None, None].expand(i.shape + (1, 3))).squeeze(-2)
     return sd, normal
@@ -345,7 +362,7 @@ def sd_segment_params(a: Tensor, b: Tensor, half: Tensor, rad: Tensor, cyl: Tens
             pts = ex(a) + mid.unsqueeze(-1) * ex(d)  # (N, G, 3)
             _, n = sd_params(pts, ex(half), ex(rad), ex(cyl), None if planes is None else ex(planes),
                              None if mesh is None else ex(mesh), cylinders=cylinders)
-            return (n * ex(d)).sum(-1) > 0
+            return sum3(n * ex(d)) > 0
 
         s = _dyadic_search(up_at, a, d, iterations)  # (N,)
         # the end points may be better than the interior estimate (flat or monotone cases)
@@ -383,7 +400,7 @@ def _exact_closest(a: Tensor, b: Tensor, s: Tensor, half, rad, cyl, planes, mesh
         with torch.enable_grad():
             s_ = s_.detach().requires_grad_(True) if not keep_graph else s_
             _, n = sd_params(a_ + s_.unsqueeze(-1) * d_, *shape, cylinders=cylinders)
-            g = (n * d_).sum(-1)
+            g = sum3(n * d_)
             if keep_graph:
                 return g, None
             h = torch.autograd.grad(g.sum(), s_, allow_unused=True)[0]
@@ -456,9 +473,9 @@ def segment_closest_to_origin(d0: Tensor, d1: Tensor) -> Tensor:
     centers moves on a segment, so this gives the exact time of closest approach.
     """
     e = d1 - d0  # (..., 3)
-    ee = (e * e).sum(-1)
+    ee = sum3(e * e)
     moving = ee > 1e-20  # no relative motion: s = 0, with a finite (zero) derivative
-    s = -(d0 * e).sum(-1) / torch.where(moving, ee, torch.ones_like(ee))
+    s = -sum3(d0 * e) / torch.where(moving, ee, torch.ones_like(ee))
     return torch.where(moving, s, torch.zeros_like(s)).clamp(0, 1)  # (...)
 
 

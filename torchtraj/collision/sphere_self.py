@@ -18,7 +18,7 @@ import math
 import torch
 
 from torchtraj.collision.base import CollisionRows
-from torchtraj.collision.shapes import segment_closest_to_origin
+from torchtraj.collision.shapes import segment_closest_to_origin, sum3
 
 __all__ = ["self_collision_rows", "self_pair_floor"]
 
@@ -80,7 +80,25 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
         g = torch.minimum(g[:, 0], g[:, 1]) - (mv_s + mv_b) / 2  # (N, 2, M)
     else:
         g = g[:, 0]
-    keep = model.pad_valid[own] & (g < d_max)  # (N, 2, M)
+    valid = model.pad_valid[own]  # (N, 2, M)
+    keep = valid & (g < d_max)  # (N, 2, M)
+    # A separating-axis bound, per sphere: for any |u| <= 1, |c_j - c_i| >= u . (c_j - c_i), so a
+    # sphere pair's sd >= beta_j - alpha_i with alpha_i = u . c_i + r_i (link a's reach along u)
+    # and beta_j = u . c_j - r_j (link b's near side). Along a sweep both are linear in s (centres
+    # move linearly), so the pair's swept sd >= min over the two ends of beta_j - alpha_i. With u
+    # from a's ball to b's, a sphere of a can be near some sphere of b only if at some end
+    # alpha_i > min_j beta_j - d_max, one of b only if beta_j < max_i alpha_i + d_max: only the
+    # spheres on the facing sides are paired. Conservative (a margin above round-off): the pairs
+    # dropped can neither make a row nor beat one that does, and the others keep their order.
+    u = bo[:, 0, 0, 0] - bo[:, 0, 1, 0]  # (N, 3) from a's ball centre to b's, at t
+    u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    proj = sum3(cs * u[:, None, None, None])  # (N, E, 2, M)
+    alpha = (proj[:, :, 0] + rs[:, None, 0]).masked_fill(~valid[:, None, 0], float("-inf"))  # (N, E, M)
+    beta = (proj[:, :, 1] - rs[:, None, 1]).masked_fill(~valid[:, None, 1], float("inf"))  # (N, E, M)
+    lim = d_max + model._CULL_MARGIN
+    facing_a = (alpha > beta.amin(-1, keepdim=True) - lim).any(1)  # (N, M)
+    facing_b = (beta < alpha.amax(-1, keepdim=True) + lim).any(1)  # (N, M)
+    keep = keep & torch.stack([facing_a, facing_b], 1)
     pq = (keep[:, 0].unsqueeze(2) & keep[:, 1].unsqueeze(1)).nonzero()  # (Q, 3): candidate, ma, mb
     if pq.shape[0] == 0:
         return None
@@ -88,13 +106,17 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
     sa, sb = ii[ni, 0, ma], ii[ni, 1, mb]  # (Q,) sphere indices
     S = c.shape[1]
     cf = c.reshape(-1, 3)
-    btq = bt.index_select(0, ni)
-    a0, b0 = cf.index_select(0, btq * S + sa), cf.index_select(0, btq * S + sb)  # (Q, 3)
+    base = bt.index_select(0, ni) * S  # (Q,) first sphere of the pair's configuration
+    ia, ib = base + sa, base + sb
+    if continuous:  # all four centres in one gather: a and b at t, then at t + 1
+        a0, b0, a1, b1 = cf.index_select(0, torch.cat([ia, ib, ia + S, ib + S])).chunk(4)  # (Q, 3) each
+    else:
+        a0, b0 = cf.index_select(0, torch.cat([ia, ib])).chunk(2)  # (Q, 3) each
     d0 = a0 - b0
     if continuous:
-        a1, b1 = cf.index_select(0, (btq + 1) * S + sa), cf.index_select(0, (btq + 1) * S + sb)
-        s = segment_closest_to_origin(d0, a1 - b1)  # (Q,)
-        d = d0 + s[:, None] * ((a1 - b1) - d0)
+        d1 = a1 - b1
+        s = segment_closest_to_origin(d0, d1)  # (Q,)
+        d = d0 + s[:, None] * (d1 - d0)
     else:
         s = torch.zeros_like(d0[:, 0])
         d = d0

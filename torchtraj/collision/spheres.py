@@ -39,6 +39,7 @@ from torchtraj.collision.shapes import (
     sd_params,
     sd_segment_params,
     segment_closest_to_origin,
+    sum3,
 )
 from torchtraj.collision.sphere_fit import SphereFit, fit_link_spheres
 from torchtraj.collision.sphere_self import self_collision_rows, self_pair_floor
@@ -164,7 +165,7 @@ def tangent_bound(sd_b: Tensor, n_b: Tensor, pb: Tensor, a: Tensor, e: Tensor | 
     where the two lines cross. Cost: one small product, no distance evaluation.
     """
     pts = a.unsqueeze(1) if e is None else torch.stack([a, e], 1)  # (N, E, M, 3)
-    h = torch.einsum("nkd,nemd->nkem", n_b, pts) + (sd_b - (n_b * pb).sum(-1))[..., None, None]  # (N, E, E, M)
+    h = torch.einsum("nkd,nemd->nkem", n_b, pts) + (sd_b - sum3(n_b * pb))[..., None, None]  # (N, E, E, M)
     if e is None:
         return h[:, 0, 0]
     u0, u1, v0, v1 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 0], h[:, 1, 1]  # (N, M): h_0, h_1 at a and e
@@ -283,7 +284,7 @@ class SphereCollisionModel(CollisionModel):
         lever = point.unsqueeze(1) - o  # (R, n, 3)
         col = torch.where(r.revolute[:, None], torch.linalg.cross(z, lever, dim=-1), z)  # (R, n, 3)
         col = col * r.moved_by.index_select(0, link).unsqueeze(-1).to(col.dtype)
-        return (col * normal.unsqueeze(1)).sum(-1)  # (R, n)
+        return sum3(col * normal.unsqueeze(1))  # (R, n)
 
     @staticmethod
     def gather(c: Tensor, bt: Tensor, idx: Tensor) -> Tensor:
@@ -390,7 +391,7 @@ class SphereCollisionModel(CollisionModel):
             # sd is convex along the sweep: the end points decide unless it dips in between
             # (slope < 0 at a and > 0 at e); the tangents at both ends bound that dip below
             dseg = e_i - a_i  # (Nc, 3)
-            ga, ge = (na * dseg).sum(-1), (ne * dseg).sum(-1)  # slopes d sd / d s at s = 0, 1
+            ga, ge = sum3(na * dseg), sum3(ne * dseg)  # slopes d sd / d s at s = 0, 1
             dip = (ga < 0) & (ge > 0)
             s_x = ((sa - se + ge) / (ge - ga).clamp_min(1e-12)).clamp(0, 1)
             near = dip & (sa + ga * s_x - r_i < d_max)
@@ -486,7 +487,7 @@ class SphereCollisionModel(CollisionModel):
                 # the Hessian), else detached (the envelope theorem: the same first derivative)
                 s = segment_closest_to_origin(d0, d1) if self.exact_sweep else segment_closest_to_origin(d0.detach(), d1.detach())
                 d0 = d0 + s[..., None] * (d1 - d0)
-            sd = torch.sqrt((d0 * d0).sum(-1).clamp_min(1e-30)) - self.sphere_radius[ia][:, :, None] \
+            sd = torch.sqrt(sum3(d0 * d0).clamp_min(1e-30)) - self.sphere_radius[ia][:, :, None] \
                 - self.sphere_radius[ib][:, None]
             sd = sd.masked_fill(~(self.pad_valid[la][:, :, None] & self.pad_valid[lb][:, None]), float("inf"))
             out = out.index_put((i,), sd.flatten(1).min(1).values)
