@@ -3,8 +3,9 @@
 Notation: B problems, T waypoints, Lc collision links, M spheres per link (padded),
 P self pairs, N candidate link pairs, Q candidate sphere pairs, R rows.
 
-Two bounds drop far pairs before any sphere pair is measured: link ball against link ball,
-then each sphere against the other link's ball. For continuous rows both centres move
+Three bounds drop far pairs before any sphere pair is measured: link ball against link ball,
+then each sphere against the other link's ball, and a separating axis (the line between the
+two balls' centres: only the spheres on the facing sides of the two links are paired). For continuous rows both centres move
 linearly, so their difference moves on a segment and `segment_closest_to_origin` gives the
 exact time of closest approach ``s``; the row is split ``1 - s`` / ``s`` between t and t + 1.
 

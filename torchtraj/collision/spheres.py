@@ -11,9 +11,11 @@ Continuous rows: the sphere swept from ``c_i(q_t)`` to ``c_i(q_{t+1})`` is a cap
 closest point along it, at ``s``, splits the row as TrajOpt does, ``alpha = 1 - s`` for
 ``q_t`` and ``s`` for ``q_{t+1}``. Self pairs use the same spheres (for continuous rows, the
 exact closest approach of the two linearly moving centers). Far pairs are dropped early by
-a link-level bound (an enclosing ball per link), so the cost follows the pairs that are
-near; self pairs that no configuration within the joint limits brings near are dropped
-once per robot (`sphere_self.self_pair_floor`).
+a link-level bound (an enclosing ball per link), then spheres by a sphere-level bound that
+needs no distance evaluation (`tangent_bound`: the tangent plane of the obstacle's convex sd
+at the link ball's centre; for self pairs a separating axis, in `sphere_self`), so the cost
+follows the spheres that are near; self pairs that no configuration within the joint
+limits brings near are dropped once per robot (`sphere_self.self_pair_floor`).
 
 Cost model: eager PyTorch pays per tensor operation (a few µs of dispatch each), so one
 linearization is written as a fixed, small number of large operations whatever the batch,
