@@ -61,3 +61,87 @@ def test_a_seed_from_another_scene_is_validated_here():
     # a foreign seed that is valid here is still checked before it is returned as a success
     empty = planner(start, goal, World.empty(1, dtype=torch.float64), init=res.traj)
     assert empty.success[0] and empty.sco.checks[0] >= 1
+
+
+# ---------------------------------------------------------------------------- roadmap (lazy PRM)
+def _wall_problem(robot):
+    """A joint-1 sweep whose straight line drives the hand through a small vertical wall
+    (half extents 0.15 x 0.01 x 0.12 m) standing radially at the middle of the sweep."""
+    import math
+
+    start = torch.tensor([[0.0, 0.3, 0.0, -1.5, 0.0, 1.8, 0.785]], dtype=robot.dtype)
+    goal = start.clone()
+    goal[:, 0] = 1.2
+    mid = start.clone()
+    mid[:, 0] = 0.6
+    hand = robot.link_poses(mid)[0, robot.link_index("panda_hand"), :3, 3].tolist()
+    world = World.from_obstacles([{"kind": "box", "size": [0.15, 0.01, 0.12], "position": hand,
+                                   "quaternion": [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]}], dtype=robot.dtype)
+    return start, goal, world
+
+
+def test_roadmap_finds_a_path_around_a_wall():
+    from torchtraj.optim.roadmap import RoadmapSettings, free_states, roadmap_paths
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    model = make_collision_model(robot, "spheres")
+    problem = Problem(robot, start, goal, None, world, 12)
+    line = problem.straight_line()
+    assert not free_states(model, world, line).all() and not validate(robot, world, line).valid[0]
+    r = roadmap_paths(problem, model, seed=0)
+    assert r.found.tolist() == [True] and r.traj.shape == (1, 12, robot.n)
+    assert r.traj[:, 0].equal(start) and r.traj[:, -1].equal(goal)
+    assert (r.traj >= robot.lower - 1e-12).all() and (r.traj <= robot.upper + 1e-12).all()
+    # every waypoint is free on the sphere model at the roadmap's margins
+    cfg = RoadmapSettings()
+    assert free_states(model, world, r.traj, cfg.d_obs, cfg.d_self).all()
+    # a roadmap with one round cannot get around: the straight line is its first path, and it collides
+    one = roadmap_paths(problem, model, seed=0, settings=RoadmapSettings(rounds=1))
+    assert one.found.tolist() == [False] and torch.allclose(one.traj, line, atol=1e-12)
+
+
+def test_roadmap_paths_depend_on_the_problem_only():
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    s2, g2 = free_space_problem(robot, batch=1, seed=3)
+    model = make_collision_model(robot, "spheres")
+    cfg = RoadmapSettings(samples=64, rounds=24)
+    alone = roadmap_paths(Problem(robot, start, goal, None, world, 12), model, seed=1, settings=cfg)
+    # the same problem second in a batch, beside a problem of another scene
+    both = World.stack([World.empty(1, dtype=robot.dtype), world])
+    pair = roadmap_paths(Problem(robot, torch.cat([s2, start]), torch.cat([g2, goal]), None, both, 12), model, seed=1,
+                         settings=cfg)
+    assert pair.traj[1].equal(alone.traj[0]) and pair.found[1] == alone.found[0]
+    assert pair.checks[1] == alone.checks[0]
+    # a free-space problem: the straight line start -> goal is the first path, and it is free
+    assert pair.found[0] and torch.allclose(pair.traj[0], Problem(robot, s2, g2, None, None, 12).straight_line()[0],
+                                            atol=1e-12)
+    other = roadmap_paths(Problem(robot, start, goal, None, world, 12), model, seed=2, settings=cfg)
+    assert not other.traj.equal(alone.traj) or not alone.found[0]  # another seed: other samples
+
+
+def test_the_planners_roadmap_seed_is_validated_on_the_scene():
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+    from torchtraj.planner import ROADMAP_SEED
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    planner = Planner(robot, n_steps=12, backward="none", n_starts=ROADMAP_SEED + 1, max_starts=ROADMAP_SEED + 1)
+    problem = Problem(robot, start, goal, None, world, 12)
+    seed = planner._seed_paths(problem, [ROADMAP_SEED], planner.collision)
+    r = roadmap_paths(problem, planner.collision.model, seed=planner.seed, salt=ROADMAP_SEED,
+                      settings=RoadmapSettings(d_self=planner.collision.d_self))
+    assert r.found[0] and seed.equal(r.traj)
+    res = planner(start, goal, world)
+    again = validate(robot, world, res.traj)
+    assert res.success.equal(again.valid) and res.validation.valid.equal(again.valid) and res.success[0]
+    # a roadmap path of another scene (here: free space, the straight line) given as the first start
+    # is run and judged on this scene, never taken as it is
+    free = roadmap_paths(Problem(robot, start, goal, None, World.empty(1, dtype=robot.dtype), 12),
+                         planner.collision.model)
+    assert free.found[0] and not validate(robot, world, free.traj).valid[0]
+    res2 = Planner(robot, n_steps=12, backward="none", n_starts=1, max_starts=1)(start, goal, world, init=free.traj)
+    assert res2.success.equal(validate(robot, world, res2.traj).valid) and not res2.traj.equal(free.traj)

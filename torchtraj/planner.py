@@ -25,6 +25,7 @@ from torchtraj.kinematics.robot import Robot
 from torchtraj.optim.ik import solve_ik
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
+from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
 from torchtraj.optim.seeds import via_point_seeds
 from torchtraj.optim.terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
 
@@ -41,6 +42,9 @@ POLISH_ITERS = 10
 # adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
+# which seed of a racing problem is the roadmap's path (`torchtraj.optim.roadmap`): the first
+# refill, i.e. once both first starts (straight line, best via point) stopped without a valid point
+ROADMAP_SEED = 2
 
 
 def _finite(name: str, value) -> float:
@@ -390,14 +394,31 @@ class Planner(nn.Module):
         rest = self._seed_paths(problem.select(rep), list(range(1, K)) * B, coll)
         return torch.cat([first, rest.reshape(B, K - 1, *rest.shape[1:])], 1)
 
-    def _seed_paths(self, problem: Problem, which: list, coll) -> Tensor:
-        """(P, T, n): via-point seed number ``which[i]`` of problem i (drawn with salt ``which[i]``,
-        so the j-th seed of a problem depends on the problem and j only)."""
+    def _seed_paths(self, problem: Problem, which: list, coll, timings: dict | None = None) -> Tensor:
+        """(P, T, n): seed number ``which[i]`` of problem i, a function of the problem and j only:
+        seed `ROADMAP_SEED` is the lazy-PRM path on the sphere model (`torchtraj.optim.roadmap`,
+        drawn with salt j) where one is found, every other one (and a roadmap seed without a path)
+        the via-point seed drawn with salt j."""
         model = coll.model if coll is not None and problem.world is not None else None
         d_safe = coll.d_safe if coll is not None else 0.0
         out = [None] * problem.batch_size
+        road = [i for i, w in enumerate(which) if w == ROADMAP_SEED]
+        if road and model is not None and problem.goal is not None:
+            t0 = time.perf_counter()
+            sel = torch.tensor(road, device=problem.start.device)
+            r = roadmap_paths(problem.select(sel), model, seed=self.seed, salt=ROADMAP_SEED,
+                              settings=RoadmapSettings(d_self=coll.d_self))
+            for k, i in enumerate(road):
+                if bool(r.found[k]):
+                    out[i] = r.traj[k]
+            if timings is not None:
+                timings["roadmap"] = timings.get("roadmap", 0.0) + time.perf_counter() - t0
+                timings["roadmap_found"] = timings.get("roadmap_found", 0) + int(r.found.sum())
+                timings["roadmap_calls"] = timings.get("roadmap_calls", 0) + len(road)
         for j in sorted(set(which)):
-            idx = [i for i, w in enumerate(which) if w == j]
+            idx = [i for i, w in enumerate(which) if w == j and out[i] is None]
+            if not idx:
+                continue
             sel = torch.tensor(idx, device=problem.start.device)
             paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe)[:, 0]
             for k, i in enumerate(idx):
@@ -546,7 +567,7 @@ class Planner(nn.Module):
                 seed_of[i] = used[i // K] - 1
                 attempt[i] += 1
             idx = torch.tensor(give, device=dev)
-            trajs = self._seed_paths(big_seed.select(idx), [seed_of[i] for i in give], coll)
+            trajs = self._seed_paths(big_seed.select(idx), [seed_of[i] for i in give], coll, timings)
             timings["seeds"] += time.perf_counter() - t0
             return {i: trajs[j] for j, i in enumerate(give)}
 
