@@ -6,7 +6,8 @@ On the bundled development split (7 families x 50 problems; `torchtraj/data/mbm_
   counted and reported, and left out of the success rates (never dropped silently);
 - torchtraj with the `Planner(robot)` defaults (options override them), batched (one family =
   one batch, one `Planner` call) and solo (B = 1), each claimed success re-checked here by the
-  exact validator and the goal test (a claim that fails is counted as "refuted");
+  exact validator and the goal test (a claim that fails is counted as "refuted"); the roadmap
+  seed's use (problems that reached it, paths found, successes from it, its inclusive time);
 - a per-component time table (kinematics, collision, QP build, QP solve, validation, seeds,
   Python), measured by wrapping the functions that do each job (exclusive times);
 - OMPL RRTConnect (PyPI `ompl`) with the exact validator as its state checker, same time budget;
@@ -19,6 +20,8 @@ percentile wall time per problem, median joint-space path length of the successe
     python -m benchmarks.mbm --quick                       # 5 per family, while developing
     python -m benchmarks.mbm --per-family 50 --solo-per-family 3   # all 350
     python -m benchmarks.mbm --baselines ompl tesseract     # with the optional baselines
+    python -m benchmarks.mbm --without-roadmap              # also the defaults without the roadmap seed,
+                                                            # family by family in the same run
 
 Writes benchmarks/results/mbm.json and mbm.png, and prints a markdown table.
 """
@@ -34,6 +37,7 @@ import torch
 from tqdm import tqdm
 
 import torchtraj
+import torchtraj.planner as plan_mod
 from torchtraj.collision.validate import StateValidator, validate
 from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
 
@@ -112,7 +116,31 @@ def _instrument(planner) -> _Components:
     comp.wrap(plan, "validate_states", "validation")
     comp.wrap(seeds, "via_point_seeds", "seeds")
     comp.wrap(plan, "via_point_seeds", "seeds")
+    comp.wrap(plan, "roadmap_paths", "roadmap")  # exclusive: its collision checks count as collision
     return comp
+
+
+class _RoadmapCount:
+    """Counts the roadmap's calls and found paths (wraps `torchtraj.planner.roadmap_paths`)."""
+
+    def __init__(self):
+        import torchtraj.planner as plan
+
+        self.calls = self.found = 0
+        fn = plan.roadmap_paths
+
+        def counted(*args, **kwargs):
+            r = fn(*args, **kwargs)
+            self.calls += int(r.found.numel())
+            self.found += int(r.found.sum())
+            return r
+
+        plan.roadmap_paths = counted
+
+    def take(self) -> dict:
+        out = {"problems": self.calls, "found": self.found}
+        self.calls = self.found = 0
+        return out
 
 
 def _planner_kwargs(args) -> dict:
@@ -236,6 +264,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--baselines", nargs="*", default=[], choices=["ompl", "tesseract"])
     ap.add_argument("--reference", action="store_true",
                     help="also run TrajOpt's plain loop (1 start, to convergence, no abandonment), batched")
+    ap.add_argument("--without-roadmap", action="store_true",
+                    help="also run the same defaults without the roadmap seed (the search before it), batched")
     ap.add_argument("--budget", type=float, default=10.0, help="time budget per problem of the baselines (s)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "mbm"))
     args = ap.parse_args(argv)
@@ -249,9 +279,27 @@ def main(argv=None) -> dict:
     results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
                           "sco": repr(planner.settings)}
     comp = _instrument(planner)
+    count = _RoadmapCount()
     name = f"torchtraj Planner({args.robot}) T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"
-    batched = run_torchtraj(robot, problems, args, solo=False, planner=planner, comp=comp)
+    old_planner = torchtraj.Planner(robot, **_planner_kwargs(args)) if args.without_roadmap else None
+    batched, old = [], []
+    for f in args.families:
+        fam = [p for p in problems if p.family == f]
+        batched += run_torchtraj(robot, fam, args, solo=False, planner=planner, comp=comp)
+        if old_planner is not None:
+            # the same defaults on the same family right after (the machine's load drifts), with
+            # the roadmap seed switched off: that seed index gets a via-point seed, as before it
+            keep, plan_mod.ROADMAP_SEED = plan_mod.ROADMAP_SEED, -1
+            try:
+                old += run_torchtraj(robot, fam, args, solo=False, planner=old_planner)
+            finally:
+                plan_mod.ROADMAP_SEED = keep
     results["planners"][name + ", batched"] = batched
+    results["roadmap"] = dict(count.take(), seed_index=plan_mod.ROADMAP_SEED,
+                              inclusive_s_per_problem=float(np.mean([r["breakdown_s"].get("roadmap", 0.0) for r in batched])),
+                              successes_from_it=sum(1 for r in batched if r["success"] and r["start_index"] == plan_mod.ROADMAP_SEED))
+    if old_planner is not None:
+        results["planners"][name + ", batched, without roadmap"] = old
     solo_set = [p for f in args.families for p in [q for q in problems if q.family == f][: args.solo_per_family]]
     if solo_set:
         results["planners"][name + ", solo"] = run_torchtraj(robot, solo_set, args, solo=True, planner=planner)
@@ -292,10 +340,14 @@ def main(argv=None) -> dict:
                          f"| {s['p95_time_s']:.3f} | {s['median_path_length']:.2f} |")
     lines += ["", "| component (batched) | ms per problem |", "|---|---|"]
     comps = results["components_ms_per_problem"]
-    for k in ("kinematics", "collision", "qp_build", "qp_solve", "validation", "seeds", "python"):
+    for k in ("kinematics", "collision", "qp_build", "qp_solve", "validation", "seeds", "roadmap", "python"):
         if k in comps:
             lines.append(f"| {k} | {comps[k]:.1f} |")
     lines.append(f"| total | {sum(comps.values()):.1f} |")
+    rm = results["roadmap"]
+    lines.append(f"\nroadmap seed (seed {rm['seed_index']}): {rm['found']} paths found for {rm['problems']} problems that "
+                 f"reached it, {rm['successes_from_it']} successes from it, {1000 * rm['inclusive_s_per_problem']:.1f} ms "
+                 f"per problem (its collision checks included)")
     lines.append(f"\nload average before {results['machine_before']['load_average']}, "
                  f"after {results['machine_after']['load_average']} ({results['machine_before']['cpus']} cores)")
     print("\n".join(lines))

@@ -14,10 +14,13 @@ RRT check collisions only where a candidate path needs them, which is what makes
 2. graph: the k nearest free nodes of each node (``torch.cdist``, joint-space Euclidean length as
    edge weight), the edge start -> goal always included; edges are *not* checked yet.
 3. lazy search, `rounds` times: the shortest path of each problem (one `scipy.sparse.csgraph`
-   Dijkstra on the block-diagonal graph of all problems: blocks never connect, so each problem's
-   path is its own), then its unchecked edges, all problems at once, in one batched state check
-   of points at most `step` rad apart; a colliding edge is removed, and a path whose edges are
-   all free is the answer.
+   Dijkstra from all starts and goals on the block-diagonal graph of all problems: blocks never
+   connect, so each problem's paths are its own) and the shortest paths through the
+   ``paths_per_round - 1`` nodes off it with the least length start -> node -> goal; their
+   unchecked edges, all problems at once, in one batched state check of points at most `step`
+   rad apart; a colliding edge is removed, and a shortest path whose edges are all free is the
+   answer. (With one path per round, as the textbook lazy PRM, 6 of 10 table_under_pick problems
+   found a path within 64 rounds; with 8 per round, 10 of 10 within 24.)
 4. shortcut: a few rounds in which each problem tries chords between random pairs of points of
    its path (one batched check), keeping the free chord that saves the most length.
 5. resample to T waypoints at equal arc length.
@@ -63,6 +66,10 @@ class RoadmapSettings:
             configurations of an edge. 0.05 rad moves a point 0.5 m from the axis by 2.5 cm.
         local_std: standard deviation of the samples around the straight line, as a fraction
             of each joint's range.
+        end_std: standard deviation of the samples around start and goal, as a fraction of each
+            joint's range.
+        paths_per_round: candidate paths checked per problem in each round (the shortest, and
+            the shortest through each of the nearest nodes off it).
         shortcut_rounds, shortcut_tries: chords tried per problem in each of the rounds.
         d_obs, d_self: a configuration collides when an obstacle pair is below d_obs or a self
             pair below d_self (m) on the sphere model.
@@ -70,17 +77,18 @@ class RoadmapSettings:
 
     samples: int = 256
     k: int = 10
-    rounds: int = 64
+    rounds: int = 32
     step: float = 0.05
     local_std: float = 0.25
     end_std: float = 0.05
+    paths_per_round: int = 8
     shortcut_rounds: int = 4
     shortcut_tries: int = 6
     d_obs: float = -0.01
     d_self: float = -0.02
 
     def __post_init__(self) -> None:
-        for name in ("samples", "k", "rounds"):
+        for name in ("samples", "k", "rounds", "paths_per_round"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
@@ -237,14 +245,14 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         side = (np.arange(n_end) % 2)[:, None]
         end = np.where(side, g0[b], s0[b]) + cfg.end_std * span * g.standard_normal((n_end, n))
         draws.append(np.clip(np.concatenate([uni, loc, end]), lo_b, lo_b + span))
-    nodes = torch.cat([start[:, None], goal[:, None], torch.as_tensor(np.stack(draws)).to(start)], 1)  # (B, V, n)
-    V = N + 2
+    nodes = torch.cat([start[:, None], goal[:, None], torch.as_tensor(np.stack(draws)).to(start)], 1)  # (B, 2+N, n)
     checks = torch.full((B,), N, dtype=torch.long)
     check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
     with torch.no_grad():
         own = torch.arange(B, device=dev).repeat_interleave(N)
         node_ok = check(nodes[:, 2:].reshape(B * N, n), own).reshape(B, N)  # (B, N)
-        node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), node_ok], 1)  # (B, V)
+        node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), node_ok], 1)  # (B, 2+N)
+        V = nodes.shape[1]
         dist = torch.cdist(nodes, nodes)  # (B, V, V)
         masked = dist.masked_fill(~(node_ok[:, :, None] & node_ok[:, None, :]), float("inf"))
         masked.diagonal(dim1=1, dim2=2).fill_(float("inf"))
@@ -278,21 +286,31 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
             w.append(np.maximum(dist_np[b][ij[:, 0], ij[:, 1]], 1e-12))
         A = len(active)
         graph = csr_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))), shape=(A * V, A * V))
-        d, pred = dijkstra(graph, directed=False, indices=np.arange(A) * V, return_predecessors=True)
+        # from every start and every goal at once: d[pos] from problem pos's start, d[A + pos] from its goal
+        src = np.concatenate([np.arange(A) * V, np.arange(A) * V + 1])
+        d, pred = dijkstra(graph, directed=False, indices=src, return_predecessors=True)
         todo, still = [], []
         for pos, b in enumerate(active):
-            if not np.isfinite(d[pos, pos * V + 1]):
+            o = pos * V
+            if not np.isfinite(d[pos, o + 1]):
                 continue  # no path left in this roadmap: not found
-            path, x = [1], pos * V + 1
-            while x != pos * V:
-                x = int(pred[pos, x])
-                path.append(x - pos * V)
-            path = path[::-1]
-            unchecked = [(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if edges[b][(min(p, q), max(p, q))] == 0]
+            path = _walk(pred[pos], o, o + 1, o)
+            unchecked = {(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if edges[b][(min(p, q), max(p, q))] == 0}
             if not unchecked:
                 found[b], paths[b] = True, path
                 continue
-            todo += [(b, e) for e in unchecked]
+            # besides the shortest path, the shortest paths through the `paths_per_round` - 1 nodes
+            # off it of least length start -> node -> goal, checked in the same batched call: the
+            # lazy search drops several candidate paths per round instead of one
+            via = d[pos, o:o + V] + d[A + pos, o:o + V]
+            via[path] = np.inf
+            for v in np.argsort(via, kind="stable")[: cfg.paths_per_round - 1]:
+                if not np.isfinite(via[v]):
+                    break
+                alt = _walk(pred[pos], o, o + v, o) + _walk(pred[A + pos], o + 1, o + v, o)[::-1][1:]
+                unchecked |= {(min(p, q), max(p, q)) for p, q in zip(alt[:-1], alt[1:])
+                              if edges[b][(min(p, q), max(p, q))] == 0}
+            todo += [(b, e) for e in sorted(unchecked)]
             still.append(b)
         if todo and rnd < cfg.rounds:
             owner = torch.tensor([b for b, _ in todo], device=dev)
@@ -316,6 +334,16 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     traj = torch.as_tensor(np.stack(out)).to(start)
     traj[:, 0], traj[:, -1] = start, goal  # exactly the problem's ends
     return RoadmapResult(traj=traj, found=torch.as_tensor(found, device=dev), checks=checks.to(dev))
+
+
+def _walk(pred: np.ndarray, source: int, target: int, off: int) -> list:
+    """Block-local node indices (global index - ``off``) of the Dijkstra path source -> target,
+    from the predecessor row ``pred`` of that source."""
+    path, x = [target], target
+    while x != source:
+        x = int(pred[x])
+        path.append(x)
+    return [p - off for p in path[::-1]]
 
 
 def _shortcut(check: _StateChecker, polys: list, problem: Problem, seed: int, salt: int, cfg: RoadmapSettings,
