@@ -42,8 +42,11 @@ POLISH_ITERS = 10
 # adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
-# which seed of a racing problem is the roadmap's path (`torchtraj.optim.roadmap`): the first
-# refill, i.e. once both first starts (straight line, best via point) stopped without a valid point
+# which seed of a problem is the roadmap's path (`torchtraj.optim.roadmap`): with the racing
+# defaults the first refill, i.e. once both first starts (straight line, best via point) stopped
+# without a valid point, so that the problems the SCO solves from its cheap seeds never pay for
+# the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
+# problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
 
 
@@ -234,8 +237,12 @@ class Planner(nn.Module):
             `torchtraj.optim.seeds`). Default (None): 2 when racing, 1 when converging
             (`PLANNING_STARTS`).
         max_starts: initial trajectories per problem in all: a start that stops without passing the
-            validator while its problem is unsolved is replaced by the next via-point seed, until
-            the problem has run max_starts of them. Default (None): 8 when racing, else n_starts.
+            validator while its problem is unsolved is replaced by the next seed, until the problem
+            has run max_starts of them: seed `ROADMAP_SEED` (2, the first replacement with the
+            defaults) is a lazy-PRM path on the sphere model of the problem's own scene
+            (`torchtraj.optim.roadmap`; a via-point seed where it finds none), the others
+            via-point seeds. Every seed only initializes the SCO: its result is judged by the
+            exact validator. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).
         validate_resolution: the validator's largest link-point motion between checks (m).
@@ -557,7 +564,8 @@ class Planner(nn.Module):
         check_rows = self._check_fn(robot, big, cache, attempt)
 
         def refill(rows: list) -> dict:
-            """New via-point seeds for the stopped starts of unsolved problems, within max_starts."""
+            """New seeds (`_seed_paths`: the roadmap's path, then via points) for the stopped starts
+            of unsolved problems, within max_starts."""
             give = [i for i in rows if used[i // K] < max_starts]
             if not give:
                 return {}
