@@ -220,7 +220,8 @@ def run_tesseract(robot, problems, valid_problem, args) -> list:
                             "time_s": float("nan"), "path_length": float("nan")})
                 continue
             world = p.world.to(torch.float64)
-            res = planner.plan(world, p.start.double().numpy(), p.goal.double().numpy(), n_steps=args.n_steps,
+            # the same number of waypoints as torchtraj's planner (its default when not overridden)
+            res = planner.plan(world, p.start.double().numpy(), p.goal.double().numpy(), n_steps=args.waypoints,
                                time_budget_s=args.budget)
             path = torch.as_tensor(np.asarray(res.path, dtype=np.float64))
             ok = bool(res.success) and path.shape[0] >= 2 and bool(validate(robot, world, path[None]).valid[0])
@@ -278,6 +279,7 @@ def main(argv=None) -> dict:
     planner = torchtraj.Planner(robot, **_planner_kwargs(args))
     results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
                           "sco": repr(planner.settings)}
+    args.waypoints = planner.n_steps  # what the baselines that take a waypoint count use
     comp = _instrument(planner)
     count = _RoadmapCount()
     name = f"torchtraj Planner({args.robot}) T={planner.n_steps} starts={planner.n_starts}/{planner.max_starts}"

@@ -6,7 +6,7 @@ releases have no 3.11 wheel or need a newer libstdc++ than Debian 12's). The
 package ships no robot files: the bundled torchtraj Panda is loaded as follows, all in
 memory or in a temporary folder of the worker process:
 
-- URDF: ``torchtraj/robots/panda/panda.urdf`` with its ``<visual>`` elements removed (their
+- URDF: ``torchtraj/kinematics/robots/panda/panda.urdf`` with its ``<visual>`` elements removed (their
   meshes are not bundled) and ``package://meshes/`` replaced by the absolute mesh folder; a
   Python `ResourceLocator` resolves absolute paths.
 - SRDF: generated from ``panda.srdf``, keeping the ``panda_arm`` chain group, its group
@@ -62,7 +62,7 @@ __all__ = ["TesseractTrajOpt", "plan_tesseract_trajopt", "scene_primitives"]
 
 _INSTALL = "pip install tesseract-robotics==0.5.1"
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-_PANDA_DIR = os.path.join(_ROOT, "torchtraj", "robots", "panda")
+_PANDA_DIR = os.path.join(_ROOT, "torchtraj", "kinematics", "robots", "panda")
 _JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 _NAMESPACE = "TrajOptMotionPlannerTask"
 
