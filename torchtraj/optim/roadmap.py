@@ -8,9 +8,10 @@ graph planner is the fallback seed when the trajopt seeds fail); VAMP and OMPL's
 RRT check collisions only where a candidate path needs them, which is what makes this cheap:
 
 1. samples (one batched state check for all problems): per problem `samples` configurations, half
-   uniform in the joint box (the whole free space is reachable) and half Gaussian around the
-   straight line start -> goal, with a standard deviation of a fraction of each joint's range
-   (most solutions are detours of it). Start and goal are nodes 0 and 1.
+   uniform in the joint box (the whole free space is reachable), a quarter Gaussian around the
+   straight line start -> goal (most solutions are detours of it) and a quarter Gaussian around
+   start and goal (they often sit in narrow free pockets: a hand under a table top or at a
+   shelf), standard deviations a fraction of each joint's range. Start and goal are nodes 0, 1.
 2. graph: the k nearest free nodes of each node (``torch.cdist``, joint-space Euclidean length as
    edge weight), the edge start -> goal always included; edges are *not* checked yet.
 3. lazy search, `rounds` times: the shortest path of each problem (one `scipy.sparse.csgraph`
@@ -72,7 +73,9 @@ class RoadmapSettings:
             the shortest through each of the nearest nodes off it).
         shortcut_rounds, shortcut_tries: chords tried per problem in each of the rounds.
         d_obs, d_self: a configuration collides when an obstacle pair is below d_obs or a self
-            pair below d_self (m) on the sphere model.
+            pair below d_self (m) on the sphere model. d_obs = -1 cm: the path only seeds the
+            SCO, which pushes shallow penetrations of the (conservative) sphere cover out; the
+            planner passes its own d_self.
     """
 
     samples: int = 256
