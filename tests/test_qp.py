@@ -107,7 +107,8 @@ def test_warm_start_same_dims(backend, mode):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_warm_start_changed_dims(backend):
-    """Slot 0 gains a row (rebuild: x0 or cold), slot 1 is unchanged (primal-dual written)."""
+    """Slot 0 gains a row (re-init: x0 or cold); slot 1 is unchanged: its own QP is updated in place
+    ("previous"), whatever the other slot does."""
     p0, p1 = random_qp(9, 1, 5, seed=1), random_qp(8, 0, 4, seed=2)
     solver = BatchQPSolver(_settings(backend))
     first = solver.solve([p0, p1])
@@ -118,7 +119,7 @@ def test_warm_start_changed_dims(backend):
         solver.reset()
         solver.solve([p0, p1])
         r0, r1 = solver.solve([q0, perturbed(p1, seed=4)])
-        assert (r0.start, r1.start) == (start0, "primal_dual")
+        assert (r0.start, r1.start) == (start0, "previous")
         _check_kkt(q0, r0)
         _check_kkt(perturbed(p1, seed=4), r1)
     # the same slot names a different problem size next: must re-init, not reuse

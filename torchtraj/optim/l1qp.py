@@ -133,7 +133,7 @@ class L1QP:
         return QPProblem(H=npf(self.H), g=npf(self.q), lbox=npf(self.lbox), ubox=npf(self.ubox),
                          A=npf(self.A) if re else None, b=npf(self.b) if re else None,
                          C=npf(self.C) if ri else None, l=np.full(ri, -np.inf) if ri else None,
-                         u=npf(self.u) if ri else None)
+                         u=npf(self.u) if ri else None, feasible=True)
 
 
 def _t(a, like: Tensor | None = None) -> Tensor:

@@ -53,7 +53,8 @@ class QPSettings:
         eps_abs: absolute primal/dual residual tolerance.
         eps_rel: relative tolerance (proxsuite's default 0).
         max_iter: outer iteration limit per QP.
-        num_threads: OpenMP threads for ``solve_in_parallel`` (>= 1).
+        num_threads: threads solving the QPs of one `solve` call concurrently (>= 1; proxsuite
+            releases the GIL while it solves).
         warm_start: how each slot reuses its previous solve (see `torchtraj.optim.qp.proxsuite_batch`):
             "previous": same dimensions -> ``update()`` + ``WARM_START_WITH_PREVIOUS_RESULT``
             (keeps the factorization and the final proximal parameters); "primal_dual":
@@ -66,6 +67,9 @@ class QPSettings:
             proxsuite's default (off) stops on primal and dual residuals only and can return
             a point that is not complementary (measured: x off the active bound by 1.3e-5
             with eps_abs = 1e-9); the multipliers the backward pass uses need it on.
+        presolve: remove rows that can never bind and eliminate the ℓ1 slack columns they
+            leave before proxsuite solves (`torchtraj.optim.qp.presolve`; exact: the same
+            minimizer and multipliers). Applies to the proxsuite backends.
     """
 
     backend: str = "dense"
@@ -78,6 +82,7 @@ class QPSettings:
     eps_dual_inf: float = 1e-4
     bound_tol: float = 1e-12
     check_duality_gap: bool = True
+    presolve: bool = True
 
     def __post_init__(self):
         if self.backend not in _BACKENDS and not str(self.backend).startswith("qpsolvers:"):
@@ -89,6 +94,8 @@ class QPSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"QPSettings.{name}: expected a finite number >= 0, got {v!r}")
+        if not isinstance(self.presolve, bool):
+            raise ValueError(f"QPSettings.presolve: expected a bool, got {self.presolve!r}")
         for name in ("max_iter", "num_threads"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -126,6 +133,10 @@ class QPProblem:
         lbox, ubox: (n,) box bounds; may be +-inf.
         x0: optional (n,) primal warm start, used when the slot has no previous solve of the
             same dimensions.
+        feasible: True when the problem is known to be feasible (e.g. the SCO's ℓ1 QPs, feasible
+            by construction through their slacks): proxsuite's infeasibility detection is then
+            switched off for it (measured: with it on, proxsuite declared up to 13% of these
+            QPs "primal infeasible", at any eps_primal_inf down to 1e-12; benchmarks/qp.py).
     """
 
     H: np.ndarray
@@ -138,6 +149,16 @@ class QPProblem:
     l: Optional[np.ndarray] = None
     u: Optional[np.ndarray] = None
     x0: Optional[np.ndarray] = None
+    feasible: bool = False
+
+    @classmethod
+    def trusted(cls, **fields) -> "QPProblem":
+        """A problem from arrays already checked (float64, right shapes, e.g. parts of a checked
+        problem): the checks and copies of the constructor are skipped (the presolve's use)."""
+        obj = cls.__new__(cls)
+        for f in dataclasses.fields(cls):
+            setattr(obj, f.name, fields.get(f.name, f.default))
+        return obj
 
     def __post_init__(self):
         n = np.shape(self.g)[0] if np.ndim(self.g) == 1 else -1
@@ -162,6 +183,8 @@ class QPProblem:
         self.u = _array("u", inf if self.u is None else self.u, (mi,), allow_inf=True)
         if self.x0 is not None:
             self.x0 = _array("x0", self.x0, (n,))
+        if not isinstance(self.feasible, (bool, np.bool_)):
+            raise TypeError(f"QPProblem.feasible: expected a bool, got {type(self.feasible).__name__}")
 
     @property
     def dims(self) -> tuple:

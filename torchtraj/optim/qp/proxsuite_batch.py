@@ -2,24 +2,32 @@
 
 How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
 
-- ``dense.VectorQP`` returns a *copy* of a whole QP on every element access (about 30 ms
-  for a 354-variable trajectory QP, more than a warm solve) and ``BatchQP.insert`` copies
-  too, so neither can keep QPs across iterations cheaply. ``dense.BatchQP`` /
-  ``sparse.BatchQP`` hand out references through ``init_qp_in_place`` and ``get``; they
-  take no box argument, so the box goes in as ``n`` extra inequality rows ``[C; I]``
-  (proxsuite's dense box is the same rows internally; ``z_box`` is read off those rows).
-  The dense factorization is then proxsuite's ``Automatic`` choice, reported per problem in
-  ``QPResult.backend`` (``PrimalDualLDLT`` on the trajectory QPs of the benchmark).
-- Warm start: when a call has the same slots with the same dimensions (and, sparse, the
-  same sparsity pattern) as the previous call, each QP is ``update()``-d in place and solved
-  with ``WARM_START_WITH_PREVIOUS_RESULT``. Otherwise the batch is rebuilt and each slot's
-  previous ``(x, y, z)`` (same dimensions) or else the problem's ``x0`` is written into
-  ``results`` before solving with ``WARM_START``. This sidesteps the trap of
-  ``solve(x, y, z)``, which rejects duals that include the box rows.
+- Each QP goes through the exact presolve first (`torchtraj.optim.qp.presolve`: rows that can
+  never bind dropped, the ℓ1 slacks they leave and those of rows violated on the whole box
+  eliminated); proxsuite solves the reduced problem and the result is expanded back. On the
+  planner's QPs this took the median QP from ~118 variables and 48 rows (plus 118 box rows)
+  to ~75 variables and ~5 rows.
+- Dense backend: one ``dense.QP`` per problem with the box passed as proxsuite's native box
+  (``l_box``/``u_box``, keyword arguments: positionally they bind as warm-start values) and
+  ``DenseBackend.PrimalDualLDLT`` (``Automatic`` picks ``PrimalLDLT``, 1.5-3x slower on these
+  QPs). Sparse backend: one ``sparse.QP`` per problem, the box as ``n`` identity rows
+  (proxsuite's sparse QP has no box argument). ``dense.VectorQP`` copies a whole QP on each
+  element access (about 30 ms at 354 variables) and ``BatchQP`` takes no box, so neither is
+  used; the QPs of a call run on ``num_threads`` Python threads instead (proxsuite releases
+  the GIL while solving: two threads halved the wall time of two solves, measured).
+- Warm start: ``"previous"``: a slot whose reduced problem has the same dimensions (and, sparse,
+  sparsity pattern) as its last one is ``update()``-d in place and solved with
+  ``WARM_START_WITH_PREVIOUS_RESULT``. Otherwise (and always with ``"primal_dual"``) a new QP
+  is initialized and the slot's previous full-space ``(x, y, z, z_box)`` (same full
+  dimensions), restricted to the reduced problem, is written into ``results`` before solving
+  with ``WARM_START``; else the problem's ``x0``; else a cold start. Writing into
+  ``results`` sidesteps the trap of ``solve(x, y, z)``, which rejects duals with box rows.
+- ``QPProblem.feasible`` (the ℓ1 QPs): infeasibility detection off (``eps_primal_inf =
+  eps_dual_inf = 0``). With it on, proxsuite declared 3% (13% presolved) of the planner's QPs
+  "primal infeasible" at ``eps_primal_inf = 1e-8``, 6% at 1e-12; with it off, 0 of 768.
 - Infinite bounds go to proxsuite as +-1e20 (``PROXSUITE_INF``).
-- ``solve_in_parallel`` sets OpenMP's thread count process-wide (proxsuite's doing; measured:
-  ``torch.get_num_threads()`` went from 2 to 1 after one call): `BatchQPSolver.solve` restores
-  torch's intra-op thread count after each call.
+- torch's intra-op thread count is restored after each call (proxsuite's ``solve_in_parallel``
+  set OpenMP's count process-wide; kept as a guard).
 - Not bitwise reproducible: the same QP solved from two copies of its arrays gave solutions
   up to 7e-12 apart (Eigen's vectorized paths depend on where proxsuite's internal buffers
   start in memory; aligning the inputs did not change it, measured). Far below eps_abs; the
@@ -27,6 +35,7 @@ How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Optional, Sequence
 
 import numpy as np
@@ -34,6 +43,7 @@ import scipy.sparse as sp
 import torch
 
 from torchtraj.optim.qp.clarabel_backend import solve_clarabel
+from torchtraj.optim.qp.presolve import Reduction, presolve
 from torchtraj.optim.qp.problem import PROXSUITE_INF, QPProblem, QPResult, QPSettings, QPStatus, unsolved
 from torchtraj.optim.qp.qpsolvers_backend import settings_options, solve_qpsolvers
 
@@ -51,15 +61,20 @@ def _pattern(m: sp.csc_matrix):
     return m.shape, m.indptr.copy(), m.indices.copy()
 
 
-def _placeholder(H, g, A, b, C, lo, hi):
-    """A trivially solvable QP of the same dimensions, for a slot whose init failed."""
-    eye = sp.identity(g.shape[0], format="csc") if sp.issparse(H) else np.eye(g.shape[0])
-    return eye, 0 * g, 0 * A, 0 * b, 0 * C, 0 * lo - PROXSUITE_INF, 0 * hi + PROXSUITE_INF
-
-
 def _same_pattern(a, b) -> bool:
     return all(pa[0] == pb[0] and np.array_equal(pa[1], pb[1]) and np.array_equal(pa[2], pb[2])
                for pa, pb in zip(a, b))
+
+
+class _Slot:
+    """What a slot keeps between calls: its proxsuite QP (for ``update()``) and its last full-space
+    solution (for a written warm start)."""
+
+    __slots__ = ("qp", "key", "pattern", "memory")
+
+    def __init__(self):
+        self.qp = self.key = self.pattern = None
+        self.memory = None  # ((n, me, mi) of the full problem, x, y, z, z_box), finite only
 
 
 class BatchQPSolver:
@@ -69,10 +84,10 @@ class BatchQPSolver:
     those solvers instead, one QP after another, cold.)
 
     A *slot* is the identity of a problem across SCO iterations (e.g. its index in the
-    planning batch): slot ``k`` is warm-started from the last solve of slot ``k``. All QPs
-    of one `solve` call go through one ``solve_in_parallel``. One QP failing (infeasible,
-    iteration limit, solver error) gives that problem a status; it never raises for the
-    batch. Bad input (wrong types, shapes, NaN) raises ValueError/TypeError.
+    planning batch): slot ``k`` is warm-started from the last solve of slot ``k``. The QPs of
+    one `solve` call run on ``num_threads`` threads. One QP failing (infeasible, iteration
+    limit, solver error) gives that problem a status; it never raises for the batch. Bad input
+    (wrong types, shapes, NaN) raises ValueError/TypeError.
 
     Args:
         settings: `QPSettings` (default ``QPSettings()``).
@@ -88,31 +103,22 @@ class BatchQPSolver:
         if not isinstance(settings, QPSettings):
             raise TypeError(f"settings: expected QPSettings, got {type(settings).__name__}")
         self.settings = settings
-        self._batch = None      # proxsuite BatchQP of the last call (holds the QPs)
-        self._keys = None       # [(slot, n, me, mi)] of the last call, in batch order
-        self._patterns = None   # sparse backend: sparsity patterns of the last call
-        self._memory = {}       # slot -> ((n, me, mi), x, y, z incl. box rows), finite only
+        self._slots = {}  # slot -> _Slot
 
     def reset(self, slots: Optional[Sequence[int]] = None) -> None:
         """Forget warm-start data: of all slots (None) or of the given ones."""
         if slots is None:
-            self._memory.clear()
+            self._slots.clear()
         else:
             for k in slots:
-                self._memory.pop(int(k), None)
-        self._batch = self._keys = self._patterns = None
+                self._slots.pop(int(k), None)
 
-    def _matrices(self, p: QPProblem):
-        cf, lf, uf = p.stacked()
-        b = np.clip(p.b, -PROXSUITE_INF, PROXSUITE_INF)
-        if self.settings.backend == "sparse":
-            return sp.csc_matrix(np.triu(p.H)), p.g, sp.csc_matrix(p.A), b, sp.csc_matrix(cf), lf, uf
-        return p.H, p.g, p.A, b, cf, lf, uf
-
-    def _configure(self, qp, guess):
+    def _configure(self, qp, guess, feasible: bool):
         s, st = self.settings, qp.settings
         st.eps_abs, st.eps_rel, st.max_iter = s.eps_abs, s.eps_rel, s.max_iter
-        st.eps_primal_inf, st.eps_dual_inf = s.eps_primal_inf, s.eps_dual_inf
+        # a problem known feasible: no infeasibility verdict (module docstring)
+        st.eps_primal_inf = 0.0 if feasible else s.eps_primal_inf
+        st.eps_dual_inf = 0.0 if feasible else s.eps_dual_inf
         st.check_duality_gap = s.check_duality_gap
         st.eps_duality_gap_abs, st.eps_duality_gap_rel = s.eps_abs, s.eps_rel
         st.compute_timings, st.verbose, st.initial_guess = True, False, guess
@@ -127,8 +133,6 @@ class BatchQPSolver:
         Returns:
             list of B `QPResult`.
         """
-        from proxsuite import proxqp
-
         if isinstance(problems, QPProblem) or not isinstance(problems, Sequence):
             raise TypeError(f"problems: expected a sequence of QPProblem, got {type(problems).__name__}")
         for i, p in enumerate(problems):
@@ -139,93 +143,101 @@ class BatchQPSolver:
             raise ValueError(f"slots: expected {len(problems)} distinct ints, got {slots}")
         s = self.settings
         if s.backend == "clarabel":
-
             return [solve_clarabel(p, s.eps_abs, s.eps_rel, s.max_iter) for p in problems]
         if s.backend.startswith("qpsolvers:"):
             name = s.backend.split(":", 1)[1]
             opts = settings_options(name, s.eps_abs, s.eps_rel, s.max_iter)
             return [solve_qpsolvers(p, name, **opts) for p in problems]
-        mod = proxqp.sparse if s.backend == "sparse" else proxqp.dense
-        results = [None] * len(problems)
-        live = []
-        for i, p in enumerate(problems):
-            if p.bounds_consistent(s.bound_tol):
-                live.append(i)
-            else:  # l > u or lbox > ubox: infeasible without running the solver
-                results[i] = unsolved(p, QPStatus.PRIMAL_INFEASIBLE, s.backend)
-                self._memory.pop(slots[i], None)
-        if not live:
-            return results
-        data = [self._matrices(problems[i]) for i in live]
-        keys = [(slots[i],) + problems[i].dims for i in live]
-        patterns = ([(_pattern(d[0]), _pattern(d[2]), _pattern(d[4])) for d in data]
-                    if s.backend == "sparse" else None)
-        reuse = (s.warm_start == "previous" and self._batch is not None and keys == self._keys
-                 and all(k[0] in self._memory for k in keys)
-                 and (patterns is None or all(map(_same_pattern, patterns, self._patterns))))
-        failed, starts = set(), []
-        if reuse:
-            batch = self._batch
-            for j, (H, g, A, b, C, lo, hi) in enumerate(data):
-                qp = batch.get(j)
-                self._configure(qp, proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT)
-                try:
-                    qp.update(H=H, g=g, A=A, b=b, C=C, l=lo, u=hi)
-                except (ValueError, RuntimeError):
-                    failed.add(j)
-                starts.append("previous")
-        else:
-            self._batch = self._keys = self._patterns = None
-            batch = mod.BatchQP(len(live))
-            for j, ((H, g, A, b, C, lo, hi), key) in enumerate(zip(data, keys)):
-                qp = batch.init_qp_in_place(key[1], key[2], key[3] + key[1])
-                warm = s.warm_start != "none"
-                mem = self._memory.get(key[0]) if warm else None
-                x0 = problems[live[j]].x0 if warm else None
-                if mem is not None and mem[0] == key[1:]:
-                    guess, start = proxqp.InitialGuess.WARM_START, "primal_dual"
-                elif x0 is not None:
-                    guess, start = proxqp.InitialGuess.WARM_START, "primal"
-                else:
-                    guess, start = proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS, "cold"
-                self._configure(qp, guess)
-                try:
-                    qp.init(H, g, A, b, C, lo, hi)
-                except (ValueError, RuntimeError):
-                    failed.add(j)
-                    qp.init(*_placeholder(H, g, A, b, C, lo, hi))
-                if start == "primal_dual":
-                    qp.results.x[:], qp.results.y[:], qp.results.z[:] = mem[1], mem[2], mem[3]
-                elif start == "primal":
-                    qp.results.x[:] = x0
-                    qp.results.y[:], qp.results.z[:] = 0.0, 0.0
-                starts.append(start)
-        # solve_in_parallel sets the OpenMP thread count of the whole process (torch's too, when
-        # they share libgomp, as the PyPI wheels do): torch's count is put back after it
+        jobs = [(p, self._slots.setdefault(k, _Slot())) for p, k in zip(problems, slots)]
         torch_threads = torch.get_num_threads()
-        mod.solve_in_parallel(batch, num_threads=s.num_threads)
+        if s.num_threads > 1 and len(jobs) > 1:
+            with ThreadPoolExecutor(max_workers=min(s.num_threads, len(jobs))) as pool:
+                results = list(pool.map(lambda job: self._solve_one(*job), jobs))
+        else:
+            results = [self._solve_one(p, slot) for p, slot in jobs]
         if torch.get_num_threads() != torch_threads:
             torch.set_num_threads(torch_threads)
-        self._batch, self._keys, self._patterns = batch, keys, patterns
-        for j, i in enumerate(live):
-            results[i] = self._read(batch.get(j), problems[i], keys[j], starts[j], j in failed)
         return results
 
-    def _read(self, qp, problem: QPProblem, key, start: str, failed: bool) -> QPResult:
-        n, me, mi = key[1:]
+    # ------------------------------------------------------------------ one problem
+    def _solve_one(self, p: QPProblem, slot: _Slot) -> QPResult:
+        s = self.settings
+        if not p.bounds_consistent(s.bound_tol):  # l > u or lbox > ubox: infeasible, not run
+            slot.qp = slot.memory = None
+            return unsolved(p, QPStatus.PRIMAL_INFEASIBLE, s.backend)
+        red = presolve(p) if s.presolve else None
+        q = p if red is None else red.reduced
+        try:
+            r = self._proxsuite(q, p, red, slot)
+        except (ValueError, RuntimeError):  # proxsuite refused the data: a status, never a raise
+            slot.qp = slot.memory = None
+            return unsolved(p, QPStatus.FAILED, s.backend)
+        if red is not None:
+            r = red.expand(r)
+        finite = all(np.isfinite(v).all() for v in (r.x, r.y, r.z, r.z_box))
+        if not finite:
+            r.status = QPStatus.FAILED
+            slot.qp = slot.memory = None  # never warm-start from garbage
+        else:
+            slot.memory = (p.dims, r.x, r.y, r.z, r.z_box)
+        return r
+
+    def _proxsuite(self, q: QPProblem, p: QPProblem, red: Optional[Reduction], slot: _Slot) -> QPResult:
+        """Solve the (reduced) problem q of the full problem p in the slot's QP."""
+        from proxsuite import proxqp
+
+        s = self.settings
+        n, me, mi = q.dims
+        if n == 0:  # everything eliminated by the presolve
+            return QPResult(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), QPStatus.SOLVED, 0, 0.0, 0.0,
+                            "cold", s.backend)
+        sparse = s.backend == "sparse"
+        b = np.clip(q.b, -PROXSUITE_INF, PROXSUITE_INF)
+        if sparse:
+            C, lo, hi = q.stacked()
+            data = (sp.csc_matrix(np.triu(q.H)), q.g, sp.csc_matrix(q.A), b, sp.csc_matrix(C), lo, hi)
+            pattern = (_pattern(data[0]), _pattern(data[2]), _pattern(data[4]))
+            box = {}
+        else:
+            lo = np.clip(q.l, -PROXSUITE_INF, PROXSUITE_INF)
+            hi = np.clip(q.u, -PROXSUITE_INF, PROXSUITE_INF)
+            data = (q.H, q.g, q.A, b, q.C, lo, hi)
+            pattern = None
+            box = {"l_box": np.clip(q.lbox, -PROXSUITE_INF, PROXSUITE_INF),
+                   "u_box": np.clip(q.ubox, -PROXSUITE_INF, PROXSUITE_INF)}
+        key = (q.dims, None if red is None else (red.keep_col.tobytes(), red.keep_row.tobytes()))
+        mem = slot.memory if s.warm_start != "none" and slot.memory is not None and slot.memory[0] == p.dims else None
+        if (s.warm_start == "previous" and slot.qp is not None and slot.key == key and mem is not None
+                and (pattern is None or _same_pattern(pattern, slot.pattern))):
+            qp = slot.qp
+            self._configure(qp, proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT, q.feasible)
+            qp.update(*data, **box)
+            start = "previous"
+        else:
+            if sparse:
+                qp = proxqp.sparse.QP(data[0], data[2], data[4])
+            else:
+                qp = proxqp.dense.QP(n, me, mi, True, dense_backend=proxqp.dense.DenseBackend.PrimalDualLDLT)
+            if mem is not None:
+                guess, start = proxqp.InitialGuess.WARM_START, "primal_dual"
+            elif q.x0 is not None and s.warm_start != "none":
+                guess, start = proxqp.InitialGuess.WARM_START, "primal"
+            else:
+                guess, start = proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS, "cold"
+            self._configure(qp, guess, q.feasible)
+            slot.qp = None
+            qp.init(*data, **box)
+            if start == "primal_dual":
+                x, y, z, z_box = mem[1:] if red is None else red.restrict(*mem[1:])
+                qp.results.x[:], qp.results.y[:], qp.results.z[:] = x, y, np.concatenate([z, z_box])
+            elif start == "primal":
+                qp.results.x[:] = q.x0
+                qp.results.y[:], qp.results.z[:] = 0.0, 0.0
+        qp.solve()
+        slot.qp, slot.key, slot.pattern = qp, key, pattern
         res, info = qp.results, qp.results.info
         x, y, z = np.array(res.x), np.array(res.y), np.array(res.z)
-        status = QPStatus.FAILED if failed else _STATUS_BY_NAME.get(info.status.name, QPStatus.FAILED)
-        finite = np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(z).all()
-        if not finite:
-            status = QPStatus.FAILED
-        if finite and not failed:
-            self._memory[key[0]] = (key[1:], x, y, z)
-        else:
-            self._memory.pop(key[0], None)
-            self._batch = None  # never warm-start from garbage: rebuild next call
-        backend = self.settings.backend
-        if backend == "dense":
-            backend += ":" + qp.which_dense_backend().name
+        status = _STATUS_BY_NAME.get(info.status.name, QPStatus.FAILED)
+        backend = s.backend + ("" if sparse else ":PrimalDualLDLT")
         return QPResult(x, y, z[:mi], z[mi:], status, int(info.iter), 1e-6 * info.solve_time,
                         1e-6 * info.setup_time, start, backend)
