@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.helpers.qp import infeasible_qp, perturbed, random_qp, with_extra_row
+import dataclasses
+
+import torch
+from tests.helpers.qp import infeasible_qp, l1_qp_inputs, perturbed, random_qp, with_extra_row
 
 from torchtraj.optim.qp import (
     BatchQPSolver,
@@ -14,6 +17,8 @@ from torchtraj.optim.qp import (
     kkt_residual,
     solve_qpsolvers,
 )
+from torchtraj.optim.l1qp import build_l1qp
+from torchtraj.optim.qp.presolve import presolve
 
 BACKENDS = ["dense", "sparse"]
 try:
@@ -257,3 +262,59 @@ def test_bad_solve_arguments():
         BatchQPSolver(settings={"backend": "dense"})
     with pytest.raises(ValueError, match="solver"):
         solve_qpsolvers(p, "no_such_solver")
+
+
+# ------------------------------------------------------------------ the ℓ1 QPs of the SCO
+L1_CASES = [(seed, trust, eq) for seed, trust in enumerate((0.3, 0.05, 1e-3, 1e-4)) for eq in (0, 2)]
+
+
+@pytest.mark.parametrize("equalities", [0, 2])
+def test_l1qp_numpy_builder_matches_torch(equalities):
+    """The SCO's numpy path of build_l1qp gives the same QP as the torch path (unroll's)."""
+    args, kw = l1_qp_inputs(3, equalities=equalities)
+    pn = build_l1qp(*args, **kw).to_problem()
+    pt = build_l1qp(*[torch.from_numpy(a) if isinstance(a, np.ndarray) else a for a in args], **kw).to_problem()
+    for f in ("H", "g", "A", "b", "C", "l", "u", "lbox", "ubox"):
+        np.testing.assert_allclose(getattr(pn, f), getattr(pt, f), rtol=1e-13, atol=1e-15, err_msg=f)  # BLAS rounding
+    assert pn.feasible and pt.feasible
+
+
+@pytest.mark.parametrize("seed, trust, equalities", L1_CASES)
+def test_presolve_is_exact_on_l1_qps(seed, trust, equalities):
+    """Presolve on == presolve off == Clarabel (x and all multipliers), and every rule fired."""
+    pytest.importorskip("clarabel")
+    args, kw = l1_qp_inputs(seed, trust=trust, equalities=equalities)
+    p = build_l1qp(*args, **kw).to_problem()
+    red = presolve(p)
+    n, me, mi = p.dims
+    # rows 0, 3, ... can never be violated in the box, 1, 4, ... everywhere: rules 1-3 all apply
+    assert red.fixed.sum() >= 5 and red.sub_row.size >= 4 and red.reduced.dims[2] < mi - 8
+    on = BatchQPSolver(_settings("dense")).solve([p])[0]
+    off = BatchQPSolver(_settings("dense", presolve=False)).solve([p])[0]
+    ref = solve_qpsolvers(p, "clarabel", **CLARABEL_TIGHT)
+    _check_kkt(p, on)
+    _check_kkt(p, off)
+    for r in (off, ref):
+        np.testing.assert_allclose(on.x, r.x, atol=1e-6)
+        for f in ("y", "z", "z_box"):
+            np.testing.assert_allclose(getattr(on, f), getattr(r, f), atol=1e-5, err_msg=f)
+
+
+def test_presolve_leaves_a_problem_without_slacks_alone():
+    """No redundant row, no linear column: the problem is solved as given."""
+    p = random_qp(8, 2, 6, seed=4)
+    assert presolve(p).trivial
+
+
+def test_l1_qps_never_declared_infeasible():
+    """The ℓ1 QPs are feasible by construction: with the SCO's settings none comes back infeasible.
+
+    (Without ``QPProblem.feasible``, proxsuite 0.8 declared 91 of 400 of these QPs "primal
+    infeasible" at eps_primal_inf = 1e-8 without presolve, measured.)"""
+    from torchtraj.optim.sco import SCOSettings
+
+    problems = [build_l1qp(*a, **k).to_problem() for a, k in
+                (l1_qp_inputs(s, trust=(0.3, 0.05, 1e-3, 1e-4)[s % 4], equalities=2 * (s % 2)) for s in range(40))]
+    for st in (SCOSettings().qp, dataclasses.replace(SCOSettings().qp, presolve=False)):
+        res = BatchQPSolver(st).solve(problems)
+        assert [r.status for r in res] == [QPStatus.SOLVED] * len(problems)

@@ -57,3 +57,38 @@ def infeasible_qp(n: int = 4) -> QPProblem:
     C[1, :2] = 1.0
     return QPProblem(np.eye(n), np.ones(n), -0.3 * np.ones(n), 0.3 * np.ones(n), None, None,
                      C, np.array([0.2, -np.inf]), np.array([np.inf, -0.5]))
+
+
+def l1_qp_inputs(seed: int, trust: float = 0.05, waypoints: int = 6, joints: int = 3, rows: int = 14,
+                 pad_to: int = 16, mu: float = 10.0, equalities: int = 0):
+    """`torchtraj.optim.l1qp.build_l1qp` arguments of a small SCO subproblem (numpy).
+
+    Velocity and acceleration residuals of a free path (fixed ends folded into the residuals),
+    ``rows`` collision-like inequality rows of three kinds (never violated in the trust box,
+    violated in all of it, undecided), optional equality rows; joint limits close to x on one
+    side so that some limit binds.
+    """
+    rng = np.random.default_rng(seed)
+    N = waypoints * joints
+    eye = np.eye(waypoints)
+    d1 = np.diff(np.vstack([np.zeros(waypoints), eye, np.zeros(waypoints)]), axis=0)
+    d2 = np.diff(np.vstack([np.zeros(waypoints), eye, np.zeros(waypoints)]), n=2, axis=0)
+    Jc = np.kron(np.vstack([d1, 0.5 * d2]), np.eye(joints))  # (rc, N)
+    r = rng.normal(0.0, 0.2, Jc.shape[0])
+    G = np.zeros((rows, N))
+    for i in range(rows):
+        t = rng.integers(0, waypoints)
+        G[i, t * joints:(t + 1) * joints] = rng.normal(0.0, 0.5, joints)
+    reach = np.abs(G).sum(1) * trust  # how far a row can move in the box
+    kind = np.arange(rows) % 3
+    g = np.where(kind == 0, -reach - rng.uniform(0.01, 0.05, rows),  # never violated
+                 np.where(kind == 1, reach + rng.uniform(0.01, 0.05, rows),  # violated everywhere
+                          rng.uniform(-0.5, 0.5, rows) * reach))  # undecided
+    wi = np.full(rows, 20.0 * mu)
+    A = rng.normal(0.0, 0.3, (equalities, N))
+    h = rng.normal(0.0, 0.05, equalities)
+    we = np.full(equalities, 10.0 * mu)
+    x = rng.uniform(-1.0, 1.0, N)
+    lower, upper = x - 2.0, x + 2.0
+    upper[::5] = x[::5] + 0.3 * trust  # some joint limits inside the trust box
+    return (Jc, r, A, h, we, G, g, wi, x, lower, upper, trust), {"pad_to": pad_to}

@@ -127,13 +127,23 @@ class L1QP:
     n_dx: int
 
     def to_problem(self) -> QPProblem:
-        """The numpy float64 `QPProblem` (detached copy)."""
-        npf = lambda t: t.detach().to("cpu", torch.float64).numpy()  # noqa: E731
-        re, ri = self.A.shape[0], self.C.shape[0]
-        return QPProblem(H=npf(self.H), g=npf(self.q), lbox=npf(self.lbox), ubox=npf(self.ubox),
-                         A=npf(self.A) if re else None, b=npf(self.b) if re else None,
-                         C=npf(self.C) if ri else None, l=np.full(ri, -np.inf) if ri else None,
-                         u=npf(self.u) if ri else None, feasible=True)
+        """The numpy float64 `QPProblem` (detached copy), marked ``feasible`` (by construction:
+        any step in the box with large enough slacks satisfies every row).
+
+        H is symmetric by construction, so of `QPProblem`'s checks only finiteness is done
+        (the symmetry test cost ~0.3 ms per QP, half the build, measured); a non-finite entry
+        raises ValueError naming the field, as `QPProblem` does.
+        """
+        out = {}
+        for name, t in (("H", self.H), ("g", self.q), ("A", self.A), ("b", self.b), ("C", self.C),
+                        ("u", self.u), ("lbox", self.lbox), ("ubox", self.ubox)):
+            a = np.array(t.detach().to("cpu", torch.float64).numpy(), order="C")
+            bad = np.isnan(a) if name in ("lbox", "ubox") else ~np.isfinite(a)
+            if bad.any():
+                raise ValueError(f"QPProblem.{name}: expected {'no NaN' if name in ('lbox', 'ubox') else 'finite values'}"
+                                 f", got {int(bad.sum())} bad entries")
+            out[name] = a
+        return QPProblem.trusted(l=np.full(self.C.shape[0], -np.inf), feasible=True, **out)
 
 
 def _t(a, like: Tensor | None = None) -> Tensor:
@@ -159,6 +169,10 @@ def build_l1qp(cost_jac, cost_res, eq_jac, eq_val, eq_weight, ineq_jac, ineq_val
     Returns:
         `L1QP` in the dtype and device of ``x`` (float64 numpy inputs give float64 CPU tensors).
     """
+    if not any(isinstance(a, Tensor) for a in (cost_jac, cost_res, eq_jac, eq_val, eq_weight, ineq_jac,
+                                               ineq_val, ineq_weight, x, lower, upper)):
+        return _build_numpy(cost_jac, cost_res, eq_jac, eq_val, eq_weight, ineq_jac, ineq_val, ineq_weight,
+                            x, lower, upper, trust, pad_to)
     x = _t(x)
     dt, dev = x.dtype, x.device
     Jc, r = _t(cost_jac, x), _t(cost_res, x)
@@ -185,3 +199,38 @@ def build_l1qp(cost_jac, cost_res, eq_jac, eq_val, eq_weight, ineq_jac, ineq_val
     lbox = torch.cat([lb_dx, x.new_zeros(ri + 2 * re)])
     ubox = torch.cat([ub_dx, x.new_full((ri + 2 * re,), SLACK_MAX)])
     return L1QP(H=H, q=q, A=Aq, b=-h, C=C, u=-g, lbox=lbox, ubox=ubox, scale=scale, n_dx=N)
+
+
+def _build_numpy(cost_jac, cost_res, eq_jac, eq_val, eq_weight, ineq_jac, ineq_val, ineq_weight,
+                 x, lower, upper, trust: float, pad_to: int) -> L1QP:
+    """`build_l1qp` for numpy inputs (the SCO's path): the same QP in numpy, then wrapped as
+    tensors without a copy (one pass of whole-array writes instead of ~40 small torch
+    operations: 0.6 -> 0.1 ms per QP measured on the planner's QPs)."""
+    f = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+    x, Jc, r = f(x), f(cost_jac), f(cost_res)
+    A, h, we = f(eq_jac), f(eq_val), f(eq_weight)
+    G, g, wi = f(ineq_jac), f(ineq_val), f(ineq_weight)
+    lo, hi = f(lower), f(upper)
+    N = x.shape[0]
+    ri0 = G.shape[0]
+    ri, re = max(ri0, pad_to), A.shape[0]
+    nv = N + ri + 2 * re
+    w = np.concatenate([wi, np.ones(ri - ri0), we])  # padding rows have weight 1
+    scale = max(1.0, float(w.max())) if w.size else 1.0
+    H = np.zeros((nv, nv))
+    H[:N, :N] = (2.0 / scale) * (Jc.T @ Jc)
+    q = np.concatenate([2.0 * (Jc.T @ r), w[:ri], we, we]) / scale  # (nv,): [dx, t, s+, s-]
+    C = np.zeros((ri, nv))  # G dx - t <= -g (padding: 0 dx - t <= 1)
+    C[:ri0, :N] = G
+    C[np.arange(ri), N + np.arange(ri)] = -1.0
+    u = -np.concatenate([g, np.full(ri - ri0, -1.0)])
+    Aq = np.zeros((re, nv))  # A dx - s+ + s- = -h
+    Aq[:, :N] = A
+    Aq[np.arange(re), N + ri + np.arange(re)] = -1.0
+    Aq[np.arange(re), N + ri + re + np.arange(re)] = 1.0
+    ub_dx = np.minimum(hi - x, trust)
+    lb_dx = np.minimum(np.maximum(lo - x, -trust), ub_dx)  # a start outside the limits: lbox clipped to ubox
+    lbox = np.concatenate([lb_dx, np.zeros(ri + 2 * re)])
+    ubox = np.concatenate([ub_dx, np.full(ri + 2 * re, SLACK_MAX)])
+    t = torch.from_numpy
+    return L1QP(H=t(H), q=t(q), A=t(Aq), b=t(-h), C=t(C), u=t(u), lbox=t(lbox), ubox=t(ubox), scale=scale, n_dx=N)
