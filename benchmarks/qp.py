@@ -21,7 +21,8 @@ copy), which is why `torchtraj.optim.qp` uses ``BatchQP``; and OSQP / Clarabel v
 same cold QPs (one at a time), if installed.
 
 Usage: python benchmarks/qp.py [--batches 1 16 64] [--repeats 3] [--json benchmarks/results/qp.json]
-       python benchmarks/qp.py --planner 3 --families box cage   # the planner's own QPs, replayed
+       OMP_NUM_THREADS=1 python -m benchmarks.qp --planner 3 --rounds 3 --families bookshelf_small bookshelf_tall \
+           bookshelf_thin box cage table_pick table_under_pick   # the planner's own QP sequences, replayed
 """
 from __future__ import annotations
 
@@ -214,60 +215,166 @@ def vectorqp_copy_ms(problem: QPProblem) -> float:
 
 
 def planner_qps(families, per_family: int) -> list:
-    """The QPs `Planner(robot, backward="none")` solves on MBM problems (one family per call), in order."""
+    """The QP sequences `Planner(robot, backward="none")` solves on MBM problems (one family per call).
+
+    Returns ``[(solver id, slots, [(build_l1qp args, kwargs), ...]), ...]``: each `_solve_qps`
+    call of the SCO with the builder inputs of its QPs, in order (so that a replay can
+    warm-start each slot from its previous QP as the SCO does)."""
     import torch
 
     import torchtraj
     import torchtraj.optim.sco as sco
     from torchtraj.data.mbm import load_mbm_problems, stack_problems
 
-    seen, orig = [], sco._solve_qps
+    builds, calls = [], []
+    orig_build, orig_solve = sco.build_l1qp, sco._solve_qps
 
-    def record(solver, qps, slots):
-        seen.extend(qps)
-        return orig(solver, qps, slots)
+    def build(*a, **k):
+        builds.append((a, k))
+        return orig_build(*a, **k)
 
-    sco._solve_qps = record
+    def solve(solver, qps, slots):
+        calls.append((len(builds), list(slots), id(solver)))
+        return orig_solve(solver, qps, slots)
+
+    sco.build_l1qp, sco._solve_qps = build, solve
     try:
         planner = torchtraj.Planner(torchtraj.robots.panda().to(torch.float64), backward="none")
         for fam in families:
             world, start, goal = stack_problems(load_mbm_problems(fam)[:per_family])
             planner(start.double(), goal.double(), world)
     finally:
-        sco._solve_qps = orig
-    return seen
+        sco.build_l1qp, sco._solve_qps = orig_build, orig_solve
+    seq, first = [], 0
+    for end, slots, sid in calls:
+        seq.append((sid, slots, builds[first:end]))
+        first = end
+    return seq
 
 
-def replay_planner_qps(qps: list, rounds: int = 3) -> list:
-    """Each recorded QP solved cold by each solver, interleaved, median of `rounds` (ms per QP),
-    iterations, and verdicts (a "primal infeasible" verdict is false: the ℓ1 QPs are feasible)."""
+def _old_problem(args, kw) -> QPProblem:
+    """The QP as the SCO gave it before the presolve (torch build, checked `QPProblem`, no
+    `feasible` mark); solved by `_old_solve` with the box as rows (the former ``BatchQP`` path)."""
+    import torch
+
+    from torchtraj.optim.l1qp import build_l1qp
+
+    q = build_l1qp(*[torch.from_numpy(np.asarray(v, dtype=np.float64)) if isinstance(v, np.ndarray) else v
+                     for v in args], **kw)
+    f = lambda t: t.numpy()  # noqa: E731
+    ri, re = q.C.shape[0], q.A.shape[0]
+    return QPProblem(H=f(q.H), g=f(q.q), lbox=f(q.lbox), ubox=f(q.ubox), A=f(q.A) if re else None,
+                     b=f(q.b) if re else None, C=f(q.C) if ri else None, l=np.full(ri, -np.inf) if ri else None,
+                     u=f(q.u) if ri else None)
+
+
+def _old_solve(p: QPProblem, warm, st: QPSettings):
+    """The former driver on one QP: proxsuite dense, the box as n identity rows, the SCO's settings,
+    infeasibility detection on, warm start (x, y, z) written into ``results`` (primal_dual)."""
+    from proxsuite import proxqp
+
+    from torchtraj.optim.qp.problem import QPResult
+    from torchtraj.optim.qp.proxsuite_batch import _STATUS_BY_NAME
+
+    n, me, mi = p.dims
+    C, lo, hi = p.stacked()
+    qp = proxqp.dense.QP(n, me, mi + n, False, dense_backend=proxqp.dense.DenseBackend.PrimalDualLDLT)
+    s = qp.settings
+    s.eps_abs, s.eps_rel, s.max_iter = st.eps_abs, st.eps_rel, st.max_iter
+    s.eps_primal_inf, s.eps_dual_inf = st.eps_primal_inf, st.eps_dual_inf
+    s.check_duality_gap, s.eps_duality_gap_abs, s.eps_duality_gap_rel = st.check_duality_gap, st.eps_abs, st.eps_rel
+    s.initial_guess = (proxqp.InitialGuess.WARM_START if warm is not None
+                       else proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS)
+    qp.init(p.H, p.g, p.A, p.b, C, lo, hi)
+    if warm is not None:
+        qp.results.x[:], qp.results.y[:], qp.results.z[:] = warm
+    qp.solve()
+    r = qp.results
+    z = np.array(r.z)
+    status = _STATUS_BY_NAME.get(r.info.status.name, QPStatus.FAILED)
+    return QPResult(np.array(r.x), np.array(r.y), z[:mi], z[mi:], status, int(r.info.iter), 0.0), \
+        (np.array(r.x), np.array(r.y), z)
+
+
+def _replay(seq, case: str, settings: QPSettings) -> list:
+    """One pass over the recorded sequence; per QP ``(problem, result, build s, solve s)`` (CPU time).
+
+    case "old": `_old_problem` + `_old_solve`; "new": the SCO's path (numpy `build_l1qp`,
+    `BatchQPSolver` with slots as the SCO calls it); "clarabel": the new build, Clarabel cold."""
+    from torchtraj.optim.l1qp import build_l1qp
+    from torchtraj.optim.qp import solve_clarabel
+
+    clock = time.process_time
+    solvers, memory, out = {}, {}, []
+    for sid, slots, builds in seq:
+        t0 = clock()
+        if case == "old":
+            qps = [_old_problem(a, k) for a, k in builds]
+        else:
+            qps = [build_l1qp(*a, **k).to_problem() for a, k in builds]
+        t1 = clock()
+        if case == "new":
+            res = solvers.setdefault(sid, BatchQPSolver(settings)).solve(qps, slots=slots)
+        elif case == "clarabel":
+            res = [solve_clarabel(q, settings.eps_abs, settings.eps_rel, settings.max_iter) for q in qps]
+        else:
+            res = []
+            for slot, q in zip(slots, qps):
+                warm = memory.get((sid, slot))
+                r, mem = _old_solve(q, warm if warm is not None and len(warm[0]) == q.dims[0] else None, settings)
+                memory[(sid, slot)] = mem if np.isfinite(r.x).all() else None
+                res.append(r)
+        t2 = clock()
+        out.extend((q, r, (t1 - t0) / len(qps), (t2 - t1) / len(qps)) for q, r in zip(qps, res))
+    return out
+
+
+def replay_planner_qps(seq, rounds: int = 3) -> list:
+    """The recorded QP sequences through the former formulation and driver, the current one (and
+    ablations), and Clarabel, interleaved, `rounds` times: ms per QP (CPU time of this process,
+    robust to the shared machine's load) median / p95 of the round with the median total, build
+    ms per QP, iterations, verdicts (every "primal infeasible" is false: the ℓ1 QPs are feasible),
+    and agreement with Clarabel (relative objective difference, largest |dx| difference)."""
+    import dataclasses
+
     from torchtraj.optim.sco import SCOSettings
 
     base = SCOSettings().qp
     cases = {
-        "proxsuite dense (SCO settings)": base,
-        "proxsuite dense, eps_abs 1e-6": QPSettings(**{**base.__dict__, "eps_abs": 1e-6}),
-        "proxsuite dense, no duality-gap test": QPSettings(**{**base.__dict__, "check_duality_gap": False}),
-        "proxsuite sparse (SCO settings)": QPSettings(**{**base.__dict__, "backend": "sparse"}),
-        "clarabel": QPSettings(**{**base.__dict__, "backend": "clarabel"}),
+        "old: box as rows, no presolve, detection on": ("old", base),
+        "new (SCO settings)": ("new", base),
+        "new, presolve off": ("new", dataclasses.replace(base, presolve=False)),
+        "new, sparse backend": ("new", dataclasses.replace(base, backend="sparse")),
+        "clarabel (cold)": ("clarabel", base),
     }
-    times = {k: [] for k in cases}
-    out = {}
+    runs = {k: [] for k in cases}
     for _ in range(rounds):
-        for name, st in cases.items():
-            solver = BatchQPSolver(st)
-            t0 = time.perf_counter()
-            res = [solver.solve([q])[0] for q in qps]  # one at a time, fresh slot: cold
-            times[name].append(1e3 * (time.perf_counter() - t0) / len(qps))
-            out[name] = res
+        for name, (case, st) in cases.items():
+            runs[name].append(_replay(seq, case, st))
+    ref = min(runs["clarabel (cold)"], key=lambda o: sum(x[3] for x in o))
     rows = []
-    for name, res in out.items():
-        its = [r.iterations for r in res if r.iterations >= 0]
-        rows.append({"solver": name, "qps": len(qps), "ms_per_qp_median": statistics.median(times[name]),
-                     "iterations_median": statistics.median(its) if its else None,
-                     "solved": sum(r.solved for r in res),
-                     "primal_infeasible": sum(r.status == QPStatus.PRIMAL_INFEASIBLE for r in res),
-                     "max_iter": sum(r.status == QPStatus.MAX_ITER for r in res)})
+    for name, outs in runs.items():
+        out = sorted(outs, key=lambda o: sum(x[3] for x in o))[len(outs) // 2]  # the median round
+        solve = np.array([1e3 * x[3] for x in out])
+        build = np.array([1e3 * x[2] for x in out])
+        its = [x[1].iterations for x in out]
+        dobj, ddx = [], []
+        for (q, r, _, _), (qc, rc, _, _) in zip(out, ref):
+            if r.solved and rc.solved and len(r.x) == len(rc.x):
+                f = lambda v: 0.5 * v @ qc.H @ v + qc.g @ v  # noqa: E731
+                dobj.append(abs(f(r.x) - f(rc.x)) / max(1.0, abs(f(rc.x))))
+                ddx.append(float(np.abs(r.x - rc.x).max()))
+        rows.append({"solver": name, "qps": len(out),
+                     "solve_ms_per_qp_median": float(np.median(solve)), "solve_ms_per_qp_p95": float(np.percentile(solve, 95)),
+                     "solve_ms_per_qp_mean": float(solve.mean()), "build_ms_per_qp_median": float(np.median(build)),
+                     "iterations_median": float(np.median(its)), "iterations_p95": float(np.percentile(its, 95)),
+                     "solved": sum(x[1].solved for x in out),
+                     "primal_infeasible": sum(x[1].status == QPStatus.PRIMAL_INFEASIBLE for x in out),
+                     "max_iter": sum(x[1].status == QPStatus.MAX_ITER for x in out),
+                     "objective_rel_diff_vs_clarabel_max": float(max(dobj)) if dobj else None,
+                     "objective_rel_diff_vs_clarabel_median": float(np.median(dobj)) if dobj else None,
+                     "dx_diff_vs_clarabel_max": float(max(ddx)) if ddx else None,
+                     "rounds_solve_ms_per_qp_mean": [float(np.mean([1e3 * x[3] for x in o])) for o in outs]})
     return rows
 
 
@@ -285,17 +392,22 @@ def main() -> None:
     ap.add_argument("--json", default=os.path.join(os.path.dirname(__file__), "results", "qp.json"))
     args = ap.parse_args()
     if args.planner:
-        qps = planner_qps(args.families, args.planner)
-        dims = [q.dims for q in qps]
-        print(f"{len(qps)} planner QPs, median (n, me, mi) = {tuple(int(np.median([d[k] for d in dims])) for k in range(3))}")
-        rows = replay_planner_qps(qps, args.rounds)
+        seq = planner_qps(args.families, args.planner)
+        qps = [b for _, _, bl in seq for b in bl]
+        print(f"{len(qps)} planner QPs in {len(seq)} batched calls")
+        rows = replay_planner_qps(seq, args.rounds)
+        print(f"{'solver':46s} {'solve ms/QP med':>15s} {'p95':>6s} {'build ms':>8s} {'iters med':>9s} {'p95':>4s} "
+              f"{'solved':>9s} {'false inf':>9s} {'max_iter':>8s} {'obj diff':>8s} {'|dx| diff':>9s}")
         for r in rows:
-            print(f"{r['solver']:32s} {r['ms_per_qp_median']:7.2f} ms/QP  iterations {r['iterations_median']}  "
-                  f"solved {r['solved']}/{r['qps']}  primal infeasible {r['primal_infeasible']}  max_iter {r['max_iter']}")
+            print(f"{r['solver']:46s} {r['solve_ms_per_qp_median']:15.3f} {r['solve_ms_per_qp_p95']:6.2f} "
+                  f"{r['build_ms_per_qp_median']:8.3f} {r['iterations_median']:9.1f} {r['iterations_p95']:4.0f} "
+                  f"{r['solved']:4d}/{r['qps']:<4d} {r['primal_infeasible']:9d} {r['max_iter']:8d} "
+                  f"{r['objective_rel_diff_vs_clarabel_max']:8.1e} {r['dx_diff_vs_clarabel_max']:9.1e}")
         path = os.path.join(os.path.dirname(args.json), "qp_planner.json")
         with open(path, "w", encoding="utf-8") as f:
-            json.dump({"families": args.families, "per_family": args.planner, "load_avg_at_end": os.getloadavg(),
-                       "cpu_count": os.cpu_count(), "rows": rows}, f, indent=1)
+            json.dump({"families": args.families, "per_family": args.planner, "clock": "process CPU time",
+                       "load_avg_at_end": os.getloadavg(), "cpu_count": os.cpu_count(),
+                       "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "rows": rows}, f, indent=1)
         print(f"wrote {path}")
         return
 

@@ -42,6 +42,10 @@ from torchtraj.optim.qp.problem import QPProblem, QPResult
 
 def _bounded_product(M: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Row activity bounds of ``M x`` over ``lo <= x <= hi`` (``0 · inf = 0``): (min (m,), max (m,))."""
+    if np.isfinite(lo).all() and np.isfinite(hi).all():
+        # centre and radius of the box: M x in [M c - |M| r, M c + |M| r], two matrix-vector products
+        c, r = M @ (0.5 * (lo + hi)), np.abs(M) @ (0.5 * (hi - lo))
+        return c - r, c + r
     nz = M != 0
     a, b = np.where(nz, M * np.where(nz, lo, 0.0), 0.0), np.where(nz, M * np.where(nz, hi, 0.0), 0.0)
     return np.minimum(a, b).sum(1), np.maximum(a, b).sum(1)

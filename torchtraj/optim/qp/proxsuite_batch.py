@@ -234,7 +234,8 @@ class BatchQPSolver:
                 qp.results.x[:] = q.x0
                 qp.results.y[:], qp.results.z[:] = 0.0, 0.0
         qp.solve()
-        slot.qp, slot.key, slot.pattern = qp, key, pattern
+        if s.warm_start == "previous":  # kept for the next update(); else freed (~0.5 MB a QP)
+            slot.qp, slot.key, slot.pattern = qp, key, pattern
         res, info = qp.results, qp.results.info
         x, y, z = np.array(res.x), np.array(res.y), np.array(res.z)
         status = _STATUS_BY_NAME.get(info.status.name, QPStatus.FAILED)
