@@ -318,3 +318,13 @@ def test_l1_qps_never_declared_infeasible():
     for st in (SCOSettings().qp, dataclasses.replace(SCOSettings().qp, presolve=False)):
         res = BatchQPSolver(st).solve(problems)
         assert [r.status for r in res] == [QPStatus.SOLVED] * len(problems)
+
+
+def test_presolve_solves_a_problem_it_eliminates_entirely():
+    """min x0 - x1 over the box [0, 1]^2 (no quadratic term, no rows): x = (0, 1), z_box = (-1, 1)."""
+    p = QPProblem(np.zeros((2, 2)), [1.0, -1.0], np.zeros(2), np.ones(2))
+    assert presolve(p).reduced.dims == (0, 0, 0)
+    r = BatchQPSolver(_settings("dense")).solve([p])[0]
+    _check_kkt(p, r)
+    np.testing.assert_allclose(r.x, [0.0, 1.0])
+    np.testing.assert_allclose(r.z_box, [-1.0, 1.0])

@@ -188,7 +188,7 @@ class BatchQPSolver:
 
         s = self.settings
         n, me, mi = q.dims
-        if n == 0:  # everything eliminated by the presolve
+        if n == 0 and me == 0 and mi == 0:  # everything eliminated by the presolve
             return QPResult(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), QPStatus.SOLVED, 0, 0.0, 0.0,
                             "cold", s.backend)
         sparse = s.backend == "sparse"
