@@ -20,6 +20,12 @@ through qpsolvers, and OSQP through qpsolvers, on the same QPs. Also measured: t
 copy), which is why `torchtraj.optim.qp` uses ``BatchQP``; and OSQP / Clarabel via qpsolvers on the
 same cold QPs (one at a time), if installed.
 
+Planner mode (``--planner K``): the QP sequences of real `Planner(robot)` runs (K MBM problems per
+family, one batch per family) recorded with their slots, then replayed side by side, interleaved,
+through the former driver (box as rows, no presolve, infeasibility detection on), the current one
+(and ablations: presolve off, sparse backend) and Clarabel: CPU ms per QP median / p95, build ms,
+iterations, false "primal infeasible" verdicts, agreement with Clarabel. Writes qp_planner.json.
+
 Usage: python benchmarks/qp.py [--batches 1 16 64] [--repeats 3] [--json benchmarks/results/qp.json]
        OMP_NUM_THREADS=1 python -m benchmarks.qp --planner 3 --rounds 3 --families bookshelf_small bookshelf_tall \
            bookshelf_thin box cage table_pick table_under_pick   # the planner's own QP sequences, replayed

@@ -15,8 +15,12 @@ form (``1/2 zᵀ H z + qᵀ z``, ``A z = b``, ``C z <= u``, box) that is ``H = 2
 ``q = [2 Jᵀr, wi, we, we] / scale``; see `build_l1qp` for ``scale``.
 
 `build_l1qp` takes torch tensors (with or without an autograd graph: every operation is a torch
-operation, so ``backward="unroll"`` differentiates through it) or numpy arrays (converted
-without a copy); `L1QP.to_problem` gives the numpy `QPProblem` the solvers take.
+operation, so ``backward="unroll"`` differentiates through it) or numpy arrays (the SCO's path:
+built in numpy, then wrapped as tensors without a copy); `L1QP.to_problem` gives the numpy
+`QPProblem` the solvers take, marked ``feasible`` (so proxsuite's infeasibility detection, which
+gave false verdicts on these QPs, is off). `BatchQPSolver`'s exact presolve
+(`torchtraj.optim.qp.presolve`) then removes the rows that cannot change sign in the trust box
+and their slacks, so padding rows and never-active rows cost the solver nothing.
 """
 from __future__ import annotations
 
