@@ -29,8 +29,10 @@ Andersen 1995) remove them without changing the minimizer or the multipliers:
 The reduced problem's solution, expanded by `Reduction.expand`, satisfies the full problem's
 KKT conditions with the same accuracy: for kept columns the reduced stationarity is the full
 one (the substituted rows' ``z_i C_i`` is exactly the added cost), the eliminated entries are
-exact. One pass of 1 -> 2 -> 3 is done (it is all the ℓ1 QP structure needs); rows with an
-equality part and two-sided rows are left to the solver.
+exact (the activity bounds are rounded floating-point sums: a row whose bound is reached only at
+a corner of the box, to rounding, may be taken as never binding). One pass of 1 -> 2 -> 3 is done
+(it is all the ℓ1 QP structure needs); equality rows, and the slacks of two-sided rows, are left
+to the solver.
 """
 from __future__ import annotations
 
