@@ -8,8 +8,9 @@ from pytorch_kinematics.transforms import matrix_to_quaternion
 import torchtraj
 from torchtraj.collision.validate import validate_states
 from torchtraj.collision.world import World
-from torchtraj.optim.ik import solve_ik
+from torchtraj.optim.ik import goal_candidates, solve_ik
 from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.seeds import penetration
 
 HAND = {"panda": "panda_hand", "ur5": "ee_link", "fetch": "gripper_link"}
 
@@ -165,3 +166,69 @@ def test_pose_target_reached_uses_its_tolerances(panda32):
     t2 = PoseTarget("panda_hand", t.position, t.quaternion, position_tolerance=0.003)
     assert not t2.reached(panda32, q).item()
     assert t.select(torch.tensor([0])).position_tolerance == t.position_tolerance
+
+
+# ---------------------------------------------------------------- goal candidates of pose-goal seeds
+def test_goal_candidates_are_distinct_valid_and_ranked():
+    r = torchtraj.robots.panda().to(torch.float64)
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]], dtype=torch.float64)
+    T = r.link_poses(q)[:, r.link_index("panda_hand")]
+    target = PoseTarget("panda_hand", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    start = torch.zeros(1, 7, dtype=torch.float64)
+    world = World.from_obstacles([{"kind": "box", "position": [0.45, 0.25, 0.45], "size": [0.08, 0.08, 0.08]}],
+                                 dtype=torch.float64)
+    model = torchtraj.collision.make_collision_model(r, "spheres")
+    c = goal_candidates(r, target, start, world, num=4, model=model, generator=torch.Generator().manual_seed(0))
+    k = int(c.count[0])
+    assert c.q.shape == (1, 4, 7) and k >= 2  # measured: 4
+    got = c.q[0, :k]
+    assert validate_states(r, world.expand(k), got).all()
+    pos, rot = target.errors(r, got)
+    assert float(pos.max()) <= 5e-3 and float(rot.max()) <= 0.05
+    d = torch.cdist(got, got) + 10 * torch.eye(k, dtype=torch.float64)
+    assert float(d.min()) > 0.5  # at least `distinct` apart
+    # ranked by the penetration of their straight lines from the start, least first
+    lines = Problem(r, start.expand(k, 7), got, None, world.expand(k), 12).straight_line()
+    score = penetration(model, world.expand(k), lines, 0.01)
+    torch.testing.assert_close(score, c.score[0, :k])
+    assert bool((score[1:] >= score[:-1]).all())
+
+
+def test_pose_goal_starts_aim_at_different_ik_solutions():
+    r = torchtraj.robots.panda().to(torch.float64)
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]] * 2, dtype=torch.float64)
+    T = r.link_poses(q)[:, r.link_index("panda_hand")]
+    target = PoseTarget("panda_hand", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    start = torch.zeros(2, 7, dtype=torch.float64)
+    planner = torchtraj.Planner(r, n_steps=8)
+    world = World.empty(2, dtype=torch.float64)
+    problem = Problem(r, start, None, target, world, 8)
+    rows, inits = planner._ik_seed_problem(r, problem, target, 3, planner.collision)
+    assert rows.batch_size == 6 and inits.shape == (6, 8, 7)
+    torch.testing.assert_close(inits[:, -1], rows.goal)  # straight lines to each row's candidate
+    torch.testing.assert_close(inits[:, 0], start.repeat_interleave(3, 0))
+    assert target.select(torch.arange(2).repeat_interleave(3)).reached(r, rows.goal).all()
+    for b in range(2):  # the three starts of a problem run to three distinct IK solutions
+        g = rows.goal[3 * b: 3 * b + 3]
+        assert float((torch.cdist(g, g) + 10 * torch.eye(3, dtype=torch.float64)).min()) > 0.5
+
+
+def test_pose_goal_beside_an_obstacle_is_reached():
+    """A grasp pose of MBM table_under_pick, its hand 1-2 cm from the shelf: planned from the same
+    straight line, the joint goal succeeded while the pose goal ended 1.3-9 cm off the target
+    (the collision rows, weighted 20 mu, bought off the pose rows, weighted mu)."""
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+
+    r = torchtraj.robots.panda().to(torch.float64)
+    world, start, goal = stack_problems(load_mbm_problems("table_under_pick", joint_names=r.joint_names)[:2])
+    start, goal = start.double(), goal.double()
+    T = r.link_poses(goal)[:, r.link_index("panda_hand")]
+    target = PoseTarget("panda_hand", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    line = Problem(r, start, goal, None, None, 12).straight_line()
+    planner = torchtraj.Planner(r, n_starts=1, max_starts=1)
+    joint = planner(start, goal, world, init=line)
+    pose = planner(start, target, world, init=line)
+    assert joint.success.all()
+    pos, rot = target.errors(r, pose.traj[:, -1])
+    assert float(pos.max()) <= 5e-3 and float(rot.max()) <= 0.05, pos  # measured before: 0.013, 0.090 m
+    assert pose.success.all()

@@ -22,7 +22,7 @@ from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
-from torchtraj.optim.ik import solve_ik
+from torchtraj.optim.ik import goal_candidates
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.seeds import via_point_seeds
@@ -302,7 +302,12 @@ class Planner(nn.Module):
                       coeff=collision_coeff, d_self=d_self)
             if collision is not None else None
         )
-        self.pose_goal = PoseGoal()
+        # a pose goal is as hard a constraint as the joint goal it replaces (which is eliminated):
+        # an l1 penalty holds a constraint exactly only where its weight exceeds its multiplier,
+        # and near the target that multiplier is what the collision rows (weight coeff * mu) gain
+        # by moving the end; with weight mu alone the end drifts 1-9 cm off a target beside an
+        # obstacle (MBM table_pick/_under_pick). So the pose rows weigh as much as a collision row.
+        self.pose_goal = PoseGoal(coeff=collision_coeff)
         for i, t in enumerate(terms or []):
             if not isinstance(t, Term):
                 raise TypeError(f"terms[{i}]: expected a torchtraj Term, got {type(t).__name__}")
@@ -404,16 +409,39 @@ class Planner(nn.Module):
                 out[i] = paths[k]
         return torch.stack(out)
 
-    def _ik_seed_problem(self, robot: Robot, problem: Problem, start: Tensor, pose: PoseTarget, world) -> Problem:
-        """The joint-goal problem whose straight line and via-point seeds initialize a pose-goal
-        problem: its goal is the best collision-free IK solution of the target (batched
-        Levenberg-Marquardt from the start and seeded restarts, `torchtraj.optim.ik`); a target
-        without a valid solution keeps its best attempt, and the SCO and validator decide."""
+    def _ik_seed_problem(self, robot: Robot, problem: Problem, pose: PoseTarget, K: int, coll) -> tuple[Problem, Tensor]:
+        """Joint-goal stand-ins of a pose-goal problem for its seeds, one per start row.
+
+        Returns the problem of the B*K start rows (row b*K + k of problem b) whose joint goal is
+        IK candidate k mod c_b of problem b's target (`torchtraj.optim.ik.goal_candidates`: up to
+        K distinct collision-free solutions, those whose straight line from the start runs least
+        through the scene first; c_b of them, or its best attempt when none is valid), and the
+        (B*K, T, n) first trajectories: the straight line to the row's candidate while problem b
+        has distinct candidates left, else a via-point seed to it. So the racing starts, and the
+        refills of each row, aim at different IK solutions. Only the seeds use these stand-ins:
+        the SCO's problem keeps the pose goal (its last waypoint free under the `PoseGoal` term),
+        and the validator and pose tolerance decide success.
+        """
+        B, n = problem.batch_size, robot.n
+        model = coll.model if coll is not None and problem.world is not None else None
         with torch.no_grad():
-            ik = solve_ik(robot, pose,
-                          num_solutions=1, seed_q=start.detach(), world=world,
-                          generator=torch.Generator().manual_seed(self.seed))
-        return Problem(robot, start.detach(), ik.best.to(start), None, world, self.n_steps)
+            cand = goal_candidates(robot, pose, problem.start, problem.world, num=K, model=model,
+                                   d_safe=coll.d_safe if coll is not None else 0.0, n_steps=self.n_steps,
+                                   generator=torch.Generator().manual_seed(self.seed))
+        c = cand.count.clamp(min=1).cpu()  # (B,)
+        k = torch.arange(K).repeat(B)  # (B*K,) the start number of each row
+        rep = torch.arange(B).repeat_interleave(K)  # (B*K,) the problem of each row
+        dev = problem.start.device
+        goals = cand.q[rep.to(dev), (k % c[rep]).to(dev)]  # (B*K, n)
+        rows = problem.select(rep.to(dev))
+        rows = Problem(robot, rows.start, goals.to(rows.start), None, rows.world, self.n_steps)
+        inits = rows.straight_line()  # (B*K, T, n)
+        # rows past their problem's distinct candidates: via-point seed number k (salt k) to it
+        via = (k >= c[rep]).nonzero().flatten().tolist()
+        if via:
+            idx = torch.tensor(via, device=dev)
+            inits[idx] = self._seed_paths(rows.select(idx), [int(k[i]) for i in via], coll)
+        return rows, inits
 
     def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
         """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
@@ -524,11 +552,14 @@ class Planner(nn.Module):
         K, max_starts = self.starts(racing)
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
         big = problem.select(rep)
-        # seeds of a pose goal run to a collision-free IK solution of it (its last waypoint stays free)
-        seed_src = self._ik_seed_problem(robot, problem, start, pose, world) if pose is not None and init is None else problem
-        big_seed = seed_src.select(rep) if seed_src is not problem else big
+        # seeds of a pose goal run to collision-free IK solutions of it, a different one per start
+        # row where there are several (the last waypoint stays free in the SCO)
         t0 = time.perf_counter()
-        inits = self._seeds(seed_src, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        if pose is not None and init is None:
+            big_seed, inits = self._ik_seed_problem(robot, problem, pose, K, coll)  # B*K rows, (B*K, T, n)
+        else:
+            big_seed = big
+            inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
         timings["seeds"] += time.perf_counter() - t0
         seed_of = list(range(K)) * B  # which seed of its problem each row runs
         attempt = [0] * (B * K)

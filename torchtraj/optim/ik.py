@@ -36,9 +36,10 @@ from torch import Tensor
 
 from torchtraj.collision.validate import validate_states
 from torchtraj.collision.world import World
-from torchtraj.optim.problem import PoseTarget
+from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.seeds import penetration
 
-__all__ = ["IKResult", "solve_ik"]
+__all__ = ["IKResult", "solve_ik", "GoalCandidates", "goal_candidates"]
 
 
 @dataclass
@@ -234,3 +235,60 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
         out_q[b], out_ep[b], out_er[b] = q3[b, fill], ep3[b, fill], er3[b, fill]
         out_ok[b, : len(kept)] = True
     return IKResult(out_q, out_ok, out_ep, out_er, count.to(dev) > 0, count.to(dev), it)
+
+
+@dataclass
+class GoalCandidates:
+    """Goal configurations of a batch of pose targets for a planner's seeds (batch first).
+
+    Attributes:
+        q: ``(B, S, n)`` candidates, the most promising first (rows past ``count`` repeat the first).
+        count: ``(B,)`` long: distinct valid candidates (0: none valid, ``q[:, 0]`` is the best attempt).
+        score: ``(B, S)`` straight-line penetration of the sphere model from the start (m; 0 without a model).
+    """
+
+    q: Tensor
+    count: Tensor
+    score: Tensor
+
+
+def goal_candidates(robot, target: PoseTarget, start: Tensor, world: World | None = None, num: int = 4,
+                    model=None, d_safe: float = 0.01, n_steps: int = 12, restarts: int = 32, distinct: float = 0.5,
+                    generator: torch.Generator | None = None) -> GoalCandidates:
+    """Several distinct collision-free IK solutions per target, ranked as goals of seed trajectories.
+
+    A redundant arm reaches a pose on a continuum of configurations (for 7 joints and a full pose,
+    a one-dimensional self-motion manifold per IK branch), and in clutter the configuration nearest
+    to the start is often behind an obstacle as seen from the start. So: ``num`` solutions at
+    least ``distinct`` rad apart in joint space (different branches, or far along one), from
+    ``restarts`` LM seeds per target (`solve_ik`, the start first), each scored by how deep the
+    straight line start -> solution runs through the scene under the sphere ``model``
+    (`torchtraj.optim.seeds.penetration`, the same score that ranks via-point seeds: a seed that
+    collides less needs fewer QPs to become feasible); ties by joint distance to the start.
+
+    Args:
+        robot, target, start ``(B, n)``, world: as `solve_ik` (start is its ``seed_q``).
+        num: S candidates kept per target.   model, d_safe: the `CollisionModel` (or None) and
+        margin of the score.   n_steps: waypoints of the scored straight line.
+        restarts, distinct, generator: passed to `solve_ik`.
+    """
+    ik = solve_ik(robot, target, num_solutions=num, restarts=restarts, seed_q=start, world=world,
+                  generator=generator, distinct=distinct)
+    B, S, n = ik.q.shape
+    dist = (ik.q - start[:, None]).norm(dim=-1)  # (B, S)
+    score = torch.zeros_like(dist)
+    if model is not None and world is not None:
+        w = world.to(dtype=start.dtype, device=start.device)
+        w = w.expand(B) if w.batch_size == 1 and B > 1 else w
+        rep = torch.arange(B, device=start.device).repeat_interleave(S)  # (B*S,)
+        lines = Problem(robot, start[rep], ik.q.reshape(B * S, n), None, w[rep], n_steps).straight_line()
+        score = penetration(model, w[rep], lines, d_safe).reshape(B, S)  # (B, S)
+    # valid candidates by score, then distance; the invalid fill (repeats of the best attempt) last
+    key = torch.where(ik.valid, score + 1e-6 * dist, torch.full_like(score, math.inf))
+    order = key.argsort(dim=1, stable=True)  # (B, S)
+    q = torch.gather(ik.q, 1, order[..., None].expand(B, S, n))
+    sc = torch.gather(score, 1, order)
+    c = ik.count.clamp(min=1)
+    fill = torch.arange(S, device=q.device)[None] >= c[:, None]  # (B, S)
+    q = torch.where(fill[..., None], q[:, :1], q)
+    return GoalCandidates(q, ik.count, torch.where(fill, sc[:, :1], sc))
