@@ -8,7 +8,7 @@ from pytorch_kinematics.transforms import matrix_to_quaternion
 import torchtraj
 from torchtraj.collision.validate import validate_states
 from torchtraj.collision.world import World
-from torchtraj.optim.ik import goal_candidates, solve_ik
+from torchtraj.optim.ik import goal_candidates, nearest_turn, solve_ik
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.seeds import penetration
 
@@ -232,3 +232,23 @@ def test_pose_goal_beside_an_obstacle_is_reached():
     pos, rot = target.errors(r, pose.traj[:, -1])
     assert float(pos.max()) <= 5e-3 and float(rot.max()) <= 0.05, pos  # measured before: 0.013, 0.090 m
     assert pose.success.all()
+
+
+def test_nearest_turn_keeps_poses_and_limits():
+    r = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
+    wide = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
+    # a Panda whose first and last joints turn +-2 pi (as a UR5's may): same links, wider limits
+    lo, hi = wide.lower.clone(), wide.upper.clone()
+    lo[[0, 6]], hi[[0, 6]] = -2 * math.pi, 2 * math.pi
+    wide.lower.copy_(lo), wide.upper.copy_(hi)
+    q = torch.tensor([[5.5, 0.1, 0.2, -1.5, 0.0, 1.5, -5.9], [-1.0, 0.1, 0.2, -1.5, 0.0, 1.5, 0.3]], dtype=torch.float64)
+    ref = torch.zeros(2, 7, dtype=torch.float64)
+    out = nearest_turn(wide, q, ref)
+    torch.testing.assert_close(out[:, [0, 6]], torch.tensor([[5.5 - 2 * math.pi, 2 * math.pi - 5.9], [-1.0, 0.3]],
+                                                             dtype=torch.float64))
+    torch.testing.assert_close(out[:, 1:6], q[:, 1:6])
+    torch.testing.assert_close(wide.link_poses(out), wide.link_poses(q))
+    assert wide.within_limits(out).all()
+    # within the Panda's own limits (+-2.9) no turn fits: unchanged
+    q2 = torch.tensor([[2.5, 0.1, 0.2, -1.5, 0.0, 1.5, 2.5]], dtype=torch.float64)
+    torch.testing.assert_close(nearest_turn(r, q2, -torch.ones(1, 7, dtype=torch.float64) * 2.5), q2)

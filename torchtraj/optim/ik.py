@@ -39,7 +39,7 @@ from torchtraj.collision.world import World
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.seeds import penetration
 
-__all__ = ["IKResult", "solve_ik", "GoalCandidates", "goal_candidates"]
+__all__ = ["IKResult", "solve_ik", "GoalCandidates", "goal_candidates", "nearest_turn"]
 
 
 @dataclass
@@ -237,6 +237,27 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
     return IKResult(out_q, out_ok, out_ep, out_er, count.to(dev) > 0, count.to(dev), it)
 
 
+def nearest_turn(robot, q: Tensor, ref: Tensor) -> Tensor:
+    """``q`` with each revolute joint turned by the multiple of 2 pi that brings it nearest to
+    ``ref`` (broadcast against q) while staying within the joint limits.
+
+    A revolute joint at q_k + 2 pi m puts every link where q_k does, so poses, collisions and IK
+    validity are unchanged; on joints with ranges wider than 2 pi (the UR5's +-2 pi) random IK
+    restarts land a turn away from the start about half the time, and the seed's straight line
+    then sweeps a full extra turn through the scene.
+    """
+    rev = robot.revolute.to(q.device)  # (n,)
+    lo, hi = robot.lower.to(q), robot.upper.to(q)  # (n,)
+    two_pi = 2 * math.pi
+    shifted = q - two_pi * torch.round((q - ref) / two_pi)  # nearest turn, limits ignored
+    # step back toward q by whole turns until inside the limits (at most the turns moved)
+    for _ in range(4):
+        shifted = torch.where(shifted > hi + 1e-9, shifted - two_pi, shifted)
+        shifted = torch.where(shifted < lo - 1e-9, shifted + two_pi, shifted)
+    inside = (shifted >= lo - 1e-9) & (shifted <= hi + 1e-9)
+    return torch.where(rev & inside, shifted, q)
+
+
 @dataclass
 class GoalCandidates:
     """Goal configurations of a batch of pose targets for a planner's seeds (batch first).
@@ -275,6 +296,7 @@ def goal_candidates(robot, target: PoseTarget, start: Tensor, world: World | Non
     ik = solve_ik(robot, target, num_solutions=num, restarts=restarts, seed_q=start, world=world,
                   generator=generator, distinct=distinct)
     B, S, n = ik.q.shape
+    ik.q = nearest_turn(robot, ik.q, start[:, None])  # same poses (and validity), shorter lines
     dist = (ik.q - start[:, None]).norm(dim=-1)  # (B, S)
     score = torch.zeros_like(dist)
     if model is not None and world is not None:
