@@ -203,14 +203,21 @@ def test_pose_goal_starts_aim_at_different_ik_solutions():
     planner = torchtraj.Planner(r, n_steps=8)
     world = World.empty(2, dtype=torch.float64)
     problem = Problem(r, start, None, target, world, 8)
-    rows, inits = planner._ik_seed_problem(r, problem, target, 3, planner.collision)
-    assert rows.batch_size == 6 and inits.shape == (6, 8, 7)
-    torch.testing.assert_close(inits[:, -1], rows.goal)  # straight lines to each row's candidate
-    torch.testing.assert_close(inits[:, 0], start.repeat_interleave(3, 0))
-    assert target.select(torch.arange(2).repeat_interleave(3)).reached(r, rows.goal).all()
-    for b in range(2):  # the three starts of a problem run to three distinct IK solutions
-        g = rows.goal[3 * b: 3 * b + 3]
+    paths = planner._ik_seed_problem(r, problem, target, 3, planner.collision)
+    bs, js = [0, 0, 0, 1, 1, 1, 0, 0], [0, 1, 2, 0, 1, 2, 3, 4]
+    out = paths(bs, js)
+    assert out.shape == (8, 8, 7)
+    torch.testing.assert_close(out[:, 0], start[bs])
+    ends = out[:, -1]
+    assert target.select(torch.tensor(bs)).reached(r, ends).all()  # every seed ends at an IK solution
+    for b in range(2):  # seeds 0, 1, 2 of a problem: straight lines to three distinct IK solutions
+        g = ends[3 * b: 3 * b + 3]
         assert float((torch.cdist(g, g) + 10 * torch.eye(3, dtype=torch.float64)).min()) > 0.5
+        mid = out[3 * b: 3 * b + 3, 4]
+        torch.testing.assert_close(mid, start[b] + 4 / 7 * (g - start[b]))
+    # seeds 3 and 4 go back to candidates 0 and 1, through a via point (not the straight line)
+    torch.testing.assert_close(ends[6:], ends[:2])
+    assert float((out[6:, 4] - out[:2, 4]).norm(dim=-1).min()) > 1e-3
 
 
 def test_pose_goal_beside_an_obstacle_is_reached():

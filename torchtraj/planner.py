@@ -409,39 +409,39 @@ class Planner(nn.Module):
                 out[i] = paths[k]
         return torch.stack(out)
 
-    def _ik_seed_problem(self, robot: Robot, problem: Problem, pose: PoseTarget, K: int, coll) -> tuple[Problem, Tensor]:
-        """Joint-goal stand-ins of a pose-goal problem for its seeds, one per start row.
+    def _ik_seed_problem(self, robot: Robot, problem: Problem, pose: PoseTarget, S: int, coll):
+        """Joint-goal stand-ins of a pose-goal problem for its seeds: a function that gives seed
+        number j of problem b, for lists of (b, j).
 
-        Returns the problem of the B*K start rows (row b*K + k of problem b) whose joint goal is
-        IK candidate k mod c_b of problem b's target (`torchtraj.optim.ik.goal_candidates`: up to
-        K distinct collision-free solutions, those whose straight line from the start runs least
-        through the scene first; c_b of them, or its best attempt when none is valid), and the
-        (B*K, T, n) first trajectories: the straight line to the row's candidate while problem b
-        has distinct candidates left, else a via-point seed to it. So the racing starts, and the
-        refills of each row, aim at different IK solutions. Only the seeds use these stand-ins:
-        the SCO's problem keeps the pose goal (its last waypoint free under the `PoseGoal` term),
-        and the validator and pose tolerance decide success.
+        Problem b's stand-in goals are its IK candidates (`torchtraj.optim.ik.goal_candidates`:
+        up to S distinct collision-free solutions, those whose straight line from the start runs
+        least through the scene first; c_b of them, or the best attempt when none is valid).
+        Seed j runs to candidate j mod c_b: the straight line while j < c_b (each candidate's
+        first try), else via-point seed j to it. So the racing starts and the refills of a problem
+        go through its IK solutions in turn, as the seeds of a joint goal go through via points.
+        Only the seeds use these goals: the SCO's problem keeps the pose goal (its last waypoint
+        free under the `PoseGoal` term), and the validator and pose tolerance decide success.
         """
-        B, n = problem.batch_size, robot.n
         model = coll.model if coll is not None and problem.world is not None else None
         with torch.no_grad():
-            cand = goal_candidates(robot, pose, problem.start, problem.world, num=K, model=model,
+            cand = goal_candidates(robot, pose, problem.start, problem.world, num=S, model=model,
                                    d_safe=coll.d_safe if coll is not None else 0.0, n_steps=self.n_steps,
                                    generator=torch.Generator().manual_seed(self.seed))
-        c = cand.count.clamp(min=1).cpu()  # (B,)
-        k = torch.arange(K).repeat(B)  # (B*K,) the start number of each row
-        rep = torch.arange(B).repeat_interleave(K)  # (B*K,) the problem of each row
+        c = cand.count.clamp(min=1).tolist()  # (B,)
         dev = problem.start.device
-        goals = cand.q[rep.to(dev), (k % c[rep]).to(dev)]  # (B*K, n)
-        rows = problem.select(rep.to(dev))
-        rows = Problem(robot, rows.start, goals.to(rows.start), None, rows.world, self.n_steps)
-        inits = rows.straight_line()  # (B*K, T, n)
-        # rows past their problem's distinct candidates: via-point seed number k (salt k) to it
-        via = (k >= c[rep]).nonzero().flatten().tolist()
-        if via:
-            idx = torch.tensor(via, device=dev)
-            inits[idx] = self._seed_paths(rows.select(idx), [int(k[i]) for i in via], coll)
-        return rows, inits
+
+        def paths(bs: list, js: list) -> Tensor:  # (P, T, n): seed js[i] of problem bs[i]
+            rows = problem.select(torch.tensor(bs, device=dev))
+            goals = cand.q[torch.tensor(bs, device=dev), torch.tensor([j % c[b] for b, j in zip(bs, js)], device=dev)]
+            rows = Problem(robot, rows.start, goals.to(rows.start), None, rows.world, self.n_steps)
+            out = rows.straight_line()  # (P, T, n)
+            via = [i for i, (b, j) in enumerate(zip(bs, js)) if j >= c[b]]
+            if via:
+                idx = torch.tensor(via, device=dev)
+                out[idx] = self._seed_paths(rows.select(idx), [js[i] for i in via], coll)
+            return out
+
+        return paths
 
     def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
         """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
@@ -552,13 +552,16 @@ class Planner(nn.Module):
         K, max_starts = self.starts(racing)
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
         big = problem.select(rep)
-        # seeds of a pose goal run to collision-free IK solutions of it, a different one per start
-        # row where there are several (the last waypoint stays free in the SCO)
+        # seeds of a pose goal run to its collision-free IK solutions in turn (seed j of a problem
+        # to candidate j mod count; the last waypoint stays free in the SCO); seed_paths(rows, js)
+        # gives seed js[i] of start row rows[i], for the first seeds and the refills alike
         t0 = time.perf_counter()
         if pose is not None and init is None:
-            big_seed, inits = self._ik_seed_problem(robot, problem, pose, K, coll)  # B*K rows, (B*K, T, n)
+            ik_paths = self._ik_seed_problem(robot, problem, pose, max_starts, coll)
+            seed_paths = lambda rows, js: ik_paths([i // K for i in rows], js)  # noqa: E731
+            inits = seed_paths(list(range(B * K)), list(range(K)) * B)  # (B*K, T, n)
         else:
-            big_seed = big
+            seed_paths = lambda rows, js: self._seed_paths(big.select(torch.tensor(rows, device=dev)), js, coll)  # noqa: E731
             inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
         timings["seeds"] += time.perf_counter() - t0
         seed_of = list(range(K)) * B  # which seed of its problem each row runs
@@ -576,8 +579,7 @@ class Planner(nn.Module):
                 used[i // K] += 1
                 seed_of[i] = used[i // K] - 1
                 attempt[i] += 1
-            idx = torch.tensor(give, device=dev)
-            trajs = self._seed_paths(big_seed.select(idx), [seed_of[i] for i in give], coll)
+            trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
             timings["seeds"] += time.perf_counter() - t0
             return {i: trajs[j] for j, i in enumerate(give)}
 
