@@ -22,7 +22,7 @@ from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
-from torchtraj.optim.ik import solve_ik
+from torchtraj.optim.ik import goal_candidates
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
@@ -313,7 +313,12 @@ class Planner(nn.Module):
                       coeff=collision_coeff, d_self=d_self)
             if collision is not None else None
         )
-        self.pose_goal = PoseGoal()
+        # a pose goal is as hard a constraint as the joint goal it replaces (which is eliminated):
+        # an l1 penalty holds a constraint exactly only where its weight exceeds its multiplier,
+        # and near the target that multiplier is what the collision rows (weight coeff * mu) gain
+        # by moving the end; with weight mu alone the end drifts 1-9 cm off a target beside an
+        # obstacle (MBM table_pick/_under_pick). So the pose rows weigh as much as a collision row.
+        self.pose_goal = PoseGoal(coeff=collision_coeff)
         for i, t in enumerate(terms or []):
             if not isinstance(t, Term):
                 raise TypeError(f"terms[{i}]: expected a torchtraj Term, got {type(t).__name__}")
@@ -432,16 +437,39 @@ class Planner(nn.Module):
                 out[i] = paths[k]
         return torch.stack(out)
 
-    def _ik_seed_problem(self, robot: Robot, problem: Problem, start: Tensor, pose: PoseTarget, world) -> Problem:
-        """The joint-goal problem whose straight line and via-point seeds initialize a pose-goal
-        problem: its goal is the best collision-free IK solution of the target (batched
-        Levenberg-Marquardt from the start and seeded restarts, `torchtraj.optim.ik`); a target
-        without a valid solution keeps its best attempt, and the SCO and validator decide."""
+    def _ik_seed_problem(self, robot: Robot, problem: Problem, pose: PoseTarget, S: int, coll):
+        """Joint-goal stand-ins of a pose-goal problem for its seeds: a function that gives seed
+        number j of problem b, for lists of (b, j).
+
+        Problem b's stand-in goals are its IK candidates (`torchtraj.optim.ik.goal_candidates`:
+        up to S distinct collision-free solutions, those whose straight line from the start runs
+        least through the scene first; c_b of them, or the best attempt when none is valid).
+        Seed j runs to candidate j mod c_b: the straight line while j < c_b (each candidate's
+        first try), else via-point seed j to it. So the racing starts and the refills of a problem
+        go through its IK solutions in turn, as the seeds of a joint goal go through via points.
+        Only the seeds use these goals: the SCO's problem keeps the pose goal (its last waypoint
+        free under the `PoseGoal` term), and the validator and pose tolerance decide success.
+        """
+        model = coll.model if coll is not None and problem.world is not None else None
         with torch.no_grad():
-            ik = solve_ik(robot, pose,
-                          num_solutions=1, seed_q=start.detach(), world=world,
-                          generator=torch.Generator().manual_seed(self.seed))
-        return Problem(robot, start.detach(), ik.best.to(start), None, world, self.n_steps)
+            cand = goal_candidates(robot, pose, problem.start, problem.world, num=S, model=model,
+                                   d_safe=coll.d_safe if coll is not None else 0.0, n_steps=self.n_steps,
+                                   generator=torch.Generator().manual_seed(self.seed))
+        c = cand.count.clamp(min=1).tolist()  # (B,)
+        dev = problem.start.device
+
+        def paths(bs: list, js: list) -> Tensor:  # (P, T, n): seed js[i] of problem bs[i]
+            rows = problem.select(torch.tensor(bs, device=dev))
+            goals = cand.q[torch.tensor(bs, device=dev), torch.tensor([j % c[b] for b, j in zip(bs, js)], device=dev)]
+            rows = Problem(robot, rows.start, goals.to(rows.start), None, rows.world, self.n_steps)
+            out = rows.straight_line()  # (P, T, n)
+            via = [i for i, (b, j) in enumerate(zip(bs, js)) if j >= c[b]]
+            if via:
+                idx = torch.tensor(via, device=dev)
+                out[idx] = self._seed_paths(rows.select(idx), [js[i] for i in via], coll)
+            return out
+
+        return paths
 
     def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
         """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
@@ -552,11 +580,17 @@ class Planner(nn.Module):
         K, max_starts = self.starts(racing)
         rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
         big = problem.select(rep)
-        # seeds of a pose goal run to a collision-free IK solution of it (its last waypoint stays free)
-        seed_src = self._ik_seed_problem(robot, problem, start, pose, world) if pose is not None and init is None else problem
-        big_seed = seed_src.select(rep) if seed_src is not problem else big
+        # seeds of a pose goal run to its collision-free IK solutions in turn (seed j of a problem
+        # to candidate j mod count; the last waypoint stays free in the SCO); seed_paths(rows, js)
+        # gives seed js[i] of start row rows[i], for the first seeds and the refills alike
         t0 = time.perf_counter()
-        inits = self._seeds(seed_src, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        if pose is not None and init is None:
+            ik_paths = self._ik_seed_problem(robot, problem, pose, max_starts, coll)
+            seed_paths = lambda rows, js: ik_paths([i // K for i in rows], js)  # noqa: E731
+            inits = seed_paths(list(range(B * K)), list(range(K)) * B)  # (B*K, T, n)
+        else:
+            seed_paths = lambda rows, js: self._seed_paths(big.select(torch.tensor(rows, device=dev)), js, coll, timings)  # noqa: E731
+            inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
         timings["seeds"] += time.perf_counter() - t0
         seed_of = list(range(K)) * B  # which seed of its problem each row runs
         attempt = [0] * (B * K)
@@ -574,8 +608,7 @@ class Planner(nn.Module):
                 used[i // K] += 1
                 seed_of[i] = used[i // K] - 1
                 attempt[i] += 1
-            idx = torch.tensor(give, device=dev)
-            trajs = self._seed_paths(big_seed.select(idx), [seed_of[i] for i in give], coll, timings)
+            trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
             timings["seeds"] += time.perf_counter() - t0
             return {i: trajs[j] for j, i in enumerate(give)}
 
