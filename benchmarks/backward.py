@@ -99,7 +99,8 @@ def timing_row(robot, B: int, repeats: int, problems: str = "sweep") -> dict:
         t2 = time.perf_counter()
         fwd.append(t1 - t0)
         bwd.append(t2 - t1)
-        statuses = {GradientStatus(int(k)).name: int(v) for k, v in zip(*torch.unique(res.gradient, return_counts=True))}
+        statuses = {GradientStatus(int(k)).name: int(v)
+                    for k, v in zip(*torch.unique(res.backward_status, return_counts=True))}
         active = sum(int(((r.value.abs() < 1e-4) & (m > 1e-7)).sum()) for r, m in zip(res.sco.rows, res.sco.multipliers))
     f, b = statistics.median(fwd), statistics.median(bwd)
     return {"problems": problems, "B": B, "n_steps": planner.n_steps, "n_starts": planner.n_starts, "forward_s": f, "backward_s": b, "ratio": b / f,
@@ -124,6 +125,42 @@ def memory_row(robot, mode: str, max_iter: int, B: int = 1) -> dict:
     return {"mode": mode, "max_iter": max_iter, "iterations_mean": float(res.iterations.double().mean()),
             "graph_bytes_forward": fw.total, "graph_bytes_backward": bw.total, "forward_s": t1 - t0,
             "backward_s": t2 - t1}
+
+
+ACCURACY_INPUTS = ("start", "goal", "world.position", "world.quaternion", "world.size", "smoothness.0.log_weight")
+
+
+def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, inputs=ACCURACY_INPUTS,
+                  newton_polish: bool = True) -> list:
+    """Table 3: per family x input, the relative error of the default call's gradient against
+    central differences of re-solves (`check_gradients`: FD_SETTINGS for the re-solves, each
+    Newton-polished, steps eps and eps/10, one random direction per input), its smoothness
+    verdict and the gradient status. The checked gradient is ``Planner(robot,
+    learn_weights=True)``'s own (TrajOpt's default SCO settings; learnable weights leave the
+    solution unchanged), as a user's ``loss.backward()`` gets it."""
+    from torchtraj._backward.gradcheck import check_gradients
+    from torchtraj.data.mbm import load_mbm_problems, mbm_families
+
+    rows = []
+    for family in families or mbm_families():
+        p = load_mbm_problems(family)[index]
+        start, goal, world = p.start[None].double(), p.goal[None].double(), p.world.to(dtype=torch.float64)
+        planner = torchtraj.Planner(robot, learn_weights=True, newton_polish=newton_polish)
+        W = torch.randn(planner.n_steps, robot.n, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        t0 = time.perf_counter()
+        rep = check_gradients(planner, start, goal, world, inputs=list(inputs), loss=lambda traj: (W * traj[0]).sum(),
+                              eps=eps, directions=1, rtol=1e-6, tight=True)
+        status = GradientStatus(int(rep.gradient[0])).name if rep.gradient is not None else None
+        for name in rep.rel_error:
+            rows.append({"family": family, "index": index, "input": name, "rel_error": rep.rel_error[name],
+                         "analytic": rep.analytic[name].tolist(), "numeric": rep.numeric[name].tolist(),
+                         "numeric_fine": rep.numeric_fine[name].tolist(), "nonsmooth": bool(rep.nonsmooth[name]),
+                         "status": status, "kkt_residual": rep.residual})
+            print(f"{family:17s} {name:24s} rel {rep.rel_error[name]:.1e} {'NOT SMOOTH ' if rep.nonsmooth[name] else ''}"
+                  f"analytic {rep.analytic[name][0]:+.6f} fd {rep.numeric[name][0]:+.6f} fd/10 "
+                  f"{rep.numeric_fine[name][0]:+.6f} status {status} residual {rep.residual}", flush=True)
+        print(f"{family}: {time.perf_counter() - t0:.0f} s", flush=True)
+    return rows
 
 
 def machine() -> dict:
@@ -170,8 +207,18 @@ if __name__ == "__main__":
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16, 64])
     ap.add_argument("--iters", type=int, nargs="*", default=[2, 5, 10, 20, 40])
     ap.add_argument("--problems", nargs="*", default=["sweep", "mbm"], choices=["sweep", "mbm"])
+    ap.add_argument("--accuracy", nargs="*", default=None, metavar="FAMILY",
+                    help="only table 3 (gradient accuracy at the defaults), for these families (none: all)")
+    ap.add_argument("--index", type=int, default=0, help="problem index of each family (table 3)")
     a = ap.parse_args()
-    if a.quick:
+    if a.accuracy is not None:
+        torch.set_num_threads(1)
+        rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index)
+        out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "backward_accuracy.json")
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        with open(out, "w") as f:
+            json.dump({"machine": machine(), "accuracy": rows}, f, indent=2)
+    elif a.quick:
         main(batches=(1, 4), iters=(2, 10), repeats=1, out=a.out, problem_sets=a.problems)
     else:
         main(batches=a.batches, iters=a.iters, repeats=a.repeats, out=a.out, problem_sets=a.problems)

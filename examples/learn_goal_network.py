@@ -100,7 +100,7 @@ def main(steps: int = 60, batch: int = 16, n_steps: int = 10, lr: float = 1e-2, 
         opt.step()
         losses.append(float(loss.detach()))
         if step % 10 == 0 or step == steps - 1:
-            ok = int(torch.isin(res.gradient, torch.tensor([int(c) for c in COMPUTED])).sum())
+            ok = int(torch.isin(res.backward_status, torch.tensor([int(c) for c in COMPUTED])).sum())
             print(f"step {step:3d} loss {losses[-1]:.4f} reach {float(reach.detach().mean()) * 100:.1f} cm "
                   f"gradient computed for {ok}/{batch}", flush=True)
     wall = time.perf_counter() - t0

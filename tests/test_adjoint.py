@@ -219,9 +219,13 @@ def test_nonfinite_derivative_is_isolated():
     start, goal, world = make_inputs(2)
     s = start.clone().requires_grad_(True)
     res = pl(s, goal, world)
+    before = res.gradient.clone()
+    assert res.gradient_report.status is None  # filled by the backward
     (loss_weights(T) * res.traj).sum().backward()
-    # (through the planner's previous interface the status tensor is updated in place)
-    assert int(res.gradient[1]) == GradientStatus.NONFINITE and int(res.gradient[0]) == GradientStatus.OK
+    # the backward's findings go to the report; the status tensor the user holds is never rewritten
+    assert torch.equal(res.gradient, before) and int(res.gradient[1]) == GradientStatus.OK
+    assert res.backward_status.tolist() == [int(GradientStatus.OK), int(GradientStatus.NONFINITE)]
+    assert res.gradient_report.backward_calls == 1
     assert torch.isfinite(s.grad).all() and s.grad[1].abs().max() == 0 and s.grad[0].abs().max() > 0
     assert all(torch.isfinite(p.grad).all() for p in pl.parameters() if p.grad is not None)
 

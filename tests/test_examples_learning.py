@@ -51,7 +51,7 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     net.zero_grad()
     loss.backward()
     # computed for every problem (OK: the converging call used the exact swept closest points)
-    assert all(int(g) == 0 for g in res.gradient), res.gradient
+    assert all(int(g) == 0 for g in res.backward_status), res.backward_status
     grads = [p.grad.clone() for p in net.parameters()]
     g2 = sum(float((g * g).sum()) for g in grads)
     assert g2 > 0 and all(torch.isfinite(g).all() for g in grads)

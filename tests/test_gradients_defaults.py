@@ -119,7 +119,7 @@ def test_gradient_status_on_the_bundled_problems():
     s = start.double().clone().requires_grad_(True)
     res = pl(s, goal.double(), world.to(dtype=torch.float64))
     (res.traj ** 2).sum().backward()
-    grad = res.gradient
+    grad = res.backward_status
     counts = {GradientStatus(int(k)).name: int(v) for k, v in zip(*torch.unique(grad, return_counts=True))}
     print("gradient status counts:", counts)
     terms = list(pl.smoothness) + [pl.collision]
@@ -141,3 +141,60 @@ def test_gradient_status_on_the_bundled_problems():
             assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
             assert s.grad[b].abs().max() == 0
     assert sum(counts.values()) == len(problems)
+
+
+def test_backward_uses_the_sweep_mode_of_its_forward(monkeypatch):
+    """`exact_sweep` is state of the shared collision model, set by every planner call: a racing
+    call between a differentiated forward and its ``loss.backward()`` switches it to the
+    bisection. The backward re-evaluates the rows in the mode its forward captured (and restores
+    the model's mode after); a backward that used the racing call's mode would differ (checked
+    by forcing it)."""
+    import torchtraj._backward.adjoint as adj
+
+    start, goal, world = mbm_case("table_pick")
+    # stopped early and differentiated anyway: continuous rows are violated (fixed slope) and active
+    pl = torchtraj.Planner(default_planner().robot, n_steps=6, settings=torchtraj.SCOSettings(max_iter=3),
+                           adjoint=torchtraj.AdjointSettings(unconverged="adjoint"), newton_polish=False)
+    W = torch.randn(6, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+
+    def grad(between=None):
+        s = start.clone().requires_grad_(True)
+        res = pl(s, goal, world)
+        if between is not None:
+            between()
+        (W * res.traj[0]).sum().backward()
+        return s.grad
+
+    def race():
+        with torch.no_grad():
+            pl(start, goal, world)
+        assert not pl.collision.model.exact_sweep
+
+    ref = grad()
+    assert ref.abs().max() > 0
+    assert torch.equal(grad(race), ref)
+    assert not pl.collision.model.exact_sweep  # the racing call's mode is back after the backward
+    capture = adj._capture_sweep_modes
+    monkeypatch.setattr(adj, "_capture_sweep_modes", lambda terms: tuple((m, False) for m, _ in capture(terms)))
+    assert not torch.allclose(grad(race), ref, rtol=1e-9, atol=0)
+
+
+def test_newton_polish_reaches_a_kkt_point_at_default_settings():
+    """At `Planner(robot)` defaults (TrajOpt's SCO tolerances) the SCO stops where its model stops
+    improving, not at a KKT point; the planner's Newton polish takes the kept solution to one (to
+    round-off), and the gradient changes accordingly."""
+    start, goal, world = mbm_case("table_under_pick")
+    out = {}
+    for polish in (False, True):
+        pl = torchtraj.Planner(default_planner().robot, learn_weights=True, newton_polish=polish)
+        s = start.clone().requires_grad_(True)
+        res = pl(s, goal, world)
+        (_loss(pl.n_steps)(res.traj)).backward()
+        out[polish] = (res, s.grad)
+    (r0, g0), (r1, g1) = out[False], out[True]
+    assert not bool(r0.polished.any()) and bool(r1.polished.all())
+    assert float(r0.kkt_residual[0]) > 1e-6  # the SCO's stopping point (measured 2.8e-3)
+    assert float(r1.kkt_residual[0]) < 1e-10
+    assert int(r1.backward_status[0]) == GradientStatus.OK
+    assert float((r1.traj - r0.traj).detach().abs().max()) < 1e-2  # the same local solution
+    assert float((g1 - g0).norm() / g1.norm()) > 1e-6  # and a different (the exact) gradient

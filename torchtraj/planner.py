@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from torchtraj._backward.adjoint import AdjointSettings, differentiable_traj
+from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differentiable_traj, gradient_report
+from torchtraj._backward.polish import polish as newton_polish_solution
 from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
@@ -164,16 +165,27 @@ class PlanResult:
         start_index: (B,) which initial trajectory was kept: 0 the straight line (or the given
             init), j >= 1 the j-th via-point seed.
         history: per problem, merit after each accepted step.
-        gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem (OK, WEAKLY_ACTIVE,
-            DEGENERATE, NOT_CONVERGED, INVALID, QP_FAILED, NONFINITE; the last four get a zero
-            gradient), or None when no input requires grad. DEGENERATE and NONFINITE are
-            written into this tensor by `loss.backward()`: read it after the backward pass.
+        gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem known at the
+            forward (OK, WEAKLY_ACTIVE, APPROXIMATE, NOT_CONVERGED, INVALID, QP_FAILED; the last
+            three get a zero gradient), or None when the call is not differentiated. Never
+            modified afterwards.
+        gradient_report: the `GradientReport` of the call (None when not differentiated). Its
+            ``status`` is None until ``loss.backward()`` runs through ``traj``; then it is
+            `gradient` plus what only the backward finds (DEGENERATE: singular KKT system,
+            minimum-norm solution; NONFINITE: zero gradient), the worst over repeated backwards.
+            `backward_status` reads it.
+        polished: (B,) bool, the kept solution was Newton-polished on its active set
+            (``Planner(newton_polish=True)``), or None where no polish was tried (racing calls,
+            unrolled gradients).
+        kkt_residual: (B,) largest |∇ₓLag| and |c_A| on the active set at the returned point
+            (after the polish; 0 for problems that did not converge), None where not measured.
         validation: the `ValidationResult` of the kept trajectories.
         sco: the `SCOResult` of the kept starts (B rows: final rows and QP multipliers at the
             kept trajectories, for the backward pass).
         timings: seconds for the whole batch: "total", "sco" (the SCO loops), inside it "terms"
             (term rows: kinematics and collision), "qp_build", "qp" (solves), "check" (exact
-            validation of candidates); "seeds"; "validate" (all exact validation, "check" included).
+            validation of candidates); "seeds"; "validate" (all exact validation, "check" included);
+            "polish" (the Newton polish of a differentiated call, `newton_polish`).
     """
 
     traj: Tensor
@@ -192,6 +204,15 @@ class PlanResult:
     sco: SCOResult = field(repr=False)
     timings: dict = field(default_factory=dict)
     gradient: Tensor | None = None
+    gradient_report: GradientReport | None = field(default=None, repr=False)
+    polished: Tensor | None = None
+    kkt_residual: Tensor | None = None
+
+    @property
+    def backward_status(self) -> Tensor | None:
+        """(B,) long `GradientStatus` after the last ``loss.backward()`` (`gradient` before one;
+        None when not differentiated)."""
+        return None if self.gradient_report is None else self.gradient_report.final
 
 
 class Planner(nn.Module):
@@ -241,6 +262,16 @@ class Planner(nn.Module):
             "unroll" (autograd through the accepted iterations), or "none" (detached output).
         adjoint: `AdjointSettings` of the backward pass (active-set tolerances, solver choice,
             the policy for unconverged problems); default `AdjointSettings()`.
+        newton_polish: a converging call (``search="converge"``, or "auto" with a backward graph)
+            finishes each converged kept solution with Newton steps on the KKT conditions of its
+            active set (`torchtraj._backward.polish`), so that the returned point is a KKT point
+            to round-off and the adjoint's gradient is the exact derivative there, rather than at
+            the SCO's stopping point (TrajOpt's loop stops where its model stops improving: at
+            the default tolerances about 1e-3 from stationary), and a warm-started re-solve of a
+            perturbed problem reaches the perturbed optimum. A polish that changes the active
+            set, leaves the joint limits or does not lower the KKT residual is dropped for that
+            problem (`PlanResult.polished`). Racing calls and ``backward="unroll"`` gradients
+            are never polished. Default True.
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
@@ -248,8 +279,11 @@ class Planner(nn.Module):
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
-                 search: str = "auto", learn_weights: bool | None = None):
+                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool = True):
         super().__init__()
+        if not isinstance(newton_polish, bool):
+            raise TypeError(f"newton_polish: expected True or False, got {newton_polish!r}")
+        self.newton_polish = newton_polish
         if search not in SEARCH_MODES:
             raise ValueError(f"search: expected one of {SEARCH_MODES}, got {search!r}")
         self.search = search
@@ -602,7 +636,42 @@ class Planner(nn.Module):
             history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
             init=take("init"), rows=rows, multipliers=multipliers,
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")})
-        out_traj, gradient = traj, None
+        gradient, report, polished, kkt_res = None, None, None, None
+        if not racing and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
+                and not (wants_grad and self.backward == "unroll"):
+            # a converging call ends at a KKT point: the kept solutions Newton-polished on their
+            # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
+            # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
+            t0 = time.perf_counter()
+            polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
+            timings["polish"] = time.perf_counter() - t0
+            if bool(polished.any()):
+                # the exact validator judges the polished points (they moved by the SCO's distance
+                # from stationarity); one that fails where the SCO's point passed is dropped
+                t0 = time.perf_counter()
+                idx = torch.nonzero(polished).flatten()
+                v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
+                ok = v.valid.to(dev)
+                if pose is not None:
+                    ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
+                for j, b in enumerate(idx.tolist()):
+                    if bool(ok[j]) or not bool(success[b]):
+                        verdicts[b] = (v, j, bool(ok[j]))
+                    else:
+                        polished[b] = False
+                t_val += time.perf_counter() - t0
+                kkt_res = torch.where(polished, kkt_res[1], kkt_res[0])
+                keep = polished.to(sco.traj.device)
+                traj_p = torch.where(keep[:, None, None], polished_sco.traj, sco.traj)
+                mult_p = [torch.where(keep.to(m.device)[r.batch.to(m.device)], mp, m) if len(r) else m
+                          for r, mp, m in zip(sco.rows, polished_sco.multipliers, sco.multipliers)]
+                success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
+                success &= valid_start.to(dev) & valid_goal.to(dev)
+                validation = _gather_validation(verdicts)
+                sco = dataclasses.replace(sco, traj=traj_p, multipliers=mult_p, valid=success.clone())
+            else:
+                kkt_res = kkt_res[0]
+        out_traj = sco.traj
         if wants_grad:
             # the problem built from the inputs themselves (not detached): what gradients flow to
             theta = Problem(robot, start, joint_goal, pose, world, self.n_steps)
@@ -613,14 +682,19 @@ class Planner(nn.Module):
                                                            int(Status.CANCELLED)], device=sco.status.device))
             sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
                                                                 sco.status))
+            # the backward fills `report`; the returned status tensor is never rewritten
+            report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
-                                                     mode=self.backward, adjoint=self.adjoint_settings)
+                                                     mode=self.backward, adjoint=self.adjoint_settings, report=report)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
         return PlanResult(
             traj=out_traj,
             gradient=gradient,
+            gradient_report=report,
+            polished=polished,
+            kkt_residual=kkt_res,
             success=success,
             status=sco.status,
             iterations=sco.iterations,
@@ -636,6 +710,32 @@ class Planner(nn.Module):
             sco=sco,
             timings=timings,
         )
+
+    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True):
+        """The kept solutions Newton-polished on their active sets (converged ones only).
+
+        Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
+        the polish kept the active set, the joint limits and lowered the KKT residual, and the
+        KKT residuals (before, after) (2, B), 0 for problems not converged).
+
+        Tolerances: those of the backward (`AdjointSettings.active_tol`, default
+        ``max(cnt_tolerance, 1e-6)``, and ``multiplier_tol``), so the polish solves exactly the
+        system whose implicit derivative the adjoint takes. 4 Newton steps (quadratic
+        convergence: from the SCO's stopping point, about 1e-3 to 1e-7 from stationary, to
+        round-off). With ``polish=False`` only the residual is measured (no step)."""
+        adj = self.adjoint_settings or AdjointSettings()
+        tol = adj.active_tol if adj.active_tol is not None else max(self.settings.cnt_tolerance, 1e-6)
+        dev = sco.traj.device
+        use = (sco.status == int(Status.CONVERGED)).to(dev)
+        zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
+        if not bool(use.any()):
+            return sco, torch.zeros_like(use), zeros
+        out = newton_polish_solution(problem, terms, sco.traj, sco.rows, sco.multipliers, use, active_tol=tol,
+                                     multiplier_tol=adj.multiplier_tol, iterations=4 if polish else 0)
+        res0, res1 = out.residual0.to(dev), out.residual.to(dev)
+        keep = use & out.consistent.to(dev) & torch.isfinite(res1) & (res1 <= res0) if polish else torch.zeros_like(use)
+        residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
+        return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers), keep, residual
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:

@@ -31,6 +31,7 @@ F free waypoints, N = F·n unknowns, M active rows per problem (padded), R rows 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 from dataclasses import dataclass
@@ -199,6 +200,9 @@ class AdjointContext:
         settings: `AdjointSettings`.
         report: the `GradientReport` the backward writes into.
         legacy_status: (B,) tensor also updated in place (None: never; see `differentiable_traj`).
+        sweep_modes: ``(model, exact_sweep)`` of every collision model of the terms, as the forward
+            saw them: the backward re-evaluates the rows in that mode (`_sweep_modes`), whatever
+            calls ran on the shared model between the forward and ``loss.backward()``.
     """
 
     problem: Problem
@@ -214,6 +218,38 @@ class AdjointContext:
     settings: AdjointSettings
     report: GradientReport
     legacy_status: Tensor | None = None
+    sweep_modes: tuple = ()
+
+
+def _capture_sweep_modes(terms) -> tuple:
+    """``((model, bool), ...)``: the ``exact_sweep`` mode of each distinct collision model of the terms."""
+    out, seen = [], set()
+    for term in terms:
+        model = getattr(term, "model", None)
+        if model is not None and hasattr(model, "exact_sweep") and id(model) not in seen:
+            seen.add(id(model))
+            out.append((model, bool(model.exact_sweep)))
+    return tuple(out)
+
+
+@contextlib.contextmanager
+def _sweep_modes(modes: tuple):
+    """Within the block, each model's ``exact_sweep`` as captured at the forward; restored after.
+
+    Why: ``exact_sweep`` is state of the (shared) collision model, set by each planner call (exact
+    swept closest points for a differentiated call, bisection for a racing one). The rows the
+    backward differentiates must be the rows of the forward's solution: a racing call between the
+    forward and ``loss.backward()`` must not switch them to the bisection's closest points, whose
+    curvature is not differentiated (H would miss it and the first derivative be quantized).
+    """
+    saved = [(m, m.exact_sweep) for m, _ in modes]
+    try:
+        for m, mode in modes:
+            m.exact_sweep = mode
+        yield
+    finally:
+        for m, mode in saved:
+            m.exact_sweep = mode
 
 
 class PlannerAdjoint(torch.autograd.Function):
@@ -268,7 +304,7 @@ class PlannerAdjoint(torch.autograd.Function):
         g[c.pick] = grad_traj  # (P, T, n)
         g[~c.use] = 0.0
         times = problem.free_times
-        with torch.enable_grad():
+        with torch.enable_grad(), _sweep_modes(c.sweep_modes):
             kkt = build_kkt(problem, c.terms, c.rows, c.classes, c.use, c.x_star, c.bounds,
                             solver=c.settings.solver, dense_max=c.settings.dense_max)  # step 1
             w, y, degenerate = solve_kkt(kkt, -g[:, times].reshape(P, -1))  # step 2: (P, F, n), (P, M)
@@ -395,7 +431,8 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
     bounds = active_bounds(free, robot.lower.to(free), robot.upper.to(free), tol)
     context = AdjointContext(problem=theta, terms=tuple(terms), rows=tuple(res.rows), classes=classes, x_star=res.traj,
                              pick=pick, use=use, names=tuple(names), params=tuple(params), bounds=bounds,
-                             settings=adjoint, report=report, legacy_status=legacy)
+                             settings=adjoint, report=report, legacy_status=legacy,
+                             sweep_modes=_capture_sweep_modes(terms))
     traj = PlannerAdjoint.apply(context, res.traj[pick], *tensors, *params)
     return traj, status
 

@@ -13,10 +13,12 @@ MotionBenchMaker problems at the `Planner` defaults):
   on the planner for the duration of the check);
 - a solution that is stationary to round-off. TrajOpt's QP holds the constraints linearized, so
   near a solution with curved active constraints its trust region collapses before the point is
-  stationary (about 1e-7 here, or 1e-3 where a row's own derivative is inexact, e.g. a closest
-  point found by bisection): ``polish=True`` (default) finishes every solve, the unperturbed one
-  included, with Newton steps on its active set (`torchtraj._backward.polish`), and the analytic
-  gradient is the planner's adjoint at that polished point;
+  stationary (about 1e-7 with `FD_SETTINGS`, 1e-3 at the default tolerances): ``polish=True``
+  (default) finishes every re-solve with Newton steps on its active set
+  (`torchtraj._backward.polish`). The checked gradient is by default the planner's own
+  (``analytic="planner"``: a `Planner` with ``newton_polish=True``, the default, polishes its
+  differentiated solutions itself, at its own settings), or the adjoint at the check's own
+  polished solve (``analytic="polished"``);
 - an active set that holds within ±ε. Where the differences at ε and ε/10 disagree by more than
   `rtol` (or the polish finds the active set changed), the solution map is not smooth at that
   scale: the input is reported in `GradCheckResult.nonsmooth` instead of being called an error.
@@ -187,7 +189,7 @@ def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | Non
                     loss: Callable[[Tensor], Tensor] | None = None, eps: float = 1e-4,
                     directions: int | None = None, rtol: float = 1e-4,
                     generator: torch.Generator | None = None, tight: bool = False,
-                    polish: bool = True) -> GradCheckResult:
+                    polish: bool = True, analytic: str | None = None) -> GradCheckResult:
     """Compare the planner's gradients with central differences of re-solved problems.
 
     Args:
@@ -204,8 +206,14 @@ def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | Non
         rtol: tolerance of `GradCheckResult.ok` and of the smoothness test.
         generator: random directions' generator (default seeded 0).
         tight: set `FD_SETTINGS` on the planner's SCO and QP settings during the check.
-        polish: Newton-polish every solve on its active set (module doc); the re-solves are
+        polish: Newton-polish every re-solve on its active set (module doc); the re-solves are
             warm-started at the (polished) solution.
+        analytic: where the checked gradient comes from. "planner": the planner's own
+            differentiated call at its own settings (what ``loss.backward()`` gives a user; with
+            ``tight=True`` the differences still use `FD_SETTINGS`); "polished": the adjoint at the
+            polished solve made with the check's settings. Default: "planner" when the planner
+            Newton-polishes its solutions itself (``Planner(newton_polish=True)``, the default) or
+            ``polish`` is False, else "polished".
 
     Returns:
         a `GradCheckResult`.
@@ -214,6 +222,12 @@ def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | Non
         raise ValueError(f"eps: expected > 0, got {eps!r}")
     if directions is not None and (not isinstance(directions, int) or directions < 1):
         raise ValueError(f"directions: expected None or an int >= 1, got {directions!r}")
+    source = analytic
+    if source is None:
+        source = "planner" if (getattr(planner, "newton_polish", False) and planner.backward == "adjoint") \
+            or not polish else "polished"
+    if source not in ("planner", "polished"):
+        raise ValueError(f"analytic: expected 'planner', 'polished' or None, got {analytic!r}")
     loss = loss or _default_loss
     gen = generator or torch.Generator().manual_seed(0)
     params = {k: p for k, p in planner.named_parameters() if p.requires_grad}
@@ -241,31 +255,32 @@ def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | Non
                                               if f"world.{f}" in values})
         return s, g, w
 
+    leaves = {}
+    for name in names:
+        if name in params:
+            continue
+        base = start if name == "start" else _get(name, goal, world, params)
+        leaves[name] = base.detach().clone().requires_grad_(True)
+    for p in params.values():
+        p.grad = None
+    wanted = [leaves[n] if n in leaves else params[n] for n in names]
+    residual, smooth_all = None, True
+    if source == "planner":
+        # the user's call: the planner at its own settings (one solve, one backward)
+        with _tight(planner, False):
+            res = planner(*build(leaves), init=init)
+            grads = torch.autograd.grad(loss(res.traj), wanted, allow_unused=True)
+        status = res.backward_status
+        warm = res.traj.detach()
+        if res.kkt_residual is not None and res.kkt_residual.numel():
+            residual = float(res.kkt_residual.max())
     with _tight(planner, tight):
-        # analytic: one solve, one backward
-        leaves = {}
-        for name in names:
-            if name in params:
-                continue
-            base = start if name == "start" else _get(name, goal, world, params)
-            leaves[name] = base.detach().clone().requires_grad_(True)
-        for p in params.values():
-            p.grad = None
-        residual, smooth_all = None, True
-        if polish:
+        if source == "polished":
+            # the adjoint at the polished solve made with the check's settings
             traj0, residual, smooth_all, report, _ = _polished(planner, *build({}), init, theta_inputs=build(leaves))
-            L = loss(traj0)
-            wanted = [leaves[n] if n in leaves else params[n] for n in names]
-            grads = torch.autograd.grad(L, wanted, allow_unused=True)
+            grads = torch.autograd.grad(loss(traj0), wanted, allow_unused=True)
             status = report.final
             warm = traj0.detach()
-        else:
-            res = planner(*build(leaves), init=init)
-            L = loss(res.traj)
-            wanted = [leaves[n] if n in leaves else params[n] for n in names]
-            grads = torch.autograd.grad(L, wanted, allow_unused=True)
-            status = res.gradient
-            warm = res.traj.detach() if init is None else init
 
         def value(args_values: dict | None, param: str | None = None, step=None) -> tuple[float, float, bool]:
             with torch.no_grad():

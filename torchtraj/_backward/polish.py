@@ -14,7 +14,11 @@ Hessian of the Lagrangian (the one the adjoint builds, `torchtraj._backward.syst
     [H  J_Aᵀ] [dx]   [-∇ₓLag(x, λ)]        x ← x + dx,   λ_A ← λ_A + dλ
     [J_A  0 ] [dλ] = [-c_A(x)     ]
 
-quadratically convergent while the active set holds. Rows keep their identity (the same pairs,
+quadratically convergent while the active set holds. The matrix costs (2b+1)·n Hessian-vector
+products (`build_kkt`), the right-hand side one gradient: between two builds the steps reuse the
+last matrix (chord steps, linear convergence at a rate of the order of the distance moved, about
+1e-3 here) while each contracts the residual tenfold, and a fresh matrix is built otherwise
+(measured from the default SCO's stopping point: 2 builds and 4 steps to 1e-15). Rows keep their identity (the same pairs,
 `Term.row_values`), violated rows keep their fixed ℓ1 slope, weakly active and inactive rows stay
 out. After the steps the classification is checked: an inactive or weakly active row that became
 violated, or an active multiplier that became negative, means the active set changed within the
@@ -29,7 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchtraj._backward.active_set import RowClasses, active_bounds, classify_rows
+from torchtraj._backward.active_set import RowClasses, active_bounds, classify_rows, lagrangian
 from torchtraj._backward.system import build_kkt, solve_kkt
 
 __all__ = ["PolishResult", "polish"]
@@ -43,6 +47,7 @@ class PolishResult:
         traj: (P, T, n) polished trajectories (unchanged where not polished).
         multipliers: per term, (R,) multipliers with the active rows' Newton updates.
         residual: (P,) max |∇ₓLag| and |c_A| at the polished point.
+        residual0: (P,) the same at the given point (before the Newton steps).
         consistent: (P,) bool, the active set is the same at the polished point.
         polished: (P,) bool, the problems that were polished.
     """
@@ -52,6 +57,7 @@ class PolishResult:
     residual: Tensor
     consistent: Tensor
     polished: Tensor
+    residual0: Tensor | None = None
 
 
 def _active_order(terms, rows, classes: RowClasses, use: Tensor) -> list:
@@ -67,9 +73,32 @@ def _active_order(terms, rows, classes: RowClasses, use: Tensor) -> list:
     return out
 
 
+def _first_order(problem, terms, rows, classes: RowClasses, use: Tensor, x_star: Tensor):
+    """∇ₓLag (P, F, n) and the active rows' values (R_A,) with their problem (R_A,), in the
+    order `build_kkt` lays them out, from first derivatives only (no Hessian)."""
+    with torch.enable_grad():
+        x = problem.free_part(x_star).detach().requires_grad_(True)  # (P, F, n)
+        L, cA, prob = lagrangian(problem.assemble(x), problem, terms, rows, classes, use)
+        gL = torch.autograd.grad(L, x, allow_unused=True)[0] if L.requires_grad else None
+    gL = torch.zeros_like(x) if gL is None else gL.detach()
+    return gL, cA.detach(), prob
+
+
+def _residual(gL: Tensor, cA: Tensor, prob: Tensor, free: Tensor, bounds: Tensor, target: Tensor) -> Tensor:
+    """(P,) max of |∇ₓLag| off the held joint limits (along one, its multiplier absorbs ∇ₓLag),
+    |c_A| and the held limits' distance to their bound."""
+    P = gL.shape[0]
+    res = torch.where(bounds, torch.zeros_like(gL), gL).abs().reshape(P, -1).amax(1)
+    if cA.numel():
+        res = torch.maximum(res, torch.zeros(P, dtype=res.dtype, device=res.device).scatter_reduce(
+            0, prob.to(res.device), cA.abs().to(res), "amax"))
+    gap = torch.where(bounds, (target - free).abs(), torch.zeros_like(gL)).reshape(P, -1).amax(1)
+    return torch.maximum(res, gap)
+
+
 def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_tol: float = 1e-6,
            multiplier_tol: float = 1e-7, iterations: int = 4, lower: Tensor | None = None,
-           upper: Tensor | None = None) -> PolishResult:
+           upper: Tensor | None = None, max_steps: int = 12) -> PolishResult:
     """Newton steps on the KKT conditions of each used problem's active set (see the module doc).
 
     Args:
@@ -78,7 +107,10 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
         traj: (P, T, n) the SCO solutions.
         use: (P,) bool, the problems to polish (converged ones).
         active_tol, multiplier_tol: as `AdjointSettings`.
-        iterations: Newton steps (quadratic convergence: 3-4 reach round-off from 1e-7).
+        iterations: most KKT matrices built (exact Hessian at the current point: Newton steps,
+            quadratic convergence; 0: only the residual is measured).
+        max_steps: most steps in all: between two builds the steps reuse the last matrix
+            (chord steps, one first-order evaluation each) while each contracts the residual by 10.
         lower, upper: (n,) joint limits (default the problem's robot's).
     """
     robot = problem.robot
@@ -95,14 +127,30 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
     bounds = active_bounds(free0, lo, hi, active_tol) & use[:, None, None]  # (P, F, n)
     target = torch.where((free0 - lo).abs() <= (hi - free0).abs(), lo.expand_as(free0), hi.expand_as(free0))
     order = _active_order(terms, rows, classes, use)
-    residual = torch.zeros(P, dtype=x_star.dtype)
-    for _ in range(iterations + 1):
+    tol_stop = 1e-13  # round-off of |∇ₓLag| and |c_A| at these problems' scales (measured 1e-15 to 1e-14)
+    residual = residual0 = prev = None
+    kkt, builds = None, 0
+    for step in range(max_steps + 1):
         cls = RowClasses(lam, classes.active, classes.weak)
-        with torch.enable_grad():
-            kkt = build_kkt(problem, terms, rows, cls, use, x_star, bounds, solver="dense")
-        gL = kkt.grad_lag.detach()  # (P, F, n)
-        cA = kkt.c_active.detach()  # (R_A,)
+        gL, cA, _prob = _first_order(problem, terms, rows, cls, use, x_star)  # (P, F, n), (R_A,)
         free = problem.free_part(x_star)
+        residual = _residual(gL, cA, _prob, free, bounds, target) * use
+        if residual0 is None:
+            residual0 = residual
+        left = use & (residual > tol_stop)
+        if not bool(left.any()) or step == max_steps:
+            break
+        # chord steps (the KKT matrix of the last build) while they contract the residual by 10
+        # or more; a fresh Newton matrix (the exact Hessian at the current point) otherwise
+        slow = prev is not None and bool((left & (residual > 0.1 * prev)).any())
+        if kkt is None or slow:
+            if builds == iterations:
+                break
+            with torch.enable_grad():
+                # H from colored Hessian-vector products where the rows are banded (2b+1 of them
+                # per joint instead of F), assembled dense: the Newton system has r_y ≠ 0
+                kkt = build_kkt(problem, terms, rows, cls, use, x_star, bounds, solver="auto", dense_max=1 << 62)
+            builds += 1
         M = kkt.J.shape[1]
         r_y = free.new_zeros(P, M)
         if cA.numel():
@@ -113,15 +161,10 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
             pb, tb, jb = torch.nonzero(bounds, as_tuple=True)
             k = torch.cumsum(bounds.reshape(P, -1).long(), 1).reshape(P, F, n)[pb, tb, jb] - 1
             r_y[pb, M_c + k] = (target - free)[pb, tb, jb]
-        res_c = torch.zeros(P, dtype=x_star.dtype)
-        if cA.numel():
-            res_c = res_c.scatter_reduce(0, kkt.prob, cA.abs(), "amax")
-        residual = torch.maximum(gL.abs().reshape(P, -1).amax(1), res_c) * use
-        if _ == iterations:
-            break
         w, y, _deg = solve_kkt(kkt, -gL.reshape(P, -1), r_y)
-        w = w * use[:, None, None]
+        w = w * left[:, None, None]
         x_star = problem.assemble(free + w).detach()
+        y = y * left[:, None]
         y_rows = y[kkt.prob, kkt.slot] if cA.numel() else cA
         offset = 0
         for ti, idx in enumerate(order):
@@ -129,6 +172,7 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
                 lam[ti] = lam[ti].clone()
                 lam[ti][idx] += y_rows[offset: offset + idx.numel()].to(lam[ti])
                 offset += idx.numel()
+        prev = residual
     # consistency of the active set at the polished point
     consistent = torch.ones(P, dtype=torch.bool)
     with torch.no_grad():
@@ -142,8 +186,12 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
                 bad = act & (v.abs() > active_tol)
             if bool(bad.any()):
                 consistent[r.batch[bad]] = False
+        # a joint limit that was not held must still hold (Newton moves every free coordinate)
+        free = problem.free_part(x_star)
+        out = ((free < lo - active_tol) | (free > hi + active_tol)).reshape(P, -1).any(1)
+        consistent &= ~out.cpu() & torch.isfinite(free).reshape(P, -1).all(1).cpu()
     mult = [m.clone() for m in multipliers]
     for ti, (term, act) in enumerate(zip(terms, classes.active)):
         if term.kind != "cost" and bool(act.any()):
             mult[ti] = torch.where(act, lam[ti].to(mult[ti]), mult[ti])
-    return PolishResult(x_star, mult, residual, consistent & use, use.clone())
+    return PolishResult(x_star, mult, residual, consistent & use, use.clone(), residual0)
