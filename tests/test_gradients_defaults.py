@@ -112,6 +112,7 @@ def test_gradient_status_on_the_bundled_problems():
     from torchtraj._backward.active_set import classify_rows
     from torchtraj.data.mbm import load_mbm_problems, stack_problems
     from torchtraj.optim.sco import Status
+    from torchtraj.planner import KKT_TOL
 
     pl = torchtraj.Planner(default_planner().robot)
     problems = [load_mbm_problems(f)[0] for f in mbm_families()]
@@ -138,8 +139,13 @@ def test_gradient_status_on_the_bundled_problems():
         if st == GradientStatus.WEAKLY_ACTIVE:
             assert int(res.status[b]) == Status.CONVERGED and weak[b]
         if st == GradientStatus.NOT_CONVERGED:
-            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
+            # stopped by a limit, or converged by TrajOpt's tolerances at a point the Newton
+            # polish could not take to a KKT point
+            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT) or \
+                (int(res.status[b]) == Status.CONVERGED and float(res.kkt_residual[b]) > KKT_TOL)
             assert s.grad[b].abs().max() == 0
+        if st in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE, GradientStatus.DEGENERATE):
+            assert float(res.kkt_residual[b]) <= KKT_TOL  # a KKT point (polished to round-off)
     assert sum(counts.values()) == len(problems)
 
 
@@ -198,3 +204,41 @@ def test_newton_polish_reaches_a_kkt_point_at_default_settings():
     assert int(r1.backward_status[0]) == GradientStatus.OK
     assert float((r1.traj - r0.traj).detach().abs().max()) < 1e-2  # the same local solution
     assert float((g1 - g0).norm() / g1.norm()) > 1e-6  # and a different (the exact) gradient
+
+
+def test_warm_resolve_at_the_defaults_reaches_the_perturbed_optimum():
+    """`Planner(robot)` at its defaults (TrajOpt's SCO tolerances, no FD settings): a converging
+    re-solve (``search="converge"``, no grad), warm-started at the differentiated call's solution,
+    of a problem whose start / joint goal / obstacle position moved by 1e-6, moves the solution by
+    the derivative times the perturbation, to 1e-3 relative (measured: about 1e-9). Without the
+    Newton polish the re-solve stops at once (the SCO's model sees no improvement above its
+    tolerance) and the difference is wrong."""
+    import dataclasses
+
+    robot = default_planner().robot
+    start, goal, world = mbm_case("table_under_pick")
+    loss = _loss(12)
+    leaves = [start.clone().requires_grad_(True), goal.clone().requires_grad_(True),
+              world.position.clone().requires_grad_(True)]
+    pl = torchtraj.Planner(robot)
+    res = pl(leaves[0], leaves[1], dataclasses.replace(world, position=leaves[2]))
+    assert int(res.gradient[0]) == GradientStatus.OK and bool(res.polished[0])
+    grads = torch.autograd.grad(loss(res.traj), leaves)
+    traj0 = res.traj.detach()
+    gen = torch.Generator().manual_seed(5)
+    eps = 1e-6
+    for polish in (True, False):
+        warm = torchtraj.Planner(robot, search="converge", newton_polish=polish)
+        for k, grad in enumerate(grads):
+            v = torch.randn(grad.shape, generator=gen, dtype=torch.float64)
+            args = [start, goal, world.position]
+            args[k] = args[k] + eps * v
+            with torch.no_grad():
+                r = warm(args[0], args[1], dataclasses.replace(world, position=args[2]), init=traj0)
+            moved = float(loss(r.traj) - loss(traj0)) / eps
+            predicted = float((grad * v).sum())
+            if polish:
+                assert bool(r.polished[0]) and float(r.kkt_residual[0]) < 1e-10
+                assert abs(moved - predicted) <= 1e-3 * abs(predicted), (k, moved, predicted)
+            else:
+                assert abs(moved - predicted) > 1e-3 * abs(predicted), (k, moved, predicted)

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differentiable_traj, gradient_report
+from torchtraj._backward.gradcheck import fd_settings
 from torchtraj._backward.polish import polish as newton_polish_solution
 from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
@@ -42,6 +43,10 @@ POLISH_ITERS = 10
 # adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
+# largest KKT residual (|∇ₓLag|, |c_A|) of a converged point that is differentiated as a KKT point
+# when its Newton polish was dropped (polished points: 1e-15 to 1e-13 measured)
+KKT_TOL = 1e-9
+NEWTON_POLISH = (True, False, "refine")
 
 
 def _finite(name: str, value) -> float:
@@ -270,8 +275,14 @@ class Planner(nn.Module):
             the default tolerances about 1e-3 from stationary), and a warm-started re-solve of a
             perturbed problem reaches the perturbed optimum. A polish that changes the active
             set, leaves the joint limits or does not lower the KKT residual is dropped for that
-            problem (`PlanResult.polished`). Racing calls and ``backward="unroll"`` gradients
-            are never polished. Default True.
+            problem (`PlanResult.polished`); a converged problem whose returned point is not a
+            KKT point to `KKT_TOL` then gets `GradientStatus.NOT_CONVERGED` (zero gradient, or
+            the adjoint there with ``AdjointSettings(unconverged="adjoint")``). "refine": such a
+            problem's SCO also goes on from its point with the tolerances of a KKT point
+            (`fd_settings`) and is polished again (measured on 12 MBM problems where the polish
+            failed at the defaults: 2 rescued, at 40-65 s each against 2-12 s for the call).
+            Racing calls and ``backward="unroll"`` gradients are never polished. Default True
+            (measured at B = 1: the polish adds 0.7-1.4 s to a 2-4 s differentiated call).
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
@@ -279,10 +290,10 @@ class Planner(nn.Module):
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
-                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool = True):
+                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = True):
         super().__init__()
-        if not isinstance(newton_polish, bool):
-            raise TypeError(f"newton_polish: expected True or False, got {newton_polish!r}")
+        if newton_polish not in NEWTON_POLISH or not isinstance(newton_polish, (bool, str)):
+            raise ValueError(f"newton_polish: expected one of {NEWTON_POLISH}, got {newton_polish!r}")
         self.newton_polish = newton_polish
         if search not in SEARCH_MODES:
             raise ValueError(f"search: expected one of {SEARCH_MODES}, got {search!r}")
@@ -644,18 +655,31 @@ class Planner(nn.Module):
             # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
             t0 = time.perf_counter()
             polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
+            refined = torch.zeros_like(polished)
+            if self.newton_polish == "refine":
+                # a converged point the polish cannot take to a KKT point (TrajOpt's loop stopped
+                # far from stationary, or with the wrong active set): the SCO goes on from there
+                # with the tolerances of a KKT point, then the polish again (the whole batch's
+                # final rows and multipliers are rebuilt, so each problem's outcome is its own)
+                final_res = torch.where(polished, kkt_res[1], kkt_res[0])
+                fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
+                if bool(fail.any()):
+                    sco, refined = self._refine(problem, terms, sco, fail, timings)
+                    merit, violation = sco.merit, sco.violation
+                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco)
             timings["polish"] = time.perf_counter() - t0
-            if bool(polished.any()):
-                # the exact validator judges the polished points (they moved by the SCO's distance
-                # from stationarity); one that fails where the SCO's point passed is dropped
+            if bool((polished | refined).any()):
+                # the exact validator judges the polished (and refined) points (they moved by the
+                # SCO's distance from stationarity); a polished one that fails where the SCO's
+                # point passed is dropped
                 t0 = time.perf_counter()
-                idx = torch.nonzero(polished).flatten()
+                idx = torch.nonzero(polished | refined).flatten()
                 v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
                 ok = v.valid.to(dev)
                 if pose is not None:
                     ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
                 for j, b in enumerate(idx.tolist()):
-                    if bool(ok[j]) or not bool(success[b]):
+                    if bool(ok[j]) or not bool(success[b]) or bool(refined[b]):
                         verdicts[b] = (v, j, bool(ok[j]))
                     else:
                         polished[b] = False
@@ -665,10 +689,13 @@ class Planner(nn.Module):
                 traj_p = torch.where(keep[:, None, None], polished_sco.traj, sco.traj)
                 mult_p = [torch.where(keep.to(m.device)[r.batch.to(m.device)], mp, m) if len(r) else m
                           for r, mp, m in zip(sco.rows, polished_sco.multipliers, sco.multipliers)]
+                rows_p = [dataclasses.replace(r, value=torch.where(keep.to(r.value.device)[r.batch.to(r.value.device)],
+                                                                   rp.value, r.value)) if len(r) else r
+                          for r, rp in zip(sco.rows, polished_sco.rows)]
                 success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
                 success &= valid_start.to(dev) & valid_goal.to(dev)
                 validation = _gather_validation(verdicts)
-                sco = dataclasses.replace(sco, traj=traj_p, multipliers=mult_p, valid=success.clone())
+                sco = dataclasses.replace(sco, traj=traj_p, multipliers=mult_p, rows=rows_p, valid=success.clone())
             else:
                 kkt_res = kkt_res[0]
         out_traj = sco.traj
@@ -680,6 +707,14 @@ class Planner(nn.Module):
             # not converged point), never OK; PlanResult.status keeps the true values
             stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
                                                            int(Status.CANCELLED)], device=sco.status.device))
+            if polished is not None and self.newton_polish:
+                # a converged point the polish could not take to a KKT point (its active set
+                # keeps changing, or Newton does not converge from there within its steps) is no
+                # point the adjoint differentiates exactly: NOT_CONVERGED too (measured on box:
+                # the SCO stopped with |∇ₓLag| 0.2, and the optimum of its true active set is
+                # 0.18 rad away)
+                far = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
+                stopped = stopped | far
             sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
                                                                 sco.status))
             # the backward fills `report`; the returned status tensor is never rewritten
@@ -735,7 +770,38 @@ class Planner(nn.Module):
         res0, res1 = out.residual0.to(dev), out.residual.to(dev)
         keep = use & out.consistent.to(dev) & torch.isfinite(res1) & (res1 <= res0) if polish else torch.zeros_like(use)
         residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
-        return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers), keep, residual
+        return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
+
+    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict):
+        """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
+        KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
+        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12), from TrajOpt's
+        initial penalty and trust box; the final rows and multipliers of the whole batch at the
+        new trajectories. Returns (sco, refined (B,) bool: rows whose continued solve converged)."""
+        dev = sco.traj.device
+        idx = torch.nonzero(rows).flatten()
+        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0))
+        sub = problem.select(idx)
+        res = solver.solve(sub, terms, sco.traj[idx], final=False)
+        for key in ("terms", "qp_build", "qp"):
+            timings[key] += res.timings[key]
+        ok = (res.status.to(dev) == int(Status.CONVERGED))
+        refined = torch.zeros_like(rows)
+        refined[idx[ok]] = True
+        traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
+        traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
+        iterations = sco.iterations.clone()
+        iterations[idx] += res.iterations.to(iterations)
+        qp_solves = sco.qp_solves.clone()
+        qp_solves[idx] += res.qp_solves.to(qp_solves)
+        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (its box is
+        # the continued solve's last trust box: a loose QP's row multipliers are off by its eps)
+        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+        for key in ("terms", "qp_build", "qp"):
+            timings[key] += t_fin[key]
+        return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,
+                                   multipliers=multipliers, merit=merit, violation=violation, iterations=iterations,
+                                   qp_solves=qp_solves), refined
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:

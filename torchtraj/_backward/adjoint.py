@@ -12,7 +12,8 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
 - WEAKLY_ACTIVE: converged, with inequality rows at the boundary and a zero multiplier. The
   map has a kink there; the gradient returned is the one-sided derivative of the branch where
   those rows become inactive (they are dropped from the active set).
-- DEGENERATE (found by the backward, in `GradientReport.status`): the KKT matrix is singular (dependent active constraints,
+- DEGENERATE (found by the backward, in `GradientReport.status`, which the planner returns as
+  ``PlanResult.gradient_report`` / ``PlanResult.backward_status``): the KKT matrix is singular (dependent active constraints,
   e.g. a discrete and a continuous collision row that coincide, or a singular reduced
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:

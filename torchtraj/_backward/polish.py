@@ -28,6 +28,7 @@ Legend: P problems, T waypoints, F free waypoints, n joints, N = F·n, M active 
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -48,6 +49,7 @@ class PolishResult:
         multipliers: per term, (R,) multipliers with the active rows' Newton updates.
         residual: (P,) max |∇ₓLag| and |c_A| at the polished point.
         residual0: (P,) the same at the given point (before the Newton steps).
+        rows: per term, the `Rows` with their values at the polished point (used problems).
         consistent: (P,) bool, the active set is the same at the polished point.
         polished: (P,) bool, the problems that were polished.
     """
@@ -58,6 +60,7 @@ class PolishResult:
     consistent: Tensor
     polished: Tensor
     residual0: Tensor | None = None
+    rows: list | None = None
 
 
 def _active_order(terms, rows, classes: RowClasses, use: Tensor) -> list:
@@ -96,36 +99,13 @@ def _residual(gL: Tensor, cA: Tensor, prob: Tensor, free: Tensor, bounds: Tensor
     return torch.maximum(res, gap)
 
 
-def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_tol: float = 1e-6,
-           multiplier_tol: float = 1e-7, iterations: int = 4, lower: Tensor | None = None,
-           upper: Tensor | None = None, max_steps: int = 12) -> PolishResult:
-    """Newton steps on the KKT conditions of each used problem's active set (see the module doc).
-
-    Args:
-        problem: the `Problem` of the P problems (its tensors: the solve's inputs).
-        terms: the terms of the solve; rows, multipliers: `SCOResult.rows` / `.multipliers`.
-        traj: (P, T, n) the SCO solutions.
-        use: (P,) bool, the problems to polish (converged ones).
-        active_tol, multiplier_tol: as `AdjointSettings`.
-        iterations: most KKT matrices built (exact Hessian at the current point: Newton steps,
-            quadratic convergence; 0: only the residual is measured).
-        max_steps: most steps in all: between two builds the steps reuse the last matrix
-            (chord steps, one first-order evaluation each) while each contracts the residual by 10.
-        lower, upper: (n,) joint limits (default the problem's robot's).
-    """
-    robot = problem.robot
-    lower = robot.lower if lower is None else lower
-    upper = robot.upper if upper is None else upper
-    x_star = traj.detach().clone()
+def _newton(problem, terms, rows, classes: RowClasses, use: Tensor, x_star: Tensor, bounds: Tensor, target: Tensor,
+            iterations: int, max_steps: int):
+    """Newton / chord steps on the KKT conditions of the active set ``classes`` (module doc).
+    Returns (x (P, T, n), multipliers per term, residual before (P,), residual after (P,))."""
     P, T, n = x_star.shape
-    times = problem.free_times
-    F = len(times)
-    classes = classify_rows(terms, rows, multipliers, active_tol, multiplier_tol)
+    F = len(problem.free_times)
     lam = [l.clone() for l in classes.lam]
-    free0 = problem.free_part(x_star)
-    lo, hi = lower.to(free0), upper.to(free0)
-    bounds = active_bounds(free0, lo, hi, active_tol) & use[:, None, None]  # (P, F, n)
-    target = torch.where((free0 - lo).abs() <= (hi - free0).abs(), lo.expand_as(free0), hi.expand_as(free0))
     order = _active_order(terms, rows, classes, use)
     tol_stop = 1e-13  # round-off of |∇ₓLag| and |c_A| at these problems' scales (measured 1e-15 to 1e-14)
     residual = residual0 = prev = None
@@ -173,25 +153,89 @@ def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_
                 lam[ti][idx] += y_rows[offset: offset + idx.numel()].to(lam[ti])
                 offset += idx.numel()
         prev = residual
-    # consistency of the active set at the polished point
-    consistent = torch.ones(P, dtype=torch.bool)
-    with torch.no_grad():
-        for term, r, lm, act, weak in zip(terms, rows, lam, classes.active, classes.weak):
-            if len(r) == 0 or term.kind == "cost":
-                continue
-            v = term.row_values(x_star, problem, r).detach()  # (R,)
-            violated = r.value > active_tol
-            bad = (~act & ~violated & (v > active_tol)) | (act & (lm < 0))
-            if term.kind == "eq":
-                bad = act & (v.abs() > active_tol)
-            if bool(bad.any()):
-                consistent[r.batch[bad]] = False
-        # a joint limit that was not held must still hold (Newton moves every free coordinate)
-        free = problem.free_part(x_star)
-        out = ((free < lo - active_tol) | (free > hi + active_tol)).reshape(P, -1).any(1)
-        consistent &= ~out.cpu() & torch.isfinite(free).reshape(P, -1).all(1).cpu()
+    return x_star, lam, residual0, residual
+
+
+def polish(problem, terms, traj: Tensor, rows, multipliers, use: Tensor, active_tol: float = 1e-6,
+           multiplier_tol: float = 1e-7, iterations: int = 4, lower: Tensor | None = None,
+           upper: Tensor | None = None, max_steps: int = 12, rounds: int = 3) -> PolishResult:
+    """Newton steps on the KKT conditions of each used problem's active set (see the module doc).
+
+    Args:
+        problem: the `Problem` of the P problems (its tensors: the solve's inputs).
+        terms: the terms of the solve; rows, multipliers: `SCOResult.rows` / `.multipliers`.
+        traj: (P, T, n) the SCO solutions.
+        use: (P,) bool, the problems to polish (converged ones).
+        active_tol, multiplier_tol: as `AdjointSettings`.
+        iterations: most KKT matrices built (exact Hessian at the current point: Newton steps,
+            quadratic convergence; 0: only the residual is measured).
+        max_steps: most steps in all: between two builds the steps reuse the last matrix
+            (chord steps, one first-order evaluation each) while each contracts the residual by 10.
+        lower, upper: (n,) joint limits (default the problem's robot's).
+        rounds: most active sets tried (each correction restarts Newton from ``traj``).
+    """
+    robot = problem.robot
+    lower = robot.lower if lower is None else lower
+    upper = robot.upper if upper is None else upper
+    x_star = traj.detach().clone()
+    P, T, n = x_star.shape
+    times = problem.free_times
+    F = len(times)
+    classes = classify_rows(terms, rows, multipliers, active_tol, multiplier_tol)
+    free0 = problem.free_part(x_star)
+    lo, hi = lower.to(free0), upper.to(free0)
+    bounds = active_bounds(free0, lo, hi, active_tol) & use[:, None, None]  # (P, F, n)
+    target = torch.where((free0 - lo).abs() <= (hi - free0).abs(), lo.expand_as(free0), hi.expand_as(free0))
+    x0, residual0 = x_star, None
+    for _round in range(rounds):
+        x_star, lam, res0, residual = _newton(problem, terms, rows, classes, use, x0, bounds, target, iterations,
+                                              max_steps)
+        residual0 = res0 if residual0 is None else residual0
+        # the active set at the Newton point: an inactive row that became violated joins it, an
+        # active row whose multiplier became negative leaves it (a primal-dual active-set step),
+        # and Newton restarts from the given point with the corrected set
+        consistent = torch.ones(P, dtype=torch.bool)
+        new_active, new_lam, new_weak, changed = [], [], [], False
+        with torch.no_grad():
+            for term, r, lm, act, weak in zip(terms, rows, lam, classes.active, classes.weak):
+                if len(r) == 0 or term.kind == "cost":
+                    new_active.append(act), new_lam.append(lm), new_weak.append(weak)
+                    continue
+                v = term.row_values(x_star, problem, r).detach()  # (R,)
+                violated = r.value > active_tol
+                add = ~act & ~violated & (v > active_tol) & use[r.batch]
+                drop = act & (lm < 0) & use[r.batch] if term.kind == "ineq" else torch.zeros_like(act)
+                if term.kind == "eq":
+                    add = act & (v.abs() > active_tol)  # an equality that does not hold: no fix here
+                bad = add | drop
+                if bool(bad.any()):
+                    consistent[r.batch[bad]] = False
+                if term.kind == "ineq" and bool(bad.any()):
+                    changed = True
+                    act = (act | add) & ~drop
+                    lm = torch.where(drop | add, torch.zeros_like(lm), classes.lam[len(new_lam)])
+                    weak = weak & ~add
+                else:
+                    lm = classes.lam[len(new_lam)]
+                new_active.append(act), new_lam.append(lm), new_weak.append(weak)
+            # a joint limit that was not held must still hold (Newton moves every free coordinate)
+            free = problem.free_part(x_star)
+            out = ((free < lo - active_tol) | (free > hi + active_tol)).reshape(P, -1).any(1)
+            consistent &= ~out.cpu() & torch.isfinite(free).reshape(P, -1).all(1).cpu()
+        if bool(consistent[use].all()) or not changed or _round == rounds - 1:
+            break
+        classes = RowClasses(new_lam, new_active, new_weak)
     mult = [m.clone() for m in multipliers]
     for ti, (term, act) in enumerate(zip(terms, classes.active)):
-        if term.kind != "cost" and bool(act.any()):
-            mult[ti] = torch.where(act, lam[ti].to(mult[ti]), mult[ti])
-    return PolishResult(x_star, mult, residual, consistent & use, use.clone(), residual0)
+        if term.kind != "cost":
+            # the multipliers of the final active set; rows that left it (or never were in) 0
+            touched = use[rows[ti].batch] if len(rows[ti]) else act
+            mult[ti] = torch.where(act, lam[ti].to(mult[ti]), torch.where(touched & ~act & (rows[ti].value <= active_tol),
+                                                                           torch.zeros_like(mult[ti]), mult[ti]))
+    # the rows' values at the returned point, so that classifying them there (the backward does)
+    # gives the active set the polish solved for
+    with torch.no_grad():
+        rows_out = [dataclasses.replace(r, value=torch.where(use[r.batch], term.row_values(x_star, problem, r).detach(),
+                                                             r.value)) if len(r) else r
+                    for term, r in zip(terms, rows)]
+    return PolishResult(x_star, mult, residual, consistent & use, use.clone(), residual0, rows_out)
