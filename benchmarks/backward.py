@@ -12,8 +12,15 @@ forward adds), gradient statuses after backward.
 Table 2 (B = 1, max_iter = 2 ... 40): bytes of the tensors saved for backward during the forward
 and during the backward itself, for ``backward="adjoint"`` and ``backward="unroll"``.
 
+Table 3 (``--accuracy [FAMILY ...]``, alone): per family x input, the relative error of the
+gradient a user's ``loss.backward()`` gets from ``Planner(robot, learn_weights=True)`` (TrajOpt's
+default SCO settings, Newton polish on) against central differences of re-solves
+(`check_gradients(tight=True)`: FD_SETTINGS, each re-solve Newton-polished, steps 1e-4 and 1e-5,
+one random direction per input), the smoothness verdict and the gradient status.
+
 Run: ``python -m benchmarks.backward`` (``--quick`` for B = 1, 4 only, ``--repeats``, ``--out``).
-Writes benchmarks/results/backward.json with the machine's cores, load average and versions.
+Writes benchmarks/results/backward.json (table 3: backward_accuracy.json) with the machine's
+cores, load average and versions.
 """
 from __future__ import annotations
 

@@ -50,8 +50,12 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     loss, res = batch_loss()
     net.zero_grad()
     loss.backward()
-    # computed for every problem (OK: the converging call used the exact swept closest points)
-    assert all(int(g) == 0 for g in res.backward_status), res.backward_status
+    # computed for every problem: OK, or APPROXIMATE where TrajOpt's default tolerances stopped
+    # the SCO at a point the Newton polish could not take to a KKT point (measured here: all 4,
+    # |∇ₓLag| 0.05 to 0.14 after 3-5 iterations; the polish's Newton point lies 5 cm away
+    # inside the obstacle, with another active set)
+    computed = [int(c) for c in ex.COMPUTED]
+    assert all(int(g) in computed for g in res.backward_status), res.backward_status
     grads = [p.grad.clone() for p in net.parameters()]
     g2 = sum(float((g * g).sum()) for g in grads)
     assert g2 > 0 and all(torch.isfinite(g).all() for g in grads)

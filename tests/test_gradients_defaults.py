@@ -107,7 +107,12 @@ def test_gradient_status_on_the_bundled_problems():
     Measured (this test's batch, and benchmarks/backward.py on the first 4 problems): before the
     duplicate continuous rows at shared fine points were merged, DEGENERATE on 3 of 4 (dependent,
     identical rows); after, OK 2, WEAKLY_ACTIVE 2 (rows 2 to 70 µm inside the boundary with a zero
-    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0.
+    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0. With the Newton polish
+    (`Planner(newton_polish=True)`, rows reclassified at the polished point), this batch of 7:
+    OK 3 (table_pick, table_under_pick, bookshelf_tall), APPROXIMATE 3 (box, bookshelf_small,
+    bookshelf_thin: converged by TrajOpt's tolerances with |∇ₓLag| 0.2 to 4, and no KKT point of
+    a consistent active set within the polish's reach), NOT_CONVERGED 1 (cage, penalty limit),
+    WEAKLY_ACTIVE 0, DEGENERATE 0.
     """
     from torchtraj._backward.active_set import classify_rows
     from torchtraj.data.mbm import load_mbm_problems, stack_problems
@@ -139,11 +144,12 @@ def test_gradient_status_on_the_bundled_problems():
         if st == GradientStatus.WEAKLY_ACTIVE:
             assert int(res.status[b]) == Status.CONVERGED and weak[b]
         if st == GradientStatus.NOT_CONVERGED:
-            # stopped by a limit, or converged by TrajOpt's tolerances at a point the Newton
-            # polish could not take to a KKT point
-            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT) or \
-                (int(res.status[b]) == Status.CONVERGED and float(res.kkt_residual[b]) > KKT_TOL)
+            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
             assert s.grad[b].abs().max() == 0
+        if st == GradientStatus.APPROXIMATE:
+            # converged by TrajOpt's tolerances at a point the Newton polish could not take to a
+            # KKT point (the sphere model's sweep is exact in a converging call)
+            assert float(res.kkt_residual[b]) > KKT_TOL
         if st in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE, GradientStatus.DEGENERATE):
             assert float(res.kkt_residual[b]) <= KKT_TOL  # a KKT point (polished to round-off)
     assert sum(counts.values()) == len(problems)

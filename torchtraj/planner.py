@@ -276,8 +276,8 @@ class Planner(nn.Module):
             perturbed problem reaches the perturbed optimum. A polish that changes the active
             set, leaves the joint limits or does not lower the KKT residual is dropped for that
             problem (`PlanResult.polished`); a converged problem whose returned point is not a
-            KKT point to `KKT_TOL` then gets `GradientStatus.NOT_CONVERGED` (zero gradient, or
-            the adjoint there with ``AdjointSettings(unconverged="adjoint")``). "refine": such a
+            KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
+            SCO's point: not the exact derivative of the solution map). "refine": such a
             problem's SCO also goes on from its point with the tolerances of a KKT point
             (`fd_settings`) and is polished again (measured on 12 MBM problems where the polish
             failed at the defaults: 2 rescued, at 40-65 s each against 2-12 s for the call).
@@ -707,20 +707,21 @@ class Planner(nn.Module):
             # not converged point), never OK; PlanResult.status keeps the true values
             stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
                                                            int(Status.CANCELLED)], device=sco.status.device))
+            approximate = None
             if polished is not None and self.newton_polish:
-                # a converged point the polish could not take to a KKT point (its active set
-                # keeps changing, or Newton does not converge from there within its steps) is no
-                # point the adjoint differentiates exactly: NOT_CONVERGED too (measured on box:
-                # the SCO stopped with |∇ₓLag| 0.2, and the optimum of its true active set is
-                # 0.18 rad away)
-                far = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
-                stopped = stopped | far
+                # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
+                # stopped it first and the polish did not take it to one: its active set keeps
+                # changing, or Newton does not converge from there) is differentiated where it
+                # stopped, and its status says the gradient is approximate (measured on box: the
+                # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away)
+                approximate = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
             sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
                                                                 sco.status))
             # the backward fills `report`; the returned status tensor is never rewritten
             report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
-                                                     mode=self.backward, adjoint=self.adjoint_settings, report=report)
+                                                     mode=self.backward, adjoint=self.adjoint_settings, report=report,
+                                                     approximate=approximate)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})

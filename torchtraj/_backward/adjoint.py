@@ -18,7 +18,11 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:
   zero gradient for every input of that problem (the fixed start/goal waypoints included).
-- APPROXIMATE: converged, and a dependence is treated approximately: an active continuous
+- APPROXIMATE: converged by TrajOpt's tolerances at a point that is not a KKT point to
+  round-off (the planner's Newton polish could not take it to one, `Planner(newton_polish=)`):
+  the adjoint there is not the exact derivative of the solution map (measured on the bundled
+  problems at the defaults: relative errors 1e-2 to 1); or a dependence is treated
+  approximately: an active continuous
   collision row of a backend whose swept closest point is not differentiated (a collision model
   without ``exact_sweep = True``: its distance re-searches the closest point without gradient,
   the envelope theorem gives the row's first derivative but H misses the closest point's
@@ -379,7 +383,7 @@ def _theta_grads(s_vec: Tensor, wanted: list, use: Tensor):
 
 def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tensor, settings: SCOSettings,
                         mode: str = "adjoint", adjoint: AdjointSettings | None = None,
-                        report: GradientReport | None = None) -> tuple[Tensor, Tensor]:
+                        report: GradientReport | None = None, approximate: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The kept trajectories ``(B, T, n)`` with a graph to everything ``theta`` is built from.
 
     Args:
@@ -394,6 +398,9 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
         report: a `GradientReport` (from `gradient_report`) the backward fills; the returned
             status is then never modified. Without one (the previous interface), the backward
             also writes DEGENERATE / NONFINITE into the returned status tensor in place.
+        approximate: optional (P,) bool, converged problems whose point is not a KKT point to
+            round-off (the planner's Newton polish did not reach one): APPROXIMATE where the
+            status would be OK or WEAKLY_ACTIVE.
 
     Returns:
         traj (B, T, n) and the gradient status (B,) long (`GradientStatus`) known at the forward.
@@ -411,6 +418,8 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
             weak[r.batch[wk].to(pick.device)] = True
     status_p[(status_p == int(GradientStatus.OK)) & weak] = int(GradientStatus.WEAKLY_ACTIVE)
     approx = _approximate_rows(terms, res.rows, classes, P, pick.device)
+    if approximate is not None:
+        approx = approx | approximate.to(approx.device)
     status_p[((status_p == int(GradientStatus.OK)) | (status_p == int(GradientStatus.WEAKLY_ACTIVE))) & approx] = \
         int(GradientStatus.APPROXIMATE)
     compute = ~torch.isin(status_p, torch.tensor([int(s) for s in _ZERO], device=pick.device))
