@@ -112,7 +112,7 @@ def timing_row(robot, B: int, repeats: int, problems: str = "sweep") -> dict:
     f, b = statistics.median(fwd), statistics.median(bwd)
     return {"problems": problems, "B": B, "n_steps": planner.n_steps, "n_starts": planner.n_starts, "forward_s": f, "backward_s": b, "ratio": b / f,
             "forward_no_grad_s": statistics.median(nograd), "gradient_status": statuses, "active_rows": active,
-            "iterations_mean": float(res.iterations.double().mean())}
+            "iterations_mean": float(res.iterations.double().mean()), "polish_s": res.timings.get("polish", 0.0)}
 
 
 def memory_row(robot, mode: str, max_iter: int, B: int = 1) -> dict:

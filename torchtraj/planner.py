@@ -43,8 +43,9 @@ POLISH_ITERS = 10
 # adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
-# largest KKT residual (|∇ₓLag|, |c_A|) of a converged point that is differentiated as a KKT point
-# when its Newton polish was dropped (polished points: 1e-15 to 1e-13 measured)
+# largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
+# it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
+# points at the default tolerances 1e-3 to 4)
 KKT_TOL = 1e-9
 NEWTON_POLISH = (True, False, "refine")
 
@@ -279,8 +280,9 @@ class Planner(nn.Module):
             KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
             SCO's point: not the exact derivative of the solution map). "refine": such a
             problem's SCO also goes on from its point with the tolerances of a KKT point
-            (`fd_settings`) and is polished again (measured on 12 MBM problems where the polish
-            failed at the defaults: 2 rescued, at 40-65 s each against 2-12 s for the call).
+            (`fd_settings`) and is polished again (measured on problems 0-2 of bookshelf_tall,
+            bookshelf_thin, bookshelf_small and cage at the defaults: 7 of the 12 needed it, 2
+            were rescued; those calls took 47-73 s against 3-13 s for the others).
             Racing calls and ``backward="unroll"`` gradients are never polished. Default True
             (measured at B = 1: the polish adds 0.7-1.4 s to a 2-4 s differentiated call).
     """

@@ -157,12 +157,15 @@ def _polished(planner, start: Tensor, goal, world, init, theta_inputs=None):
     use[pick] = res.sco.status.to(start.device)[pick] == int(Status.CONVERGED)
     problem = problem_of(start.detach(), goal, world)
     out = polish_solution(problem, terms, res.sco.traj, res.sco.rows, res.sco.multipliers, use)
-    traj = out.traj[pick]
+    # a polish that leaves its active set or raises the residual (Newton far from its point) is
+    # not kept: the re-solve's own point is the reference then, flagged not smooth
+    kept = out.consistent & (out.residual <= out.residual0)
+    traj = torch.where(kept[:, None, None].to(out.traj.device), out.traj, res.sco.traj.to(out.traj))[pick]
     consistent = bool(out.consistent[use].all())
-    residual = float(out.residual.max()) if out.residual.numel() else 0.0
+    residual = float(torch.where(kept, out.residual, out.residual0).max()) if out.residual.numel() else 0.0
     if theta_inputs is None:
         return traj, residual, consistent, None, None
-    sco = dataclasses.replace(res.sco, traj=out.traj, multipliers=out.multipliers)
+    sco = dataclasses.replace(res.sco, traj=out.traj, multipliers=out.multipliers, rows=out.rows)
     report = gradient_report()
     attached, _ = differentiable_traj(problem_of(*theta_inputs), terms, sco, pick, planner.settings,
                                       mode=planner.backward, adjoint=planner.adjoint_settings, report=report)
