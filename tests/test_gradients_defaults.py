@@ -107,11 +107,17 @@ def test_gradient_status_on_the_bundled_problems():
     Measured (this test's batch, and benchmarks/backward.py on the first 4 problems): before the
     duplicate continuous rows at shared fine points were merged, DEGENERATE on 3 of 4 (dependent,
     identical rows); after, OK 2, WEAKLY_ACTIVE 2 (rows 2 to 70 µm inside the boundary with a zero
-    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0.
+    multiplier, within the default cnt_tolerance 1e-4), DEGENERATE 0. With the Newton polish
+    (`Planner(newton_polish=True)`, rows reclassified at the polished point), this batch of 7:
+    OK 3 (table_pick, table_under_pick, bookshelf_tall), APPROXIMATE 3 (box, bookshelf_small,
+    bookshelf_thin: converged by TrajOpt's tolerances with |∇ₓLag| 0.2 to 4, and no KKT point of
+    a consistent active set within the polish's reach), NOT_CONVERGED 1 (cage, penalty limit),
+    WEAKLY_ACTIVE 0, DEGENERATE 0.
     """
     from torchtraj._backward.active_set import classify_rows
     from torchtraj.data.mbm import load_mbm_problems, stack_problems
     from torchtraj.optim.sco import Status
+    from torchtraj.planner import KKT_TOL
 
     pl = torchtraj.Planner(default_planner().robot)
     problems = [load_mbm_problems(f)[0] for f in mbm_families()]
@@ -119,7 +125,7 @@ def test_gradient_status_on_the_bundled_problems():
     s = start.double().clone().requires_grad_(True)
     res = pl(s, goal.double(), world.to(dtype=torch.float64))
     (res.traj ** 2).sum().backward()
-    grad = res.gradient
+    grad = res.backward_status
     counts = {GradientStatus(int(k)).name: int(v) for k, v in zip(*torch.unique(grad, return_counts=True))}
     print("gradient status counts:", counts)
     terms = list(pl.smoothness) + [pl.collision]
@@ -140,4 +146,105 @@ def test_gradient_status_on_the_bundled_problems():
         if st == GradientStatus.NOT_CONVERGED:
             assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
             assert s.grad[b].abs().max() == 0
+        if st == GradientStatus.APPROXIMATE:
+            # converged by TrajOpt's tolerances at a point the Newton polish could not take to a
+            # KKT point (the sphere model's sweep is exact in a converging call)
+            assert float(res.kkt_residual[b]) > KKT_TOL
+        if st in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE, GradientStatus.DEGENERATE):
+            assert float(res.kkt_residual[b]) <= KKT_TOL  # a KKT point (polished to round-off)
     assert sum(counts.values()) == len(problems)
+
+
+def test_backward_uses_the_sweep_mode_of_its_forward(monkeypatch):
+    """`exact_sweep` is state of the shared collision model, set by every planner call: a racing
+    call between a differentiated forward and its ``loss.backward()`` switches it to the
+    bisection. The backward re-evaluates the rows in the mode its forward captured (and restores
+    the model's mode after); a backward that used the racing call's mode would differ (checked
+    by forcing it)."""
+    import torchtraj._backward.adjoint as adj
+
+    start, goal, world = mbm_case("table_pick")
+    # stopped early and differentiated anyway: continuous rows are violated (fixed slope) and active
+    pl = torchtraj.Planner(default_planner().robot, n_steps=6, settings=torchtraj.SCOSettings(max_iter=3),
+                           adjoint=torchtraj.AdjointSettings(unconverged="adjoint"), newton_polish=False)
+    W = torch.randn(6, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+
+    def grad(between=None):
+        s = start.clone().requires_grad_(True)
+        res = pl(s, goal, world)
+        if between is not None:
+            between()
+        (W * res.traj[0]).sum().backward()
+        return s.grad
+
+    def race():
+        with torch.no_grad():
+            pl(start, goal, world)
+        assert not pl.collision.model.exact_sweep
+
+    ref = grad()
+    assert ref.abs().max() > 0
+    assert torch.equal(grad(race), ref)
+    assert not pl.collision.model.exact_sweep  # the racing call's mode is back after the backward
+    capture = adj._capture_sweep_modes
+    monkeypatch.setattr(adj, "_capture_sweep_modes", lambda terms: tuple((m, False) for m, _ in capture(terms)))
+    assert not torch.allclose(grad(race), ref, rtol=1e-9, atol=0)
+
+
+def test_newton_polish_reaches_a_kkt_point_at_default_settings():
+    """At `Planner(robot)` defaults (TrajOpt's SCO tolerances) the SCO stops where its model stops
+    improving, not at a KKT point; the planner's Newton polish takes the kept solution to one (to
+    round-off), and the gradient changes accordingly."""
+    start, goal, world = mbm_case("table_under_pick")
+    out = {}
+    for polish in (False, True):
+        pl = torchtraj.Planner(default_planner().robot, learn_weights=True, newton_polish=polish)
+        s = start.clone().requires_grad_(True)
+        res = pl(s, goal, world)
+        (_loss(pl.n_steps)(res.traj)).backward()
+        out[polish] = (res, s.grad)
+    (r0, g0), (r1, g1) = out[False], out[True]
+    assert not bool(r0.polished.any()) and bool(r1.polished.all())
+    assert float(r0.kkt_residual[0]) > 1e-6  # the SCO's stopping point (measured 2.8e-3)
+    assert float(r1.kkt_residual[0]) < 1e-10
+    assert int(r1.backward_status[0]) == GradientStatus.OK
+    assert float((r1.traj - r0.traj).detach().abs().max()) < 1e-2  # the same local solution
+    assert float((g1 - g0).norm() / g1.norm()) > 1e-6  # and a different (the exact) gradient
+
+
+def test_warm_resolve_at_the_defaults_reaches_the_perturbed_optimum():
+    """`Planner(robot)` at its defaults (TrajOpt's SCO tolerances, no FD settings): a converging
+    re-solve (``search="converge"``, no grad), warm-started at the differentiated call's solution,
+    of a problem whose start / joint goal / obstacle position moved by 1e-6, moves the solution by
+    the derivative times the perturbation, to 1e-3 relative (measured: about 1e-9). Without the
+    Newton polish the re-solve stops at once (the SCO's model sees no improvement above its
+    tolerance) and the difference is wrong."""
+    import dataclasses
+
+    robot = default_planner().robot
+    start, goal, world = mbm_case("table_under_pick")
+    loss = _loss(12)
+    leaves = [start.clone().requires_grad_(True), goal.clone().requires_grad_(True),
+              world.position.clone().requires_grad_(True)]
+    pl = torchtraj.Planner(robot)
+    res = pl(leaves[0], leaves[1], dataclasses.replace(world, position=leaves[2]))
+    assert int(res.gradient[0]) == GradientStatus.OK and bool(res.polished[0])
+    grads = torch.autograd.grad(loss(res.traj), leaves)
+    traj0 = res.traj.detach()
+    gen = torch.Generator().manual_seed(5)
+    eps = 1e-6
+    for polish in (True, False):
+        warm = torchtraj.Planner(robot, search="converge", newton_polish=polish)
+        for k, grad in enumerate(grads):
+            v = torch.randn(grad.shape, generator=gen, dtype=torch.float64)
+            args = [start, goal, world.position]
+            args[k] = args[k] + eps * v
+            with torch.no_grad():
+                r = warm(args[0], args[1], dataclasses.replace(world, position=args[2]), init=traj0)
+            moved = float(loss(r.traj) - loss(traj0)) / eps
+            predicted = float((grad * v).sum())
+            if polish:
+                assert bool(r.polished[0]) and float(r.kkt_residual[0]) < 1e-10
+                assert abs(moved - predicted) <= 1e-3 * abs(predicted), (k, moved, predicted)
+            else:
+                assert abs(moved - predicted) > 1e-3 * abs(predicted), (k, moved, predicted)

@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from torchtraj._backward.adjoint import AdjointSettings, differentiable_traj
+from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differentiable_traj, gradient_report
+from torchtraj._backward.gradcheck import fd_settings
+from torchtraj._backward.polish import polish as newton_polish_solution
 from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
@@ -48,6 +50,11 @@ SEARCH_MODES = ("auto", "race", "converge")
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
+# largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
+# it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
+# points at the default tolerances 1e-3 to 4)
+KKT_TOL = 1e-9
+NEWTON_POLISH = (True, False, "refine")
 
 
 def _finite(name: str, value) -> float:
@@ -171,16 +178,27 @@ class PlanResult:
         start_index: (B,) which initial trajectory was kept: 0 the straight line (or the given
             init), j >= 1 the j-th via-point seed.
         history: per problem, merit after each accepted step.
-        gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem (OK, WEAKLY_ACTIVE,
-            DEGENERATE, NOT_CONVERGED, INVALID, QP_FAILED, NONFINITE; the last four get a zero
-            gradient), or None when no input requires grad. DEGENERATE and NONFINITE are
-            written into this tensor by `loss.backward()`: read it after the backward pass.
+        gradient: (B,) long `torchtraj._backward.adjoint.GradientStatus` per problem known at the
+            forward (OK, WEAKLY_ACTIVE, APPROXIMATE, NOT_CONVERGED, INVALID, QP_FAILED; the last
+            three get a zero gradient), or None when the call is not differentiated. Never
+            modified afterwards.
+        gradient_report: the `GradientReport` of the call (None when not differentiated). Its
+            ``status`` is None until ``loss.backward()`` runs through ``traj``; then it is
+            `gradient` plus what only the backward finds (DEGENERATE: singular KKT system,
+            minimum-norm solution; NONFINITE: zero gradient), the worst over repeated backwards.
+            `backward_status` reads it.
+        polished: (B,) bool, the kept solution was Newton-polished on its active set
+            (``Planner(newton_polish=True)``), or None where no polish was tried (racing calls,
+            unrolled gradients).
+        kkt_residual: (B,) largest |∇ₓLag| and |c_A| on the active set at the returned point
+            (after the polish; 0 for problems that did not converge), None where not measured.
         validation: the `ValidationResult` of the kept trajectories.
         sco: the `SCOResult` of the kept starts (B rows: final rows and QP multipliers at the
             kept trajectories, for the backward pass).
         timings: seconds for the whole batch: "total", "sco" (the SCO loops), inside it "terms"
             (term rows: kinematics and collision), "qp_build", "qp" (solves), "check" (exact
-            validation of candidates); "seeds"; "validate" (all exact validation, "check" included).
+            validation of candidates); "seeds"; "validate" (all exact validation, "check" included);
+            "polish" (the Newton polish of a differentiated call, `newton_polish`).
     """
 
     traj: Tensor
@@ -199,6 +217,15 @@ class PlanResult:
     sco: SCOResult = field(repr=False)
     timings: dict = field(default_factory=dict)
     gradient: Tensor | None = None
+    gradient_report: GradientReport | None = field(default=None, repr=False)
+    polished: Tensor | None = None
+    kkt_residual: Tensor | None = None
+
+    @property
+    def backward_status(self) -> Tensor | None:
+        """(B,) long `GradientStatus` after the last ``loss.backward()`` (`gradient` before one;
+        None when not differentiated)."""
+        return None if self.gradient_report is None else self.gradient_report.final
 
 
 class Planner(nn.Module):
@@ -252,6 +279,23 @@ class Planner(nn.Module):
             "unroll" (autograd through the accepted iterations), or "none" (detached output).
         adjoint: `AdjointSettings` of the backward pass (active-set tolerances, solver choice,
             the policy for unconverged problems); default `AdjointSettings()`.
+        newton_polish: a converging call (``search="converge"``, or "auto" with a backward graph)
+            finishes each converged kept solution with Newton steps on the KKT conditions of its
+            active set (`torchtraj._backward.polish`), so that the returned point is a KKT point
+            to round-off and the adjoint's gradient is the exact derivative there, rather than at
+            the SCO's stopping point (TrajOpt's loop stops where its model stops improving: at
+            the default tolerances about 1e-3 from stationary), and a warm-started re-solve of a
+            perturbed problem reaches the perturbed optimum. A polish that changes the active
+            set, leaves the joint limits or does not lower the KKT residual is dropped for that
+            problem (`PlanResult.polished`); a converged problem whose returned point is not a
+            KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
+            SCO's point: not the exact derivative of the solution map). "refine": such a
+            problem's SCO also goes on from its point with the tolerances of a KKT point
+            (`fd_settings`) and is polished again (measured on problems 0-2 of bookshelf_tall,
+            bookshelf_thin, bookshelf_small and cage at the defaults: 7 of the 12 needed it, 2
+            were rescued; those calls took 47-73 s against 3-13 s for the others).
+            Racing calls and ``backward="unroll"`` gradients are never polished. Default True
+            (measured at B = 1: the polish adds 0.7-1.4 s to a 2-4 s differentiated call).
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
@@ -259,8 +303,11 @@ class Planner(nn.Module):
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
-                 search: str = "auto", learn_weights: bool | None = None):
+                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = True):
         super().__init__()
+        if newton_polish not in NEWTON_POLISH or not isinstance(newton_polish, (bool, str)):
+            raise ValueError(f"newton_polish: expected one of {NEWTON_POLISH}, got {newton_polish!r}")
+        self.newton_polish = newton_polish
         if search not in SEARCH_MODES:
             raise ValueError(f"search: expected one of {SEARCH_MODES}, got {search!r}")
         self.search = search
@@ -664,7 +711,58 @@ class Planner(nn.Module):
             history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
             init=take("init"), rows=rows, multipliers=multipliers,
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")})
-        out_traj, gradient = traj, None
+        gradient, report, polished, kkt_res = None, None, None, None
+        if not racing and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
+                and not (wants_grad and self.backward == "unroll"):
+            # a converging call ends at a KKT point: the kept solutions Newton-polished on their
+            # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
+            # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
+            t0 = time.perf_counter()
+            polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
+            refined = torch.zeros_like(polished)
+            if self.newton_polish == "refine":
+                # a converged point the polish cannot take to a KKT point (TrajOpt's loop stopped
+                # far from stationary, or with the wrong active set): the SCO goes on from there
+                # with the tolerances of a KKT point, then the polish again (the whole batch's
+                # final rows and multipliers are rebuilt, so each problem's outcome is its own)
+                final_res = torch.where(polished, kkt_res[1], kkt_res[0])
+                fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
+                if bool(fail.any()):
+                    sco, refined = self._refine(problem, terms, sco, fail, timings)
+                    merit, violation = sco.merit, sco.violation
+                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco)
+            timings["polish"] = time.perf_counter() - t0
+            if bool((polished | refined).any()):
+                # the exact validator judges the polished (and refined) points (they moved by the
+                # SCO's distance from stationarity); a polished one that fails where the SCO's
+                # point passed is dropped
+                t0 = time.perf_counter()
+                idx = torch.nonzero(polished | refined).flatten()
+                v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
+                ok = v.valid.to(dev)
+                if pose is not None:
+                    ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
+                for j, b in enumerate(idx.tolist()):
+                    if bool(ok[j]) or not bool(success[b]) or bool(refined[b]):
+                        verdicts[b] = (v, j, bool(ok[j]))
+                    else:
+                        polished[b] = False
+                t_val += time.perf_counter() - t0
+                kkt_res = torch.where(polished, kkt_res[1], kkt_res[0])
+                keep = polished.to(sco.traj.device)
+                traj_p = torch.where(keep[:, None, None], polished_sco.traj, sco.traj)
+                mult_p = [torch.where(keep.to(m.device)[r.batch.to(m.device)], mp, m) if len(r) else m
+                          for r, mp, m in zip(sco.rows, polished_sco.multipliers, sco.multipliers)]
+                rows_p = [dataclasses.replace(r, value=torch.where(keep.to(r.value.device)[r.batch.to(r.value.device)],
+                                                                   rp.value, r.value)) if len(r) else r
+                          for r, rp in zip(sco.rows, polished_sco.rows)]
+                success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
+                success &= valid_start.to(dev) & valid_goal.to(dev)
+                validation = _gather_validation(verdicts)
+                sco = dataclasses.replace(sco, traj=traj_p, multipliers=mult_p, rows=rows_p, valid=success.clone())
+            else:
+                kkt_res = kkt_res[0]
+        out_traj = sco.traj
         if wants_grad:
             # the problem built from the inputs themselves (not detached): what gradients flow to
             theta = Problem(robot, start, joint_goal, pose, world, self.n_steps)
@@ -673,16 +771,30 @@ class Planner(nn.Module):
             # not converged point), never OK; PlanResult.status keeps the true values
             stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
                                                            int(Status.CANCELLED)], device=sco.status.device))
+            approximate = None
+            if polished is not None and self.newton_polish:
+                # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
+                # stopped it first and the polish did not take it to one: its active set keeps
+                # changing, or Newton does not converge from there) is differentiated where it
+                # stopped, and its status says the gradient is approximate (measured on box: the
+                # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away)
+                approximate = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
             sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
                                                                 sco.status))
+            # the backward fills `report`; the returned status tensor is never rewritten
+            report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
-                                                     mode=self.backward, adjoint=self.adjoint_settings)
+                                                     mode=self.backward, adjoint=self.adjoint_settings, report=report,
+                                                     approximate=approximate)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
         return PlanResult(
             traj=out_traj,
             gradient=gradient,
+            gradient_report=report,
+            polished=polished,
+            kkt_residual=kkt_res,
             success=success,
             status=sco.status,
             iterations=sco.iterations,
@@ -698,6 +810,63 @@ class Planner(nn.Module):
             sco=sco,
             timings=timings,
         )
+
+    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True):
+        """The kept solutions Newton-polished on their active sets (converged ones only).
+
+        Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
+        the polish kept the active set, the joint limits and lowered the KKT residual, and the
+        KKT residuals (before, after) (2, B), 0 for problems not converged).
+
+        Tolerances: those of the backward (`AdjointSettings.active_tol`, default
+        ``max(cnt_tolerance, 1e-6)``, and ``multiplier_tol``), so the polish solves exactly the
+        system whose implicit derivative the adjoint takes. 4 Newton steps (quadratic
+        convergence: from the SCO's stopping point, about 1e-3 to 1e-7 from stationary, to
+        round-off). With ``polish=False`` only the residual is measured (no step)."""
+        adj = self.adjoint_settings or AdjointSettings()
+        tol = adj.active_tol if adj.active_tol is not None else max(self.settings.cnt_tolerance, 1e-6)
+        dev = sco.traj.device
+        use = (sco.status == int(Status.CONVERGED)).to(dev)
+        zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
+        if not bool(use.any()):
+            return sco, torch.zeros_like(use), zeros
+        out = newton_polish_solution(problem, terms, sco.traj, sco.rows, sco.multipliers, use, active_tol=tol,
+                                     multiplier_tol=adj.multiplier_tol, iterations=4 if polish else 0)
+        res0, res1 = out.residual0.to(dev), out.residual.to(dev)
+        keep = use & out.consistent.to(dev) & torch.isfinite(res1) & (res1 <= res0) if polish else torch.zeros_like(use)
+        residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
+        return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
+
+    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict):
+        """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
+        KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
+        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12), from TrajOpt's
+        initial penalty and trust box; the final rows and multipliers of the whole batch at the
+        new trajectories. Returns (sco, refined (B,) bool: rows whose continued solve converged)."""
+        dev = sco.traj.device
+        idx = torch.nonzero(rows).flatten()
+        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0))
+        sub = problem.select(idx)
+        res = solver.solve(sub, terms, sco.traj[idx], final=False)
+        for key in ("terms", "qp_build", "qp"):
+            timings[key] += res.timings[key]
+        ok = (res.status.to(dev) == int(Status.CONVERGED))
+        refined = torch.zeros_like(rows)
+        refined[idx[ok]] = True
+        traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
+        traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
+        iterations = sco.iterations.clone()
+        iterations[idx] += res.iterations.to(iterations)
+        qp_solves = sco.qp_solves.clone()
+        qp_solves[idx] += res.qp_solves.to(qp_solves)
+        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (its box is
+        # the continued solve's last trust box: a loose QP's row multipliers are off by its eps)
+        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+        for key in ("terms", "qp_build", "qp"):
+            timings[key] += t_fin[key]
+        return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,
+                                   multipliers=multipliers, merit=merit, violation=violation, iterations=iterations,
+                                   qp_solves=qp_solves), refined
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:

@@ -12,12 +12,17 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
 - WEAKLY_ACTIVE: converged, with inequality rows at the boundary and a zero multiplier. The
   map has a kink there; the gradient returned is the one-sided derivative of the branch where
   those rows become inactive (they are dropped from the active set).
-- DEGENERATE (found by the backward, in `GradientReport.status`): the KKT matrix is singular (dependent active constraints,
+- DEGENERATE (found by the backward, in `GradientReport.status`, which the planner returns as
+  ``PlanResult.gradient_report`` / ``PlanResult.backward_status``): the KKT matrix is singular (dependent active constraints,
   e.g. a discrete and a continuous collision row that coincide, or a singular reduced
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:
   zero gradient for every input of that problem (the fixed start/goal waypoints included).
-- APPROXIMATE: converged, and a dependence is treated approximately: an active continuous
+- APPROXIMATE: converged by TrajOpt's tolerances at a point that is not a KKT point to
+  round-off (the planner's Newton polish could not take it to one, `Planner(newton_polish=)`):
+  the adjoint there is not the exact derivative of the solution map (measured on the bundled
+  problems at the defaults: relative errors 1e-2 to 1); or a dependence is treated
+  approximately: an active continuous
   collision row of a backend whose swept closest point is not differentiated (a collision model
   without ``exact_sweep = True``: its distance re-searches the closest point without gradient,
   the envelope theorem gives the row's first derivative but H misses the closest point's
@@ -31,6 +36,7 @@ F free waypoints, N = F·n unknowns, M active rows per problem (padded), R rows 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 from dataclasses import dataclass
@@ -199,6 +205,9 @@ class AdjointContext:
         settings: `AdjointSettings`.
         report: the `GradientReport` the backward writes into.
         legacy_status: (B,) tensor also updated in place (None: never; see `differentiable_traj`).
+        sweep_modes: ``(model, exact_sweep)`` of every collision model of the terms, as the forward
+            saw them: the backward re-evaluates the rows in that mode (`_sweep_modes`), whatever
+            calls ran on the shared model between the forward and ``loss.backward()``.
     """
 
     problem: Problem
@@ -214,6 +223,38 @@ class AdjointContext:
     settings: AdjointSettings
     report: GradientReport
     legacy_status: Tensor | None = None
+    sweep_modes: tuple = ()
+
+
+def _capture_sweep_modes(terms) -> tuple:
+    """``((model, bool), ...)``: the ``exact_sweep`` mode of each distinct collision model of the terms."""
+    out, seen = [], set()
+    for term in terms:
+        model = getattr(term, "model", None)
+        if model is not None and hasattr(model, "exact_sweep") and id(model) not in seen:
+            seen.add(id(model))
+            out.append((model, bool(model.exact_sweep)))
+    return tuple(out)
+
+
+@contextlib.contextmanager
+def _sweep_modes(modes: tuple):
+    """Within the block, each model's ``exact_sweep`` as captured at the forward; restored after.
+
+    Why: ``exact_sweep`` is state of the (shared) collision model, set by each planner call (exact
+    swept closest points for a differentiated call, bisection for a racing one). The rows the
+    backward differentiates must be the rows of the forward's solution: a racing call between the
+    forward and ``loss.backward()`` must not switch them to the bisection's closest points, whose
+    curvature is not differentiated (H would miss it and the first derivative be quantized).
+    """
+    saved = [(m, m.exact_sweep) for m, _ in modes]
+    try:
+        for m, mode in modes:
+            m.exact_sweep = mode
+        yield
+    finally:
+        for m, mode in saved:
+            m.exact_sweep = mode
 
 
 class PlannerAdjoint(torch.autograd.Function):
@@ -268,7 +309,7 @@ class PlannerAdjoint(torch.autograd.Function):
         g[c.pick] = grad_traj  # (P, T, n)
         g[~c.use] = 0.0
         times = problem.free_times
-        with torch.enable_grad():
+        with torch.enable_grad(), _sweep_modes(c.sweep_modes):
             kkt = build_kkt(problem, c.terms, c.rows, c.classes, c.use, c.x_star, c.bounds,
                             solver=c.settings.solver, dense_max=c.settings.dense_max)  # step 1
             w, y, degenerate = solve_kkt(kkt, -g[:, times].reshape(P, -1))  # step 2: (P, F, n), (P, M)
@@ -342,7 +383,7 @@ def _theta_grads(s_vec: Tensor, wanted: list, use: Tensor):
 
 def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tensor, settings: SCOSettings,
                         mode: str = "adjoint", adjoint: AdjointSettings | None = None,
-                        report: GradientReport | None = None) -> tuple[Tensor, Tensor]:
+                        report: GradientReport | None = None, approximate: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The kept trajectories ``(B, T, n)`` with a graph to everything ``theta`` is built from.
 
     Args:
@@ -357,6 +398,9 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
         report: a `GradientReport` (from `gradient_report`) the backward fills; the returned
             status is then never modified. Without one (the previous interface), the backward
             also writes DEGENERATE / NONFINITE into the returned status tensor in place.
+        approximate: optional (P,) bool, converged problems whose point is not a KKT point to
+            round-off (the planner's Newton polish did not reach one): APPROXIMATE where the
+            status would be OK or WEAKLY_ACTIVE.
 
     Returns:
         traj (B, T, n) and the gradient status (B,) long (`GradientStatus`) known at the forward.
@@ -374,6 +418,8 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
             weak[r.batch[wk].to(pick.device)] = True
     status_p[(status_p == int(GradientStatus.OK)) & weak] = int(GradientStatus.WEAKLY_ACTIVE)
     approx = _approximate_rows(terms, res.rows, classes, P, pick.device)
+    if approximate is not None:
+        approx = approx | approximate.to(approx.device)
     status_p[((status_p == int(GradientStatus.OK)) | (status_p == int(GradientStatus.WEAKLY_ACTIVE))) & approx] = \
         int(GradientStatus.APPROXIMATE)
     compute = ~torch.isin(status_p, torch.tensor([int(s) for s in _ZERO], device=pick.device))
@@ -395,7 +441,8 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
     bounds = active_bounds(free, robot.lower.to(free), robot.upper.to(free), tol)
     context = AdjointContext(problem=theta, terms=tuple(terms), rows=tuple(res.rows), classes=classes, x_star=res.traj,
                              pick=pick, use=use, names=tuple(names), params=tuple(params), bounds=bounds,
-                             settings=adjoint, report=report, legacy_status=legacy)
+                             settings=adjoint, report=report, legacy_status=legacy,
+                             sweep_modes=_capture_sweep_modes(terms))
     traj = PlannerAdjoint.apply(context, res.traj[pick], *tensors, *params)
     return traj, status
 
