@@ -5,9 +5,11 @@ Two loops, RSS (resident set size, from /proc/self/status) recorded every `--eve
 1. ``env``: ``gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=N)`` with seeded random
    actions for `--steps` environment steps (`--steps / N` vector steps, each one batched planner
    call for the N sub-environments).
-2. ``planner``: `--calls` calls of `Planner(robot)` on one MotionBenchMaker problem per call
-   (cycling through the bundled problems, float64, obstacle positions requiring grad) followed by
-   ``loss.backward()``.
+2. ``planner``: `--calls` calls of `Planner(robot)` on one problem per call followed by
+   ``loss.backward()`` (float64, obstacle positions requiring grad). ``--problem arm`` (default):
+   a planar 2-link arm with one box obstacle, 16 seeded start/goal pairs in turn, small enough for
+   10^4 calls in about 20 minutes on 2 shared cores; ``--problem mbm``: the bundled Panda
+   MotionBenchMaker problems in turn (about 1 s a call: 10^4 calls take hours).
 
 Memory is flat when RSS grows by at most `--tolerance-mb` over the last 90% of the run
 (after warm-up: allocator pools, caches of sphere fits and fcl objects, torch's first-use
@@ -18,7 +20,8 @@ sub-environments the raw RSS grew 8.5 MB and the trimmed one 2.6 MB, with no new
 objects). A leak grows both; allocator retention only the raw one. Output: JSON (``--out``, default ``benchmarks/results/soak.json``) with the RSS
 series, the growth over the last 90% and the verdict per loop.
 
-Run: ``python -m benchmarks.soak`` (10^4 of each; about 30 min on 2 cores),
+Run: ``python -m benchmarks.soak`` (10^4 of each; about an hour on 2 busy cores; the JSON is
+rewritten at every sample, ``complete`` false until a loop ends),
 ``python -m benchmarks.soak --quick`` (a smoke run).
 """
 from __future__ import annotations
@@ -78,7 +81,7 @@ def verdict(series: list[tuple[int, float, float]], tolerance_mb: float) -> dict
     return out
 
 
-def soak_env(steps: int, num_envs: int, every: int, seed: int) -> list[tuple[int, float, float]]:
+def soak_env(steps: int, num_envs: int, every: int, seed: int, record) -> list[tuple[int, float, float]]:
     env = gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=num_envs)
     env.action_space.seed(seed)
     env.reset(seed=seed)
@@ -88,27 +91,63 @@ def soak_env(steps: int, num_envs: int, every: int, seed: int) -> list[tuple[int
         env.step(env.action_space.sample())
         if i % every < num_envs:
             series.append(sample(i))
+            record(series)
             print(f"env step {i}: {series[-1][1]:.1f} MB raw, {series[-1][2]:.1f} MB trimmed, "
                   f"{i / (time.perf_counter() - t0):.1f} steps/s", flush=True)
     env.close()
     return series
 
 
-def soak_planner(calls: int, every: int, n_steps: int | None) -> list[tuple[int, float]]:
-    robot = torchtraj.robots.panda().to(torch.float64)
-    problems = load_mbm_problems(joint_names=robot.joint_names, dtype=torch.float64)
+_ARM = """<robot name="arm2">
+  <link name="base"/>
+  <link name="upper"><collision><origin xyz="0.2 0 0" rpy="0 0 0"/><geometry><box size="0.4 0.06 0.06"/></geometry></collision></link>
+  <link name="fore"><collision><origin xyz="0.15 0 0" rpy="0 0 0"/><geometry><box size="0.3 0.05 0.05"/></geometry></collision></link>
+  <joint name="shoulder" type="revolute"><parent link="base"/><child link="upper"/><origin xyz="0 0 0" rpy="0 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="elbow" type="revolute"><parent link="upper"/><child link="fore"/><origin xyz="0.4 0 0" rpy="0 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-2.5" upper="2.5" effort="1" velocity="1"/></joint>
+</robot>
+"""
+
+
+def arm_problems(count: int, seed: int):
+    """The small planner-soak problems: a planar 2-link arm (box links, 0.7 m reach) and one box
+    obstacle at 0.55 m; ``count`` seeded start/goal pairs valid in that world (float64)."""
+    import os
+    import tempfile
+
+    path = os.path.join(tempfile.mkdtemp(prefix="torchtraj_soak_"), "arm2.urdf")
+    with open(path, "w") as f:
+        f.write(_ARM)
+    robot = torchtraj.Robot.from_urdf(path).to(torch.float64)
+    world = torchtraj.World.from_obstacles([dict(kind="box", size=(0.05, 0.05, 0.2), position=(0.55, 0.0, 0.0),
+                                                 name="post")], dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    q = robot.random_configurations(8 * count, generator=g)
+    q = q[torchtraj.validate_states(robot, world, q)][: 2 * count]
+    return robot, [(world, q[2 * i], q[2 * i + 1]) for i in range(len(q) // 2)]
+
+
+def soak_planner(calls: int, every: int, n_steps: int | None, problem: str, seed: int, record) -> list:
+    if problem == "mbm":
+        robot = torchtraj.robots.panda().to(torch.float64)
+        problems = [(p.world, p.start, p.goal)
+                    for p in load_mbm_problems(joint_names=robot.joint_names, dtype=torch.float64)]
+    else:
+        robot, problems = arm_problems(16, seed)
     planner = torchtraj.Planner(robot) if n_steps is None else torchtraj.Planner(robot, n_steps=n_steps)
     series = [sample(0)]
     t0 = time.perf_counter()
     for i in range(1, calls + 1):
-        p = problems[(i - 1) % len(problems)]
-        position = p.world.position.clone().requires_grad_(True)
-        world = p.world.replace(position=position)
-        result = planner(p.start[None], p.goal[None], world)
+        world0, start, goal = problems[(i - 1) % len(problems)]
+        position = world0.position.clone().requires_grad_(True)
+        world = world0.replace(position=position)
+        result = planner(start[None], goal[None], world)
         result.traj.square().sum().backward()
         del result, world, position
         if i % every == 0:
             series.append(sample(i))
+            record(series)
             print(f"planner call {i}: {series[-1][1]:.1f} MB raw, {series[-1][2]:.1f} MB trimmed, "
                   f"{i / (time.perf_counter() - t0):.2f} calls/s", flush=True)
     return series
@@ -124,16 +163,26 @@ def main(argv=None) -> None:
     parser.add_argument("--tolerance-mb", type=float, default=5.0)
     parser.add_argument("--parts", nargs="+", default=["env", "planner"], choices=["env", "planner"])
     parser.add_argument("--n-steps", type=int, default=None, help="planner waypoints (default: Planner's)")
+    parser.add_argument("--problem", default="arm", choices=["arm", "mbm"],
+                        help="planner soak problems: a 2-link arm and one box (default; 10^4 calls fit in "
+                             "about 20 min on 2 busy cores), or the bundled Panda MBM problems")
     args = parser.parse_args(argv)
     if args.quick:
         args.steps, args.calls, args.every = 160, 20, 40
     out = {"machine": machine_info(), "args": vars(args)}
+
+    def recorder(part):
+        def record(series):  # the JSON is rewritten at every sample: a cut-off run keeps its numbers
+            out[part] = {"rss_mb": series, "complete": False, **verdict(series, args.tolerance_mb)}
+            write_json(out, args)
+        return record
+
     if "env" in args.parts:
-        series = soak_env(args.steps, args.num_envs, args.every, args.seed)
-        out["env"] = {"rss_mb": series, **verdict(series, args.tolerance_mb)}
+        series = soak_env(args.steps, args.num_envs, args.every, args.seed, recorder("env"))
+        out["env"] = {"rss_mb": series, "complete": True, **verdict(series, args.tolerance_mb)}
     if "planner" in args.parts:
-        series = soak_planner(args.calls, args.every, args.n_steps)
-        out["planner"] = {"rss_mb": series, **verdict(series, args.tolerance_mb)}
+        series = soak_planner(args.calls, args.every, args.n_steps, args.problem, args.seed, recorder("planner"))
+        out["planner"] = {"rss_mb": series, "complete": True, **verdict(series, args.tolerance_mb)}
     write_json(out, args)
     for part in args.parts:
         for kind in ("raw", "trimmed"):

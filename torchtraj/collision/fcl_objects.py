@@ -4,9 +4,24 @@ Shared by the ``"fcl"`` collision backend and the exact validator. Robot shapes 
 ``fcl.Convex`` hulls (a ``BVHModel`` gives wrong penetration depths); world slots are fcl
 primitives or ``fcl.Convex`` meshes. Distances use ``enable_signed_distance=True``.
 
+Object reuse. python-fcl 0.7 frees a ``CollisionObject`` with C ``free()`` instead of C++
+``delete`` (``CollisionObject.__dealloc__`` in its fcl.pyx), so the destructor never runs and the
+``shared_ptr`` control block made for the geometry stays allocated: about 32 bytes per object
+ever created (measured: RSS over 10^5 creations; geometries, transforms, requests, results and
+broadphase managers do not leak). Every object is therefore made once and reused: a robot's
+shape objects live in `RobotHulls` sets and a world's slot objects in `ObstacleObjects`, both
+taken from module-level pools (`_POOL`) while their owner lives and handed back when it is
+garbage-collected; primitives are resized in place (``Box.side``, ``Sphere.radius``, ...,
+then ``computeLocalAABB``) and moved with ``setTransform``. An object belongs to one owner at a
+time, so a long-lived `StateValidator` keeps its objects while other checks run.
+
 Notation: S robot shapes, B worlds, K slots, N candidate pairs, V vertices.
 """
 from __future__ import annotations
+
+import hashlib
+import threading
+import weakref
 
 import fcl
 import numpy as np
@@ -33,6 +48,64 @@ def convex(vertices: np.ndarray, faces: np.ndarray | None = None) -> fcl.Convex:
     return fcl.Convex(v, len(f), np.hstack([np.full((len(f), 1), 3), f]).ravel())
 
 
+class _Pool:
+    """Free fcl objects by key; `lend` hands one to an owner and takes it back when the owner is
+    garbage-collected (``weakref.finalize``), so a CollisionObject is never made twice for one job.
+
+    Args:
+        max_free: most free items kept per key kind (the first element of the key); an item
+            returned beyond it is dropped (its object's 32 bytes are then lost, see the module doc).
+    """
+
+    def __init__(self, max_free: dict) -> None:
+        self._free = {}  # key -> list of free items
+        self._count = {}  # key kind -> number of free items
+        self._max_free = dict(max_free)
+        self._lock = threading.Lock()
+        self.made = 0  # items made so far (a test reads it to check the reuse)
+
+    def take(self, key, make):
+        with self._lock:
+            items = self._free.get(key)
+            if items:
+                self._count[key[0]] -= 1
+                item = items.pop()
+                if not items:
+                    del self._free[key]
+                return item
+            self.made += 1
+        return make()
+
+    def give(self, key, item) -> None:
+        with self._lock:
+            kind = key[0]
+            if self._count.get(kind, 0) >= self._max_free.get(kind, 1 << 30):
+                return
+            self._free.setdefault(key, []).append(item)
+            self._count[kind] = self._count.get(kind, 0) + 1
+
+    def lend(self, owner, key, make):
+        """An item of ``key`` (a free one, or ``make()``), returned to the pool when ``owner`` dies."""
+        item = self.take(key, make)
+        weakref.finalize(owner, self.give, key, item)
+        return item
+
+    def lend_many(self, owner, taken: list) -> None:
+        """Return all ``(key, item)`` of the list ``taken`` (filled later too) when ``owner`` dies."""
+        weakref.finalize(owner, _give_all, self, taken)
+
+
+def _give_all(pool: _Pool, taken: list) -> None:
+    for key, item in taken:
+        pool.give(key, item)
+
+
+# Free primitives are cheap (one object per slot ever needed at once): kept without bound. A mesh
+# hull holds its vertices, so at most 256 free ones are kept (a stream of new meshes then costs
+# 32 bytes per mesh object, not the whole hull).
+_POOL = _Pool({"mesh": 256})
+
+
 class RobotHulls:
     """The robot's collision shapes as fcl convex hulls, one reusable fcl object per shape.
 
@@ -55,8 +128,18 @@ class RobotHulls:
     def _build(self, link, vertices, faces) -> None:
         self.link = np.asarray(link, dtype=np.int64)
         self.vertices, self.faces = list(vertices), list(faces)
-        self.geometries = [convex(v, f) for v, f in zip(self.vertices, self.faces)]
-        self.objects = [fcl.CollisionObject(g, fcl.Transform()) for g in self.geometries]
+        h = hashlib.blake2b(self.link.tobytes(), digest_size=16)
+        for v, f in zip(self.vertices, self.faces):
+            h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+            h.update(np.asarray(v.shape, dtype=np.int64).tobytes())
+            h.update(np.ascontiguousarray(f, dtype=np.int64).tobytes())
+            h.update(np.asarray(np.shape(f), dtype=np.int64).tobytes())
+
+        def make():
+            geometries = [convex(v, f) for v, f in zip(self.vertices, self.faces)]
+            return geometries, [fcl.CollisionObject(g, fcl.Transform()) for g in geometries]
+
+        self.geometries, self.objects = _POOL.lend(self, ("hulls", h.digest()), make)
         lo = np.asarray([v.min(0) for v in self.vertices]).reshape(-1, 3)
         hi = np.asarray([v.max(0) for v in self.vertices]).reshape(-1, 3)
         self.center, self.half = (lo + hi) / 2, (hi - lo) / 2  # (S, 3)
@@ -121,40 +204,71 @@ def obstacle_aabbs(world: World):
 
 
 class ObstacleObjects:
-    """fcl objects of a world's slots, made on first use and shared by identical slots."""
+    """fcl objects of a world's slots, made on first use and shared by identical slots.
+
+    Objects come from `_POOL` (primitives by kind, resized in place; mesh hulls by vertices and
+    scale) and go back to it when this instance is garbage-collected.
+    """
 
     def __init__(self, world: World) -> None:
         self.world = world
         self.kind, self.size, self.pos, self.rot, self.mask = _world_arrays(world)
         self._cache = {}
+        self._taken = []  # (pool key, (object, geometry)) to return
+        self._mesh_keys = {}  # id(mesh vertices) -> digest of their bytes
+        _POOL.lend_many(self, self._taken)
+
+    def _key(self, b: int, k: int):
+        kd, s, p, R = int(self.kind[b, k]), self.size[b, k], self.pos[b, k], self.rot[b, k]
+        return (kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))
 
     def __call__(self, b: int, k: int) -> fcl.CollisionObject:
+        key = self._key(b, k)
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._make(b, k)
+            self._cache[key] = hit
+        return hit[0]
+
+    def _make(self, b: int, k: int):
         kd, s, p, R = int(self.kind[b, k]), self.size[b, k], self.pos[b, k], self.rot[b, k]
-        key = (kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))
-        obj = self._cache.get(key)
-        if obj is None:
-            if kd == ObstacleKind.BOX:
-                geom = fcl.Box(*(2 * s))
-            elif kd == ObstacleKind.SPHERE:
-                geom = fcl.Sphere(s[0])
-            elif kd == ObstacleKind.CYLINDER:
-                geom = fcl.Cylinder(s[0], 2 * s[1])
-            elif kd == ObstacleKind.CAPSULE:
-                geom = fcl.Capsule(s[0], 2 * s[1])
-            else:
+        if kd == ObstacleKind.MESH:
+            mesh = self.world.mesh_vertices[b][k]
+            digest = self._mesh_keys.get(id(mesh))
+            if digest is None:
+                digest = hashlib.blake2b(np.ascontiguousarray(mesh, dtype=np.float64).tobytes(),
+                                         digest_size=16).digest()
+                self._mesh_keys[id(mesh)] = digest
+            pkey = ("mesh", digest, s.tobytes())
+
+            def make():
                 from scipy.spatial import ConvexHull
 
-                v = np.asarray(self.world.mesh_vertices[b][k], dtype=np.float64) * s  # (V, 3)
+                v = np.asarray(mesh, dtype=np.float64) * s  # (V, 3)
                 geom = convex(v, ConvexHull(v).simplices)
-            obj = fcl.CollisionObject(geom, fcl.Transform(R, p))
-            self._cache[key] = (obj, geom)
-        return obj[0] if isinstance(obj, tuple) else obj
+                return fcl.CollisionObject(geom, fcl.Transform()), geom
+        else:
+            pkey = ("primitive", kd)
+            make = {ObstacleKind.BOX: lambda: fcl.Box(1.0, 1.0, 1.0), ObstacleKind.SPHERE: lambda: fcl.Sphere(1.0),
+                    ObstacleKind.CYLINDER: lambda: fcl.Cylinder(1.0, 1.0),
+                    ObstacleKind.CAPSULE: lambda: fcl.Capsule(1.0, 1.0)}[kd]
+            make = (lambda m=make: (lambda g: (fcl.CollisionObject(g, fcl.Transform()), g))(m()))
+        obj, geom = item = _POOL.take(pkey, make)
+        self._taken.append((pkey, item))
+        if kd == ObstacleKind.BOX:
+            geom.side = 2 * s
+        elif kd == ObstacleKind.SPHERE:
+            geom.radius = float(s[0])
+        elif kd in (ObstacleKind.CYLINDER, ObstacleKind.CAPSULE):
+            geom.radius, geom.lz = float(s[0]), float(2 * s[1])
+        geom.computeLocalAABB()  # the object's AABB (set below) is computed from the geometry's local one
+        obj.setTransform(fcl.Transform(R, p))
+        return item
 
     def geometry(self, b: int, k: int):
         """The fcl geometry of slot (b, k) (the identity fcl contacts report)."""
         self(b, k)
-        kd, s, p, R = int(self.kind[b, k]), self.size[b, k], self.pos[b, k], self.rot[b, k]
-        return self._cache[(kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))][1]
+        return self._cache[self._key(b, k)][1]
 
 
 def signed_distance(obj_a, obj_b):
@@ -234,9 +348,11 @@ class SingleStateChecker:
         obstacles: `ObstacleObjects` of a world; ``b`` picks the world.
         self_pairs: ``(P, 2)`` shape index pairs to check for self-collision.
         pair_ok: ``(S, K)`` bool, robot shape vs slot pairs to check.
+        second: a second `RobotHulls` of the robot for self pairs (made if None).
     """
 
-    def __init__(self, robot, hulls: RobotHulls, obstacles: ObstacleObjects, b: int, self_pairs, pair_ok) -> None:
+    def __init__(self, robot, hulls: RobotHulls, obstacles: ObstacleObjects, b: int, self_pairs, pair_ok,
+                 second: RobotHulls | None = None) -> None:
         self.robot, self.hulls = robot, hulls
         self.world_mgr = fcl.DynamicAABBTreeCollisionManager()
         slots = np.nonzero(obstacles.mask[b])[0].tolist()
@@ -256,7 +372,8 @@ class SingleStateChecker:
         self.check_self = len(self_pairs) > 0
         sp = np.asarray(self_pairs, dtype=np.int64).reshape(-1, 2)
         self._self_a, self._self_b = sp[:, 0], sp[:, 1]
-        self._second = RobotHulls(robot) if self.check_self else None
+        self._second = (second if second is not None else RobotHulls(robot)) if self.check_self else None
+        self._obstacles = obstacles  # holds the slot objects (pooled) as long as the managers use them
         self._req = fcl.CollisionRequest()
         self._fk = _numpy_fk(robot)
 

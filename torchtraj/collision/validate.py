@@ -95,11 +95,12 @@ class StateValidator:
         H = self.hulls
         # (B, S, K) pairs to check: real slot, not allowed
         ok = world.mask.cpu().numpy()[:, None, :].repeat(len(H.link), 1)
-        for b, row in enumerate(world.names):
-            for k, ob in enumerate(row):
-                for s, li in enumerate(H.link.tolist()):
-                    if frozenset((names[li], ob)) in allowed:
-                        ok[b, s, k] = False
+        if allowed:
+            for b, row in enumerate(world.names):
+                for k, ob in enumerate(row):
+                    for s, li in enumerate(H.link.tolist()):
+                        if frozenset((names[li], ob)) in allowed:
+                            ok[b, s, k] = False
         self.pair_ok = ok
         pairs = []
         if self_collision:
@@ -179,7 +180,8 @@ class StateValidator:
             return False
         checker = self._single.get(b)
         if checker is None:
-            checker = SingleStateChecker(self.robot, self.hulls, self.obstacles, b, self.self_pairs, self.pair_ok[b])
+            checker = SingleStateChecker(self.robot, self.hulls, self.obstacles, b, self.self_pairs, self.pair_ok[b],
+                                         self._second)
             self._single[b] = checker
         return checker(qa) is None
 
