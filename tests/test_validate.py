@@ -197,3 +197,107 @@ def test_single_state_fast_path_agrees_with_the_batch_path():
     from torchtraj.collision.fcl_objects import _numpy_fk
 
     assert np.allclose(_numpy_fk(robot)(q[0].numpy()), robot.link_poses(q[0]).numpy(), atol=1e-12)
+
+
+def _mbm_trajectories(family, count, seed, T=12):
+    """Straight lines and smooth random detours between MBM starts and goals (free and colliding)."""
+    robot = panda().to(torch.float64)
+    probs = load_mbm_problems(family, joint_names=robot.joint_names, dtype=torch.float64)[:count]
+    g = torch.Generator().manual_seed(seed)
+    s = torch.linspace(0, 1, T, dtype=torch.float64)[:, None]
+    out = []
+    for p in probs:
+        line = p.start * (1 - s) + p.goal * s
+        bump = torch.sin(torch.pi * s) * 0.8 * (torch.rand(1, robot.n, generator=g, dtype=torch.float64) - 0.5)
+        out += [(p, line), (p, torch.minimum(torch.maximum(line + bump, robot.lower_f64), robot.upper_f64))]
+        for reach in (0.3, 0.05):  # near the (valid) start: mostly free
+            out.append((p, p.start + reach * s * (p.goal - p.start)))
+    return robot, out
+
+
+@pytest.mark.parametrize("family", ["table_pick", "bookshelf_small", "cage"])
+def test_verdicts_equal_the_plain_single_pass(family):
+    """Piece broadphase, chunked early exit, gap skipping and numpy FK change no verdict: the
+    first colliding check and pair equal those of the plain pass over every check."""
+    from tests.helpers.fcl import plain_first_hits
+
+    robot, items = _mbm_trajectories(family, 3, seed=7)
+    kinds = set()
+    for p, tr in items:
+        res = validate(robot, p.world, tr[None], allowed=p.allowed_collision)
+        ref = plain_first_hits(robot, p.world, tr[None], allowed=p.allowed_collision)[0]
+        kinds.add(ref is None)
+        assert bool(res.collision_free[0]) == (ref is None)
+        if ref is not None:
+            assert res.first_s[0].item() == ref[0] and res.first_pair[0] == ref[1]
+    assert kinds == {True, False}  # both free and colliding trajectories were compared
+
+
+def test_verdicts_equal_the_plain_pass_batched_and_with_self_pairs():
+    from tests.helpers.fcl import plain_first_hits
+
+    robot, items = _mbm_trajectories("box", 3, seed=11)
+    world, _, _ = stack_problems([p for p, _ in items])
+    traj = torch.stack([tr for _, tr in items])  # (9, 12, 7)
+    res = validate(robot, world, traj)
+    ref = plain_first_hits(robot, world, traj)
+    assert res.collision_free.tolist() == [r is None for r in ref]
+    assert [(s, p) for s, p, ok in zip(res.first_s.tolist(), res.first_pair, res.collision_free.tolist()) if not ok] \
+        == [r for r in ref if r is not None]
+    # random Panda motions in an empty world: only self-collisions (SRDF pairs) can stop them
+    g = torch.Generator().manual_seed(2)
+    a, b = robot.random_configurations(12, generator=g), robot.random_configurations(12, generator=g)
+    s = torch.linspace(0, 1, 4, dtype=torch.float64)[:, None]
+    traj = a[:, None] * (1 - s) + b[:, None] * s  # (12, 4, 7)
+    empty = World.empty(1, torch.float64)
+    res, ref = validate(robot, empty, traj), plain_first_hits(robot, empty, traj)
+    assert res.collision_free.tolist() == [r is None for r in ref]
+    assert any(r is not None for r in ref) and any(r is None for r in ref)
+    for i, r in enumerate(ref):
+        if r is not None:
+            assert (res.first_s[i].item(), res.first_pair[i]) == r
+    # a float32 robot keeps its own FK: the same verdicts as its plain pass
+    r32 = robot.to(torch.float32)
+    res32, ref32 = validate(r32, empty, traj.float()), plain_first_hits(r32, empty, traj.float())
+    assert res32.collision_free.tolist() == [r is None for r in ref32]
+
+
+def test_gap_skipping_is_needed_by_the_thin_wall_only_where_it_is_sound():
+    """A cube sliding past a 2 mm wall at every gap size: skipping from a measured gap never
+    jumps over the wall (the last check before contact is at most one resolution away)."""
+    from tests.helpers.fcl import plain_first_hits
+
+    robot = slider()
+    for x0 in (-1.7, -0.9, -0.5031, -0.3):
+        res = validate(robot, _wall(), _traj([x0], [0.5]))
+        assert not res.valid[0] and res.first_pair[0] == ("cube", "wall")
+        # the cube's face (x + 0.1) reaches the wall's face (-0.001) at x = -0.101: the first
+        # colliding check is at most one resolution (5 mm) later
+        x_first = x0 + (0.5 - x0) * res.first_s[0].item()
+        assert -0.101 - 1e-9 <= x_first <= -0.101 + 0.005
+        assert plain_first_hits(robot, _wall(), _traj([x0], [0.5]))[0] == (res.first_s[0].item(), ("cube", "wall"))
+
+
+def test_fcl_objects_are_made_once_and_reused():
+    """python-fcl 0.7 leaks 32 bytes per CollisionObject made: repeated checks of new worlds of
+    the same kinds make none after the first; a long-lived validator keeps its own objects."""
+    from torchtraj.collision import fcl_objects
+
+    robot = panda().to(torch.float64)
+    prob = load_mbm_problems("table_pick", joint_names=robot.joint_names, dtype=torch.float64)[0]
+    q = robot.random_configurations(16, generator=torch.Generator().manual_seed(4))
+    s = torch.linspace(0, 1, 4, dtype=torch.float64)[:, None]
+    traj = prob.start * (1 - s) + prob.goal * s
+    held = StateValidator(robot, prob.world)
+    before = held(q)
+    validate_states(robot, prob.world, q)
+    validate(robot, prob.world, traj[None])
+    made = fcl_objects._POOL.made
+    for i in range(20):
+        world = prob.world.replace(size=prob.world.size * (1 + 0.05 * i), position=prob.world.position + 0.01 * i)
+        validate_states(robot, world, q)
+        validate(robot, world, traj[None])
+        FCLCollisionModel(robot).rows(traj[None], world, 0.05)
+    assert fcl_objects._POOL.made == made
+    assert torch.equal(held(q), before)  # its objects were not resized or moved by the others
+    assert torch.equal(StateValidator(robot, prob.world)(q), before)

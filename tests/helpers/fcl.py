@@ -98,3 +98,30 @@ def one_obstacle(kind: str, position=(0.5, 0.0, 0.0), size=None) -> World:
     """One obstacle of ``kind`` whose +x.. face (box), or radius, lies 0.2 from its center."""
     size = size or {"box": (0.2, 0.3, 0.3), "sphere": (0.2,), "cylinder": (0.2, 0.3), "capsule": (0.2, 0.3)}[kind]
     return World.from_obstacles([dict(kind=kind, size=size, position=position, name=kind)], dtype=torch.float64)
+
+
+def plain_first_hits(robot, world: World, traj: torch.Tensor, resolution: float = 0.005, allowed=None,
+                     self_collision: bool = True):
+    """The validator's former single pass, as a reference for `validate`'s verdicts: every check
+    of the schedule gets the robot's torch FK, the per-check AABB/OBB test and fcl collide in check
+    order (no piece broadphase, chunks, gap skipping or numpy FK). Returns per problem None or
+    ``(first_s, (link_name, other_name))``."""
+    import numpy as np
+
+    from torchtraj.collision.validate import StateValidator, _schedule
+
+    checker = StateValidator(robot, world, allowed, self_collision, check_limits=False)
+    B, T, _ = traj.shape
+    prob, seg, frac = _schedule(robot, checker.hulls, traj, resolution, 20000)[:3]
+    nxt = np.minimum(seg + 1, T - 1)
+    f = torch.as_tensor(frac, dtype=traj.dtype)[:, None]
+    qs = traj[torch.as_tensor(prob), torch.as_tensor(seg)] * (1 - f) + traj[torch.as_tensor(prob), torch.as_tensor(nxt)] * f
+    with torch.no_grad():
+        poses = robot.link_poses(qs).to("cpu", torch.float64).numpy()
+    wprob = prob if world.batch_size > 1 else np.zeros(len(prob), dtype=np.int64)
+    out = [None] * B
+    names = robot.link_names
+    for b, (m, li, other) in checker.collisions(poses, wprob, prob).items():
+        wb = b if world.batch_size > 1 else 0
+        out[b] = (float(seg[m] + frac[m]), (names[li], world.names[wb][other] if other >= 0 else names[-1 - other]))
+    return out

@@ -29,7 +29,7 @@ import torch
 
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["convex", "RobotHulls", "ObstacleObjects", "obstacle_aabbs", "obstacle_obbs", "obb_overlap",
+__all__ = ["convex", "RobotHulls", "ObstacleObjects", "obstacle_aabbs", "obstacle_obbs", "obb_overlap", "numpy_fk_batch",
            "signed_distance"]
 
 _DIST_REQ = dict(enable_nearest_points=True, enable_signed_distance=True)
@@ -410,6 +410,15 @@ class SingleStateChecker:
 def _numpy_fk(robot):
     """``q (n,) -> (L, 4, 4)`` link poses in numpy float64, the same tree as `Robot.link_poses`
     (reads the robot's frame buffers; falls back to `Robot.link_poses` if they are absent)."""
+    batch = numpy_fk_batch(robot)
+    return lambda q: batch(np.asarray(q, dtype=np.float64)[None])[0]
+
+
+def numpy_fk_batch(robot):
+    """``q (M, n) -> (M, L, 4, 4)`` link poses in numpy float64: `Robot.link_poses`'s tree and
+    formulas (joint origin times Rodrigues rotation or axis translation, parents first), without
+    torch's per-operation dispatch (about 10 numpy calls per frame for any M). Falls back to
+    `Robot.link_poses` where the robot lacks the frame buffers."""
     need = ("_offset", "_axis", "_hold", "_kind", "_qidx", "_parent", "_perm")
     if not all(hasattr(robot, a) for a in need):
         def slow(q):
@@ -417,36 +426,38 @@ def _numpy_fk(robot):
                 qt = torch.as_tensor(q, dtype=robot.dtype, device=robot.device)
                 return robot.link_poses(qt).to("cpu", torch.float64).numpy()
         return slow
-    off = robot._offset.detach().cpu().double().numpy()  # (L, 4, 4)
-    axis = robot._axis.detach().cpu().double().numpy()  # (L, 3)
-    hold = robot._hold.detach().cpu().double().numpy()
+    off = robot._offset.detach().cpu().double().numpy()  # (F, 4, 4) frames in topological order
+    axis = robot._axis.detach().cpu().double().numpy()  # (F, 3)
+    hold = robot._hold.detach().cpu().double().numpy()  # (F,)
     kind, qidx = robot._kind.cpu().numpy(), robot._qidx.cpu().numpy()
     parent, perm = list(robot._parent), robot._perm.cpu().numpy()
-    K = np.zeros((len(off), 3, 3))
+    F = len(off)
+    K = np.zeros((F, 3, 3))
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    K = K - K.transpose(0, 2, 1)
+    K = K - K.transpose(0, 2, 1)  # (F, 3, 3) skew(axis)
     KK = K @ K
-
-    rev = [i for i in range(len(off)) if kind[i] == 1]
+    rev, pri = kind == 1, kind == 2
     offR, offp = off[:, :3, :3], off[:, :3, 3]
 
     def fk(q):
-        q = np.asarray(q, dtype=np.float64)
-        th = np.where(qidx >= 0, q[np.maximum(qidx, 0)], hold)  # (L,)
-        c, s = np.cos(th), np.sin(th)
-        Rm = np.broadcast_to(np.eye(3), K.shape).copy()  # (L, 3, 3) joint motions
-        Rm[rev] += s[rev, None, None] * K[rev] + (1 - c[rev])[:, None, None] * KK[rev]
-        tm = (th * (kind == 2))[:, None] * axis  # (L, 3)
-        R_loc = offR @ Rm  # (L, 3, 3)
-        p_loc = (offR @ tm[..., None])[..., 0] + offp  # (L, 3)
-        R_w, p_w = [None] * len(off), [None] * len(off)
+        q = np.asarray(q, dtype=np.float64).reshape(-1, qidx.shape[0] and q.shape[-1])
+        M = q.shape[0]
+        th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold)  # (M, F)
+        tr = th * rev
+        c, s = np.cos(tr), np.sin(tr)  # (M, F)
+        Rm = np.eye(3) + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (M, F, 3, 3)
+        tm = (th * pri)[..., None] * axis  # (M, F, 3)
+        R_loc = offR @ Rm  # (M, F, 3, 3)
+        p_loc = (offR @ tm[..., None])[..., 0] + offp  # (M, F, 3)
+        out = np.zeros((M, F, 4, 4))
+        out[:, :, 3, 3] = 1.0
         for i, par in enumerate(parent):
             if par < 0:
-                R_w[i], p_w[i] = R_loc[i], p_loc[i]
+                out[:, i, :3, :3], out[:, i, :3, 3] = R_loc[:, i], p_loc[:, i]
             else:
-                R_w[i], p_w[i] = R_w[par] @ R_loc[i], R_w[par] @ p_loc[i] + p_w[par]
-        out = np.zeros((len(off), 4, 4))
-        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = np.stack(R_w), np.stack(p_w), 1.0
-        return out[perm]
+                Rp = out[:, par, :3, :3]
+                out[:, i, :3, :3] = Rp @ R_loc[:, i]
+                out[:, i, :3, 3] = (Rp @ p_loc[:, i, :, None])[..., 0] + out[:, par, :3, 3]
+        return out[:, perm]
 
     return fk

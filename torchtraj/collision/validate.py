@@ -33,6 +33,7 @@ from torchtraj.collision.fcl_objects import (
     ObstacleObjects,
     RobotHulls,
     SingleStateChecker,
+    numpy_fk_batch,
     obb_overlap,
     obstacle_aabbs,
     obstacle_obbs,
@@ -41,6 +42,10 @@ from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import LIMIT_TOL
 
 __all__ = ["ValidationResult", "validate", "validate_states", "StateValidator"]
+
+_TOUCH = 1e-4  # fcl distance (m) at or below which fcl collide gives the verdict of a pair
+_SKIP_MARGIN = 1e-6  # m kept from each measured gap when skipping checks
+_STEP_UNBOUNDED = 1e3  # m: the step of a check whose motion bound is not finite (no skip past it)
 
 
 @dataclass
@@ -114,24 +119,36 @@ class StateValidator:
         self._lower = robot.lower_f64.detach().cpu().numpy()  # the URDF's float64 limits, whatever the robot's dtype
         self._upper = robot.upper_f64.detach().cpu().numpy()
 
-    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray):
+    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray, pair_mask=None, self_mask=None,
+                   travel=None):
         """First collision of each group of configurations.
 
         Args:
             poses: ``(M, L, 4, 4)`` link poses (float64).
             prob: ``(M,)`` world index of each configuration.
             group: ``(M,)`` non-decreasing group ids (checks stop in a group after its first hit).
+            pair_mask: optional ``(M, S, K)`` bool, the (shape, slot) pairs that may collide (others
+                are known free, e.g. by `validate`'s broadphase over a whole piece).
+            self_mask: optional ``(M, P)`` bool, the same for the self pairs.
+            travel: optional ``(M,)`` bound on the path length of any link point from the group's
+                first configuration (the configurations of a group then follow one path in
+                order): pairs are tested only where they may have closed their last gap.
 
         Returns:
             dict group -> (m, link_index, other) with other = slot k >= 0 or -1 - link_b.
         """
         H = self.hulls
         sp = poses[:, H.link]  # (M, S, 4, 4)
-        lo, hi = H.aabbs(sp)  # (M, S, 3)
-        olo, ohi = self.olo[prob], self.ohi[prob]  # (M, K, 3)
-        cand = ((lo[:, :, None] <= ohi[:, None]) & (olo[:, None] <= hi[:, :, None])).all(-1)  # (M, S, K)
-        cand &= self.pair_ok[prob]
-        m1, s1, k1 = np.nonzero(cand)
+        if pair_mask is None:
+            lo, hi = H.aabbs(sp)  # (M, S, 3)
+            olo, ohi = self.olo[prob], self.ohi[prob]  # (M, K, 3)
+            cand = ((lo[:, :, None] <= ohi[:, None]) & (olo[:, None] <= hi[:, :, None])).all(-1)  # (M, S, K)
+            m1, s1, k1 = np.nonzero(cand & self.pair_ok[prob])
+        else:  # the AABB test on the given pairs only
+            m1, s1, k1 = np.nonzero(pair_mask & self.pair_ok[prob])
+            lo, hi = H.aabbs(sp[m1, s1], s1)  # (N, 3)
+            keep = ((lo <= self.ohi[prob[m1], k1]) & (self.olo[prob[m1], k1] <= hi)).all(-1)
+            m1, s1, k1 = m1[keep], s1[keep], k1[keep]
         if len(m1):
             c, R, h = H.obbs(sp[m1, s1], s1)  # (N, ...)
             oc, oR, oh = (x[prob[m1], k1] for x in self.obb)
@@ -140,7 +157,15 @@ class StateValidator:
         m2 = s2a = s2b = np.zeros(0, dtype=np.int64)
         if len(self.self_pairs):
             pa, pb = self.self_pairs.T
-            m2, i2 = np.nonzero(((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] <= hi[:, pa])).all(-1))  # (M, P) pairs
+            if self_mask is None:
+                near = ((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] <= hi[:, pa])).all(-1)  # (M, P)
+                m2, i2 = np.nonzero(near)
+            else:
+                m2, i2 = np.nonzero(self_mask)
+                la, ha = H.aabbs(sp[m2, pa[i2]], pa[i2])  # (N2, 3)
+                lb, hb = H.aabbs(sp[m2, pb[i2]], pb[i2])
+                keep = ((la <= hb) & (lb <= ha)).all(-1)
+                m2, i2 = m2[keep], i2[keep]
             s2a, s2b = pa[i2], pb[i2]
             if len(m2):
                 keep = obb_overlap(*H.obbs(sp[m2, s2a], s2a), *H.obbs(sp[m2, s2b], s2b))
@@ -148,6 +173,8 @@ class StateValidator:
         m = np.concatenate([m1, m2])
         a = np.concatenate([s1, s2a])
         o = np.concatenate([k1, -1 - s2b])  # slot k, or -1 - shape_b
+        if travel is not None:
+            return self._coherent_hits(sp, prob, group, m, a, o, travel)
         order = np.lexsort((a, m))
         hits, last, obj_a = {}, None, None
         req = fcl.CollisionRequest()
@@ -168,6 +195,52 @@ class StateValidator:
                 other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
                 hits[g] = (mi, int(H.link[sa]), other)
         return hits
+
+    # Temporal coherence along a trajectory (conservative advancement). ``travel[m]`` bounds the
+    # path length of every link point from the group's first check to check m (`validate`'s
+    # schedule: the sum of the per-check steps ``bound / count`` of the lever-arm bound), so between
+    # checks i < j no point of the robot moves more than ``travel[j] - travel[i]``. A static slot at
+    # distance d from a shape at check i cannot touch it before ``travel[j] - travel[i] >= d``; two
+    # robot shapes both move, so a self pair cannot touch before ``2 (travel[j] - travel[i]) >= d``.
+    # Candidates are visited pair by pair in check order; a pair is tested (fcl distance, and
+    # fcl collide where the distance is below _TOUCH, so the verdict is collide's as without this
+    # skip) only where it may have closed its last measured gap. The first hit of a group is the
+    # smallest (check, shape, candidate position) over its pairs: the order of the plain loop.
+    def _coherent_hits(self, sp, prob, group, m, a, o, travel):
+        H = self.hulls
+        order = np.lexsort((m, o, a, group[m]))  # (N,) group, pair, then check order
+        ml, al, ol = m[order].tolist(), a[order].tolist(), o[order].tolist()
+        gl, pl, rank = group[m[order]].tolist(), prob[m[order]].tolist(), order.tolist()
+        tl = travel.tolist()
+        req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
+        best = {}  # group -> (m, shape, rank, link, other)
+        pair, reach, done = None, -np.inf, False
+        for i in range(len(ml)):
+            mi, g, sa, oi = ml[i], gl[i], al[i], ol[i]
+            if (g, sa, oi) != pair:
+                pair, reach, done = (g, sa, oi), -np.inf, False
+            if done or tl[mi] < reach:
+                continue
+            b = best.get(g)
+            if b is not None and (mi, sa) > (b[0], b[1]):
+                done = True  # this pair cannot give an earlier first hit
+                continue
+            obj_a = H.place(sa, sp[mi, sa])
+            if oi >= 0:
+                obj_b = self.obstacles(pl[i], oi)
+            else:
+                obj_b = self._second.place(-1 - oi, sp[mi, -1 - oi])
+            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
+            if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
+                key = (mi, sa, rank[i])
+                if b is None or key < b[:3]:
+                    other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
+                    best[g] = key + (int(H.link[sa]), other)
+                done = True
+                continue
+            gap = max(d, 0.0) if oi >= 0 else max(d, 0.0) / 2
+            reach = tl[mi] + gap - _SKIP_MARGIN  # checks before this travel are free for the pair
+        return {g: (v[0], v[3], v[4]) for g, v in best.items()}
 
     def is_valid(self, q, b: int = 0) -> bool:
         """Validity of one configuration ``q`` (a sequence of n floats, numpy or tensor) in world
@@ -256,26 +329,46 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
     q = traj.detach()
     lim = robot.within_limits(q, tol=limit_tol).cpu()  # (B, T)
     in_limits = lim.all(1)
-    prob, seg, frac, too_long = _schedule(robot, checker.hulls, q, float(resolution), int(max_checks_per_piece))
+    prob, seg, frac, too_long, piece, box_lo, box_hi, step = _schedule(robot, checker.hulls, q, float(resolution),
+                                                                        int(max_checks_per_piece))
+    travel = np.cumsum(step[piece]) - step[piece]  # (M,) bound on any point's motion since the first check
+    wprob = prob if world.batch_size > 1 else np.zeros(len(prob), dtype=np.int64)  # (M,) world of each check
+    pw = np.zeros(len(box_lo), dtype=np.int64)  # (Np,) world of each piece
+    pw[piece] = wprob
+    pair_mask, self_mask = _piece_candidates(checker, box_lo, box_hi, pw)  # (Np, S, K), (Np, P)
+    # checks of pieces where no pair can touch are free without FK or narrowphase
+    need = pair_mask.any((1, 2)) | (self_mask.any(1) if self_mask.shape[1] else False)  # (Np,)
+    todo = np.nonzero(need[piece])[0]  # (M',) in check order: problems, then time
     qd = q.to("cpu", torch.float64)
-    nxt = np.minimum(seg + 1, T - 1)
-    f = torch.as_tensor(frac)[:, None]
-    pi, si, ni = (torch.as_tensor(a) for a in (prob, seg, nxt))
-    qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (M, n)
+    # numpy FK (no torch dispatch per operation) where it computes what the robot's own FK does:
+    # float64 (a float32 robot's poses are float32 numbers, kept so that verdicts stay the same)
+    fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 else None
     hits = {}
-    chunk = 20000
-    for start in range(0, len(prob), chunk):
-        sl = slice(start, start + chunk)
-        with torch.no_grad():
-            poses = robot.link_poses(qs[sl].to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()
-        pr = prob[sl]
-        keep = np.array([b not in hits for b in pr.tolist()])
-        if not keep.any():
-            continue
-        idx = np.nonzero(keep)[0]
-        wprob = pr[idx] if world.batch_size > 1 else np.zeros(len(idx), dtype=np.int64)
-        for g, (mi, li, other) in checker.collisions(poses[idx], wprob, pr[idx]).items():
-            hits[g] = (start + int(idx[mi]), li, other)
+    # chunks in check order, so a problem stops being checked after the chunk of its first collision;
+    # they double from 256 checks (a colliding start costs one small chunk, a free trajectory of M
+    # checks about log2(M / 256) chunks)
+    chunk, start = 256, 0
+    while start < len(todo):
+        idx = todo[start:start + chunk]
+        start += chunk
+        chunk = min(2 * chunk, 8192)
+        if hits:
+            idx = idx[np.array([b not in hits for b in prob[idx].tolist()])]
+            if not len(idx):
+                continue
+        nxt = np.minimum(seg[idx] + 1, T - 1)
+        f = torch.as_tensor(frac[idx])[:, None]
+        pi, si, ni = (torch.as_tensor(a) for a in (prob[idx], seg[idx], nxt))
+        qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (M', n)
+        if fk is not None:
+            poses = fk(qs.numpy())  # (M', L, 4, 4)
+        else:
+            with torch.no_grad():
+                poses = robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()
+        pc = piece[idx]
+        found = checker.collisions(poses, wprob[idx], prob[idx], pair_mask[pc], self_mask[pc], travel[idx])
+        for g, (mi, li, other) in found.items():
+            hits[g] = (int(idx[mi]), li, other)
     names = robot.link_names
     free = torch.ones(B, dtype=torch.bool)
     first_time = torch.full((B,), -1, dtype=torch.long)
@@ -330,7 +423,8 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     u1 = torch.as_tensor((pi + 1) / np.maximum(Pp, 1))[:, None]
     base, step = qd[torch.as_tensor(pb), torch.as_tensor(pt)], dq[torch.as_tensor(pb), torch.as_tensor(pt)]
     ends = torch.stack([base + u0 * step, base + u1 * step], 1).to(q.dtype).to(q.device)  # (Np, 2, n)
-    counts, bad = _substeps(robot, hulls, ends, resolution)  # (Np, 1)
+    bound, poses = _motion_bound(robot, hulls, ends)  # (Np, 1), (Np, 2, L, 4, 4)
+    counts, bad = _counts(bound, resolution)  # (Np, 1)
     counts, bad = counts[:, 0], bad[:, 0] | (counts[:, 0] > max_checks)
     counts = np.minimum(counts, max_checks)
     too_long = np.zeros((B, max(T - 1, 0)), dtype=bool)
@@ -340,20 +434,81 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     start = np.repeat(np.cumsum(counts) - counts, counts)
     j = np.arange(len(cb)) - start
     cf = (np.repeat(pi, counts) + j / np.repeat(counts, counts)) / np.repeat(Pp, counts)
+    # the pieces' boxes (final waypoints: pseudo-pieces of no motion)
+    with torch.no_grad():
+        last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()  # (B, L, 4, 4)
+    D = np.where(np.isfinite(bound[:, 0]), bound[:, 0], np.inf)  # (Np,) path length of any link point
+    box_lo, box_hi = _swept_boxes(hulls, poses[:, 0], poses[:, 1], D)  # (Np, S, 3)
+    llo, lhi = hulls.aabbs(last[:, hulls.link])  # (B, S, 3)
+    box_lo, box_hi = np.concatenate([box_lo, llo]), np.concatenate([box_hi, lhi])
     prob = np.concatenate([cb, np.arange(B)])
     seg = np.concatenate([ct, np.full(B, T - 1)])
     frac = np.concatenate([cf, np.zeros(B)])
+    piece = np.concatenate([np.repeat(np.arange(len(pb)), counts), len(pb) + np.arange(B)])
+    # the motion bound of one check to the next: bound / count within a piece (the bound is on the
+    # speed over the whole piece), none after a problem's last waypoint
+    step = np.concatenate([np.where(np.isfinite(D), D / np.maximum(counts, 1), _STEP_UNBOUNDED), np.zeros(B)])
+    step = np.minimum(step, _STEP_UNBOUNDED)
     order = np.lexsort((frac, seg, prob))
-    return prob[order], seg[order], frac[order], too_long
+    return prob[order], seg[order], frac[order], too_long, piece[order], box_lo, box_hi, step
+
+
+def _swept_boxes(hulls: RobotHulls, pose0: np.ndarray, pose1: np.ndarray, D: np.ndarray):
+    """World boxes ``lo, hi (N, S, 3)`` holding each shape at every configuration of a piece.
+
+    Every point of a shape stays within ``D (N,)`` (the piece's bound on any link point's path
+    length, `_motion_bound`) of where it is at either end of the piece, so the shape lies in its
+    AABB at pose0 ``(N, L, 4, 4)`` grown by D, and in the one at pose1 grown by D: in their
+    intersection.
+    """
+    lo0, hi0 = hulls.aabbs(pose0[:, hulls.link])  # (N, S, 3)
+    lo1, hi1 = hulls.aabbs(pose1[:, hulls.link])
+    d = D[:, None, None]
+    return np.maximum(lo0, lo1) - d, np.minimum(hi0, hi1) + d
+
+
+def _piece_candidates(checker: StateValidator, lo: np.ndarray, hi: np.ndarray, world_of: np.ndarray):
+    """Broadphase over whole pieces: ``(Np, S, K)`` (shape, slot) and ``(Np, P)`` self pairs whose
+    boxes (`_swept_boxes`) overlap; every other pair is free at every check of the piece."""
+    olo, ohi = checker.olo[world_of], checker.ohi[world_of]  # (Np, K, 3)
+    cand = ((lo[:, :, None] <= ohi[:, None]) & (olo[:, None] <= hi[:, :, None])).all(-1)  # (Np, S, K)
+    cand &= checker.pair_ok[world_of]
+    n_, s_, k_ = np.nonzero(cand)
+    if len(n_):  # the grown box (axis-aligned) against the slot's oriented box
+        c, h = (lo[n_, s_] + hi[n_, s_]) / 2, (hi[n_, s_] - lo[n_, s_]) / 2
+        oc, oR, oh = (x[world_of[n_], k_] for x in checker.obb)
+        eye = np.broadcast_to(np.eye(3), (len(n_), 3, 3))
+        cand[n_, s_, k_] = obb_overlap(c, eye, h, oc, oR, oh)
+    if len(checker.self_pairs):
+        pa, pb = checker.self_pairs.T
+        near = ((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] <= hi[:, pa])).all(-1)  # (Np, P)
+    else:
+        near = np.zeros((len(lo), 0), dtype=bool)
+    return cand, near
 
 
 def _substeps(robot, hulls: RobotHulls, q: Tensor, resolution: float):
     """``(B, T-1)`` number of checks per segment from the lever-arm bound (module doc), and
     a bool array marking segments whose count is not finite."""
+    return _counts(_motion_bound(robot, hulls, q)[0], resolution)
+
+
+def _counts(bound: np.ndarray, resolution: float):
+    """Checks per segment ``ceil(bound / resolution)`` (at least 1), and where that is not finite."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        N = np.ceil(bound / resolution)
+    bad = ~np.isfinite(N) | (N > 1e9)
+    N = np.where(bad, 1e9, N)
+    return np.maximum(N, 1).astype(np.int64), bad
+
+
+def _motion_bound(robot, hulls: RobotHulls, q: Tensor):
+    """``(B, T-1)`` bound ``A + 2 L D(1)`` on the path length of any link point along each segment
+    (module doc; inf or NaN where it overflows) and the link poses ``(B, T, L, 4, 4)`` of the FK."""
     B, T, n = q.shape
-    if T < 2:
-        return np.zeros((B, 0), dtype=np.int64), np.zeros((B, 0), dtype=bool)
     L = robot.num_links
+    if T < 2:
+        return np.zeros((B, 0)), np.zeros((B, T, L, 4, 4))
     rho = np.zeros(L)
     for s, li in enumerate(hulls.link.tolist()):
         rho[li] = max(rho[li], float(np.linalg.norm(hulls.vertices[s], axis=1).max()))
@@ -362,7 +517,8 @@ def _substeps(robot, hulls: RobotHulls, q: Tensor, resolution: float):
     rev = getattr(robot, "_revolute_q", None)  # (n,); all revolute if unknown (conservative)
     rev = np.ones(n, dtype=bool) if rev is None else rev.cpu().numpy()
     with torch.no_grad():
-        J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))[2]  # (BT, L, 3, n)
+        P, _, J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))  # (BT, L, 3, n)
+    poses = P.reshape(B, T, L, 4, 4).to("cpu", torch.float64).numpy()
     lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
     lever = (lever_o + rho[None, :, None] * (anc & rev[None])[None]).max(1)  # (BT, n)
     lever = np.where(rev[None], lever, 1.0).reshape(B, T, n)
@@ -373,10 +529,7 @@ def _substeps(robot, hulls: RobotHulls, q: Tensor, resolution: float):
     with np.errstate(over="ignore", invalid="ignore"):
         growth = np.where(L1 > 1e-12, np.expm1(2 * L1) / np.maximum(2 * L1, 1e-300), 1.0)
         D = A * growth
-        N = np.ceil((A + 2 * L1 * D) / resolution)
-    bad = ~np.isfinite(N) | (N > 1e9)
-    N = np.where(bad, 1e9, N)
-    return np.maximum(N, 1).astype(np.int64), bad
+        return A + 2 * L1 * D, poses
 
 
 def _allowed_set(allowed):
