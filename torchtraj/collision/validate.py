@@ -19,6 +19,19 @@ growing at most by twice the displacement ``D(s)`` as points move, Gronwall give
 ``N = ceil((A + 2 L D(1)) / resolution)`` sub-steps keep every step below ``resolution``.
 Segments are first cut into pieces of at most 0.1 rad of total joint motion ``L``, so that the
 factor ``(exp(2 L) - 1) / (2 L)`` stays below 1.11 and the levers are those of nearby poses.
+
+How `validate` finds the first collision fast, with the verdicts of a plain pass over every check
+(fcl collide at each check, in order; ``tests.helpers.fcl.plain_first_hits``):
+
+1. Broadphase per piece: the same bound confines every shape, over a whole piece, to its AABB at
+   either end grown by the piece's bound (`_swept_boxes`); (shape, slot) and self pairs whose grown
+   boxes do not meet are free at every check of the piece, and a piece with no such pair needs no
+   FK at all.
+2. The remaining checks in chunks of doubling size, in check order: a problem stops after the chunk
+   holding its first collision.
+3. Per check: AABB then OBB test of the pairs left by step 1, then fcl per pair in check order,
+   skipping the checks a measured gap proves free (`StateValidator._coherent_hits`).
+4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas).
 """
 from __future__ import annotations
 
@@ -61,7 +74,8 @@ class ValidationResult:
         first_s: ``(B,)`` float64: the first colliding check's time ``t + fraction`` (-1 if none).
         first_pair: per problem ``(link_name, other_name)`` of the first collision, or None.
         reason: per problem ``""`` if valid, else what failed first.
-        checks: ``(B,)`` long: configurations checked.
+        checks: ``(B,)`` long: configurations in the check schedule (each one is certified free by
+            the broadphase of its piece or by a measured gap, or tested with fcl).
     """
 
     valid: Tensor
