@@ -145,3 +145,86 @@ def test_the_planners_roadmap_seed_is_validated_on_the_scene():
     assert free.found[0] and not validate(robot, world, free.traj).valid[0]
     res2 = Planner(robot, n_steps=12, backward="none", n_starts=1, max_starts=1)(start, goal, world, init=free.traj)
     assert res2.success.equal(validate(robot, world, res2.traj).valid) and not res2.traj.equal(free.traj)
+
+
+# ---------------------------------------------------------------------------- roadmap trees and exit chains
+def test_exit_nodes_translate_the_tip_and_hold_its_orientation():
+    from torchtraj.optim.roadmap import exit_nodes, tip_link
+
+    robot = make_robot("panda")
+    q = torch.tensor([[0.0, 0.3, 0.0, -1.5, 0.0, 1.8, 0.785], [0.5, -0.2, 0.3, -2.0, 0.1, 2.2, 0.3]], dtype=robot.dtype)
+    li = tip_link(robot)
+    assert bool(robot.moved_by[li].all())  # a link every planned joint moves
+    steps, h = 3, 0.02
+    x = exit_nodes(robot, q, steps, h)
+    assert x.shape == (2, 12 * steps, robot.n)
+    assert (x >= robot.lower - 1e-12).all() and (x <= robot.upper + 1e-12).all()
+    T0 = robot.link_poses(q)[:, li]  # (B, 4, 4)
+    T = robot.link_poses(x)[:, :, li].reshape(2, 12, steps, 4, 4)
+    axes = torch.cat([torch.eye(3), -torch.eye(3)]).to(q)
+    dirs = torch.cat([torch.einsum("bij,dj->bdi", T0[:, :3, :3], axes), axes[None].expand(2, 6, 3)], 1)  # (B, 12, 3)
+    k = torch.arange(1, steps + 1, dtype=q.dtype)
+    want = T0[:, None, None, :3, 3] + h * k[None, None, :, None] * dirs[:, :, None]
+    err = (T[..., :3, 3] - want).norm(dim=-1)  # (B, 12, steps)
+    # the first pose is near the arm's stretched singularity, where the damped steps fall short
+    # along the stretched direction; every step still moves the tip toward its direction
+    moved = ((T[..., :3, 3] - T0[:, None, None, :3, 3]) * dirs[:, :, None]).sum(-1)  # (B, 12, steps)
+    assert (moved > 0.5 * h * k).all()
+    # a well-conditioned pose: within 30% of the commanded motion (the damping shortens the steps)
+    assert (err[1] < 0.3 * h * k).all(), err[1]
+    # orientation held: the rotation between the tip's frames stays near the identity
+    rel = T0[:, None, None, :3, :3].transpose(-1, -2) @ T[..., :3, :3]
+    assert (rel - torch.eye(3, dtype=q.dtype)).abs().max() < 2e-2
+    assert exit_nodes(robot, q, 0, h).shape == (2, 0, robot.n)
+
+
+def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_only():
+    from torchtraj.optim import roadmap as rm
+    from torchtraj.optim.seeds import problem_generators
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    model = make_collision_model(robot, "spheres")
+    cfg = rm.RoadmapSettings(exit_steps=2, tree_rounds=4, tree_kids=8)
+    check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    problem = Problem(robot, start, goal, None, world, 12)
+    lo, span = robot.lower, robot.upper - robot.lower
+    nodes, ok, parent, join, checks = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
+    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * cfg.tree_kids
+    assert nodes.shape == (1, C, robot.n) and ok.shape == parent.shape == join.shape == (1, C)
+    assert ok.sum() > 0 and int(checks[0]) >= C
+    assert (nodes >= lo - 1e-12).all() and (nodes <= robot.upper + 1e-12).all()
+    kept = ok[0].nonzero().flatten()
+    assert rm.free_states(model, world, nodes[:, kept], cfg.d_obs, cfg.d_self).all()
+    full = torch.cat([start, goal, nodes[0]])  # roadmap node i = full[i]
+    par = parent[0, kept]
+    assert ((par < 2) | ok[0, (par - 2).clamp(min=0)]).all() and (par < kept + 2).all()  # a kept, older parent
+    free, _ = rm._edges_free(check, full[par], full[kept + 2], torch.zeros(len(kept), dtype=torch.long), cfg)
+    assert free.all()
+    joined = join[0, kept] >= 0
+    assert torch.allclose(full[join[0, kept][joined]], full[kept + 2][joined])  # a join lands on the node
+    # the same problem second in a batch, beside a problem of another scene: the same trees
+    s2, g2 = free_space_problem(robot, batch=1, seed=3)
+    both = World.stack([World.empty(1, dtype=robot.dtype), world])
+    pair = Problem(robot, torch.cat([s2, start]), torch.cat([g2, goal]), None, both, 12)
+    check2 = rm._StateChecker(model, both, cfg.d_obs, cfg.d_self)
+    out = rm._grow_trees(check2, robot, pair.start, pair.goal, cfg, problem_generators(pair, 0, 3), lo, span)
+    assert out[0][1].equal(nodes[0]) and out[1][1].equal(ok[0]) and out[2][1].equal(parent[0]) and out[4][1] == checks[0]
+
+
+def test_roadmap_trees_reach_a_goal_in_a_pocket(mbm_panda):
+    """A goal grasping an object inside a cage (MBM cage): the plain lazy PRM (no trees) finds no
+    path, its samples never land in the pocket's exit; with the trees grown from start and goal
+    the roadmap finds one, free on the sphere model."""
+    from torchtraj.optim.roadmap import RoadmapSettings, free_states, roadmap_paths
+
+    robot = make_robot("panda")
+    p = [q for q in mbm_panda if q.family == "cage"][1]
+    model = make_collision_model(robot, "spheres")
+    problem = Problem(robot, p.start[None], p.goal[None], None, p.world, 12)
+    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0))
+    assert not plain.found[0]
+    r = roadmap_paths(problem, model, seed=0, salt=2)
+    assert r.found[0]
+    cfg = RoadmapSettings()
+    assert free_states(model, p.world, r.traj, cfg.d_obs, cfg.d_self).all()

@@ -50,7 +50,7 @@ from torchtraj.collision.world import World
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.seeds import problem_generators
 
-__all__ = ["RoadmapSettings", "RoadmapResult", "roadmap_paths", "free_states"]
+__all__ = ["RoadmapSettings", "RoadmapResult", "roadmap_paths", "free_states", "exit_nodes", "tip_link"]
 
 _UNBOUNDED_RANGE = 2 * np.pi  # the range used for a joint without finite limits
 
@@ -76,6 +76,11 @@ class RoadmapSettings:
             pair below d_self (m) on the sphere model. d_obs = -1 cm: the path only seeds the
             SCO, which pushes shallow penetrations of the (conservative) sphere cover out; the
             planner passes its own d_self.
+        exit_steps, exit_step: the exit chains of start and goal (`exit_nodes`): `exit_steps`
+            Cartesian steps of `exit_step` m of the tip link in each of 12 directions (0: none).
+        tree_rounds, tree_kids, tree_step: the RRTs grown from start and goal (`_grow_trees`):
+            rounds, children per end and round, and the largest joint-space (Euclidean) length
+            of an extension (0 rounds: exit chains only).
     """
 
     samples: int = 256
@@ -89,8 +94,21 @@ class RoadmapSettings:
     shortcut_tries: int = 6
     d_obs: float = -0.01
     d_self: float = -0.02
+    exit_steps: int = 0
+    exit_step: float = 0.03
+    tree_rounds: int = 24
+    tree_kids: int = 32
+    tree_step: float = 0.3
 
     def __post_init__(self) -> None:
+        for name in ("exit_steps", "tree_rounds", "tree_kids"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
+        if not (np.isfinite(self.tree_step) and self.tree_step > 0):
+            raise ValueError(f"tree_step: expected a finite number > 0, got {self.tree_step!r}")
+        if not (np.isfinite(self.exit_step) and self.exit_step > 0):
+            raise ValueError(f"exit_step: expected a finite number > 0, got {self.exit_step!r}")
         for name in ("samples", "k", "rounds", "paths_per_round"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -164,6 +182,150 @@ class _StateChecker:
         out = torch.empty(q.shape[0], dtype=torch.bool, device=q.device)
         out[order] = ok[rows_i, pos]
         return out
+
+
+# Exit chains. A start or goal in a narrow pocket (a hand inside a cage or a shelf, grasping an
+# object) is left by few directions, and uniform or Gaussian joint samples rarely land in the
+# pocket's exit (on MBM cage: random joint steps of 0.1 of the range from the goal gave 1.5-3.5%
+# free edges). The structure of such poses is the grasp's approach: the hand came in by a
+# translation and leaves by one. The sampler does not need to know which: it translates the tip
+# link from each end in 12 directions (its own +-x, +-y, +-z and the world's), `exit_steps` steps
+# of `exit_step` m each, with its orientation held; the configurations become roadmap nodes, and
+# the node check and the lazy edge checks keep the free ones, so a chain into an obstacle costs
+# only its checks. Each step is a damped least-squares step of the tip's geometric Jacobian J
+# (6 x n, rows [linear; angular]):
+#   dq = argmin |J dq - v|^2 + lam |dq|^2 = J^T (J J^T + lam I)^-1 v,  v = [h d; 0]
+# (translation h along the unit direction d, no rotation), then clamped to the joint limits. The
+# damping keeps the step bounded near singular poses. The chains are a function of the problem's
+# start and goal only (no random draw, no batch-mate).
+_EXIT_DAMPING = 1e-2  # lam (m^2): small against J J^T's translational entries (~0.1-1 m^2 on an arm)
+
+
+def tip_link(robot) -> int:
+    """The index of the link an exit chain moves: the last link (in `robot.link_names` order) moved
+    by the most planned joints (for a serial arm: its end-effector or a link rigidly fixed to it)."""
+    count = robot.moved_by.sum(1)
+    return int(torch.nonzero(count == count.max()).max())
+
+
+def exit_nodes(robot, q: Tensor, steps: int, step: float, link: int | None = None) -> Tensor:
+    """``(B, 12 * steps, n)`` exit chains (see the comment above) of the configurations ``q (B, n)``:
+    for each of the 12 directions (the tip link's +-x, +-y, +-z, then the world's), its `steps`
+    configurations, from the nearest to `q` outward."""
+    if steps == 0:
+        return q.new_zeros(q.shape[0], 0, q.shape[1])
+    li = tip_link(robot) if link is None else int(link)
+    B, n = q.shape
+    axes = torch.cat([torch.eye(3), -torch.eye(3)]).to(q)  # (6, 3)
+    with torch.no_grad():
+        T0, _ = robot.link_pose_and_jacobian(q, li)
+        own = torch.einsum("bij,dj->bdi", T0[:, :3, :3], axes)  # (B, 6, 3) the tip's axes in the world
+        d = torch.cat([own, axes[None].expand(B, 6, 3)], 1).reshape(B * 12, 3)
+        v = torch.cat([step * d, torch.zeros_like(d)], -1)[..., None]  # (B*12, 6, 1)
+        x = q[:, None].expand(B, 12, n).reshape(B * 12, n).clone()
+        eye = _EXIT_DAMPING * torch.eye(6, dtype=q.dtype, device=q.device)
+        out = []
+        for _ in range(steps):
+            _, J = robot.link_pose_and_jacobian(x, li)  # (B*12, 6, n)
+            dq = (J.transpose(-1, -2) @ torch.linalg.solve(J @ J.transpose(-1, -2) + eye, v))[..., 0]
+            x = robot.clamp_to_limits(x + dq)
+            out.append(x)
+    return torch.stack(out, 1).reshape(B, 12 * steps, n)
+
+
+def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, gens: list,
+                lo: Tensor, span: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Trees rooted at start (node 0) and goal (node 1) of each problem: their exit chains, then
+    `tree_rounds` rounds of RRT extension (LaValle 1998), all problems and both ends batched: per
+    round and end, `tree_kids` uniform targets, each extending the tree's nearest node by at most
+    `tree_step` toward it; a child is kept when it and the edge from its parent are free.
+
+    Why: on MBM cage the goal's free component on a 256-sample roadmap held only the goal and its
+    exit chains; the nearest uniform samples were 1.3-2.1 rad away and no edge to them was free. A
+    tree grows out of a narrow pocket because every new node starts from a free one (its steps stay
+    local), where a uniform sample must land in the pocket's exit to connect. The trees' nodes and
+    edges join the roadmap (edges marked free), so the lazy search links them through the samples.
+
+    Returns ``(B, C, n)`` nodes (node index 2 + c in the roadmap), ``(B, C)`` bool kept, ``(B, C)``
+    parent (roadmap node index), ``(B, C)`` the node of the other tree a child landed on (-1:
+    none), ``(B,)`` configurations checked. Draws come from ``gens`` (one per
+    problem), checks from the problem's own scene: a problem's trees never depend on its batch."""
+    B, n = start.shape
+    dev = start.device
+    S, R, K = cfg.exit_steps, cfg.tree_rounds, cfg.tree_kids
+    ends = torch.stack([start, goal], 1)  # (B, 2, n)
+    E = 12 * S
+    C = 2 * E + 2 * R * K
+    nodes = start[:, None].expand(B, C, n).clone()
+    ok = torch.zeros(B, C, dtype=torch.bool, device=dev)
+    parent = torch.zeros(B, C, dtype=torch.long, device=dev)
+    join = torch.full((B, C), -1, dtype=torch.long, device=dev)
+    checks = torch.zeros(B, dtype=torch.long)
+    own = torch.arange(B, device=dev)
+    if S:
+        chain = torch.cat([exit_nodes(robot, start, S, cfg.exit_step), exit_nodes(robot, goal, S, cfg.exit_step)], 1)  # (B, 2E, n)
+        # slot e*E + S*j + t: step t of direction j from end e (`exit_nodes` order)
+        slot = torch.arange(2 * E, device=dev)
+        step = slot % S
+        par = torch.where(step == 0, slot // E - 2, slot - 1) + 2  # the previous step, or the root (0 or 1)
+        prev = torch.where((step == 0)[None, :, None], ends[:, (slot // E)], chain[:, (slot - 1).clamp(min=0)])
+        o = own.repeat_interleave(2 * E)
+        free = check(chain.reshape(-1, n), o).reshape(B, 2 * E)
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg)
+        checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
+        keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
+        nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
+    side = torch.arange(C, device=dev) // E if S else torch.zeros(C, dtype=torch.long, device=dev)
+    side[2 * E:] = (torch.arange(2 * R * K, device=dev) // K) % 2  # the end of each grown slot
+    side_np = side.cpu().numpy()
+    ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
+    for r in range(R):
+        base = 2 * E + 2 * r * K
+        # RRT extension: each child extends its end's tree node nearest (joint-space Euclidean) to
+        # a uniform target by at most tree_step toward it (Voronoi bias: the tree's frontier grows)
+        target = torch.as_tensor(np.stack([g.random((2 * K, n)) for g in gens])).to(start) * span + lo  # (B, 2K, n)
+        if base:
+            # RRT-Connect's bias (Kuffner, LaValle 2000): every second target of an end is a kept
+            # node of the other end's tree (or its root), so that the trees grow toward each other
+            ok_np, pick_o = ok[:, :base].cpu().numpy(), np.zeros((B, 2 * K), dtype=np.int64)
+            for b, g in enumerate(gens):
+                for e in (0, 1):
+                    pool = np.concatenate([[-1], np.nonzero(ok_np[b] & (side_np[:base] == 1 - e))[0]])  # -1: its root
+                    pick_o[b, e * K:(e + 1) * K] = pool[g.integers(0, len(pool), K)]
+            pick_o = torch.as_tensor(pick_o, device=dev)
+            other = torch.where((pick_o < 0)[..., None], ends[:, 1 - torch.arange(2 * K, device=dev) // K],
+                                torch.gather(nodes, 1, pick_o.clamp(min=0)[..., None].expand(B, 2 * K, n)))
+            half = (torch.arange(2 * K, device=dev) % 2 == 1)[None, :]
+            target = torch.where(half[..., None], other, target)
+            # the node a child reaches when it lands on its target in the other tree (RRT-Connect's
+            # join: the trees are connected by a free edge of length 0)
+            other_id = torch.where(pick_o < 0, (1 - torch.arange(2 * K, device=dev) // K)[None].expand(B, -1), pick_o + 2)
+            other_id = torch.where(half, other_id, -1)
+        else:
+            other_id = torch.full((B, 2 * K), -1, dtype=torch.long, device=dev)
+        d = torch.cdist(target, nodes[:, :base]) if base else target.new_zeros(B, 2 * K, 0)  # (B, 2K, base)
+        mine = ok[:, None, :base] & (side[:base][None, None, :] == (torch.arange(2 * K, device=dev) // K)[None, :, None])
+        d = d.masked_fill(~mine, float("inf"))
+        d_root = (target - ends_rep).norm(dim=-1)  # (B, 2K)
+        if base:
+            dmin, arg = d.min(-1)
+        else:
+            dmin, arg = torch.full_like(d_root, float("inf")), torch.zeros(B, 2 * K, dtype=torch.long, device=dev)
+        use_root = d_root <= dmin
+        src = torch.where(use_root[..., None], ends_rep, torch.gather(nodes, 1, arg[..., None].expand(B, 2 * K, n)))
+        pick_t = torch.where(use_root, (torch.arange(2 * K, device=dev) // K - 2)[None].expand(B, -1), arg)
+        v = target - src
+        L = v.norm(dim=-1, keepdim=True)
+        kid = src + v * (cfg.tree_step / L.clamp(min=cfg.tree_step))
+        o = own.repeat_interleave(2 * K)
+        free = check(kid.reshape(-1, n), o).reshape(B, 2 * K)
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg)
+        checks += 2 * K + cnt.reshape(B, -1).sum(1).cpu()
+        nodes[:, base:base + 2 * K] = kid
+        ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
+        parent[:, base:base + 2 * K] = pick_t + 2  # slot c is node 2 + c; the roots -2, -1 are nodes 0, 1
+        join[:, base:base + 2 * K] = torch.where(L[..., 0] <= cfg.tree_step, other_id, -1)
+    return nodes, ok, parent, join, checks
 
 
 _STRIDES = (4, 1)  # the passes of an edge check (`_edges_free`)
@@ -260,13 +422,16 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         side = (np.arange(n_end) % 2)[:, None]
         end = np.where(side, g0[b], s0[b]) + cfg.end_std * span * g.standard_normal((n_end, n))
         draws.append(np.clip(np.concatenate([uni, loc, end]), lo_b, lo_b + span))
-    nodes = torch.cat([start[:, None], goal[:, None], torch.as_tensor(np.stack(draws)).to(start)], 1)  # (B, 2+N, n)
-    checks = torch.full((B,), N, dtype=torch.long)
+    samples = torch.as_tensor(np.stack(draws)).to(start)  # (B, N, n)
     check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
     with torch.no_grad():
+        tree, tree_ok, parent, join, tree_checks = _grow_trees(check, robot, start, goal, cfg, problem_generators(problem, seed, salt + 2),
+                                                         torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start))
+        nodes = torch.cat([start[:, None], goal[:, None], tree, samples], 1)  # (B, 2 + C + N, n)
+        checks = torch.full((B,), N, dtype=torch.long) + tree_checks
         own = torch.arange(B, device=dev).repeat_interleave(N)
-        node_ok = check(nodes[:, 2:].reshape(B * N, n), own).reshape(B, N)  # (B, N)
-        node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), node_ok], 1)  # (B, 2+N)
+        node_ok = check(samples.reshape(B * N, n), own).reshape(B, N)  # (B, N)
+        node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), tree_ok, node_ok], 1)  # (B, V)
         V = nodes.shape[1]
         dist = torch.cdist(nodes, nodes)  # (B, V, V)
         masked = dist.masked_fill(~(node_ok[:, :, None] & node_ok[:, None, :]), float("inf"))
@@ -275,6 +440,7 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         nn_d, nn_i = masked.topk(kk, dim=2, largest=False)  # (B, V, k)
     nn_d, nn_i = nn_d.cpu().numpy(), nn_i.cpu().numpy()
     dist_np = dist.cpu().numpy()
+    tree_ok_np, par_np, join_np = tree_ok.cpu().numpy(), parent.cpu().numpy(), join.cpu().numpy()
     # candidate edges: symmetric k-NN graph plus start-goal, as per-problem dicts (i < j) -> state
     # (0 unchecked, 1 free); colliding edges are deleted
     edges = []
@@ -285,6 +451,12 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
             a, c = int(i), int(nn_i[b, i, j])
             e[(min(a, c), max(a, c))] = 0
         e[(0, 1)] = 0
+        for c in np.nonzero(tree_ok_np[b])[0]:  # the trees' edges were checked while growing them
+            a, p = int(c) + 2, int(par_np[b, c])
+            e[(min(a, p), max(a, p))] = 1
+            j = int(join_np[b, c])
+            if j >= 0 and (j < 2 or tree_ok_np[b, j - 2]):
+                e[(min(a, j), max(a, j))] = 1
         edges.append(e)
     found = np.zeros(B, dtype=bool)
     paths: list = [None] * B
