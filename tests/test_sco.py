@@ -192,3 +192,20 @@ def test_l1qp_numpy_and_torch_agree_and_differentiate(pad):
     torch.testing.assert_close(targs["cost_res"].grad, torch.tensor(2.0 * args["cost_jac"].sum(1) / 200.0))
     p = qn.to_problem()
     assert p.dims == (N + max(ri, pad) + 2 * re, re, max(ri, pad))
+
+
+def test_a_stopped_start_is_checked_once_with_check_stopped():
+    """check_stopped: the last point of a start abandoned without a model-feasible point is given
+    to the check once; an accepting check keeps it (FEASIBLE), a refusing one leaves it abandoned."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    never = _Recorder(lambda call, i: False)
+    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), check=never,
+                                                        check_stopped=True)
+    assert res.status[0] == Status.ABANDONED and not res.valid[0] and len(never.calls) == 1
+    always = _Recorder(lambda call, i: True)
+    res2 = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), check=always,
+                                                         check_stopped=True)
+    assert res2.status[0] == Status.FEASIBLE and res2.valid[0] and len(always.calls) == 1
+    assert res2.traj.equal(res.traj)  # the same abandoned point, now accepted

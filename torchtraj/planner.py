@@ -582,7 +582,7 @@ class Planner(nn.Module):
         t0 = time.perf_counter()
         res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows if racing else None,
                            final=False,
-                           refill=refill if max_starts > K else None)
+                           refill=refill if max_starts > K else None, check_stopped=racing)
         t_sco = time.perf_counter() - t0
         for key in ("terms", "qp_build", "qp", "check"):
             timings[key] += res.timings[key]

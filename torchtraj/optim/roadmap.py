@@ -12,6 +12,15 @@ RRT check collisions only where a candidate path needs them, which is what makes
    straight line start -> goal (most solutions are detours of it) and a quarter Gaussian around
    start and goal (they often sit in narrow free pockets: a hand under a table top or at a
    shelf), standard deviations a fraction of each joint's range. Start and goal are nodes 0, 1.
+   Trees (`_grow_trees`, batched over problems and both ends): `tree_rounds` rounds of
+   RRT-Connect-style extension from start and goal, whose nodes and (checked) edges join the
+   roadmap. On MBM cage the goal grasps an object inside the cage: on a 256-sample roadmap the
+   goal's free component held only the goal (its nearest uniform samples 1.3-2.1 rad away, no free
+   edge to them), and the roadmap found 0 of 37 paths in the planner; a tree grows out of such a
+   pocket because each new node extends a free one. Optionally, exit chains of the tip link
+   (`exit_nodes`: Cartesian retreats in 12 directions) seed the trees; measured on 20 cage
+   problems they added nothing to the trees (8 of 20 paths with and without), so they are off by
+   default (``exit_steps=0``).
 2. graph: the k nearest free nodes of each node (``torch.cdist``, joint-space Euclidean length as
    edge weight), the edge start -> goal always included; edges are *not* checked yet.
 3. lazy search, `rounds` times: the shortest path of each problem (one `scipy.sparse.csgraph`

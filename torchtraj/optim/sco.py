@@ -412,7 +412,8 @@ class SCOSolver:
     # ------------------------------------------------------------------ the loop
     def solve(self, problem: Problem, terms: list[Term], init: Tensor, status: Tensor | None = None,
               group: Tensor | None = None, check: Callable[[Tensor, Tensor], Tensor] | None = None,
-              final: bool = True, refill: Callable[[list], dict] | None = None) -> SCOResult:
+              final: bool = True, refill: Callable[[list], dict] | None = None,
+              check_stopped: bool = False) -> SCOResult:
         """Optimize every problem of the batch from `init (B, T, n)`.
 
         Args:
@@ -432,6 +433,10 @@ class SCOSolver:
                 problems that stopped without passing `check` (abandoned, limits, failed QP, or
                 converged and refused) while no start of their group has passed; a problem given
                 a new initial trajectory starts over from it (fresh trust box, penalty, history).
+            check_stopped: also give `check` the last point of a start that stopped without a
+                model-feasible point (abandoned, limits), once, while its group is unsolved
+                (before a refill replaces it). For a check that is the whole acceptance test (the
+                planner's exact validator): the model's constraints are then only a means to it.
         """
         st = self.settings
         t_all = time.perf_counter()
@@ -466,12 +471,22 @@ class SCOSolver:
             if check is None:
                 return
             cand = []
+            solved = {grp[b] for b in range(B) if P[b].kept is not None}
             for b, p in enumerate(P):
                 if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED):
                     continue
                 if p.kept is None and p.status != Status.CANCELLED and p.lin.violation() <= st.cnt_tolerance:
                     cand.append(b)
                 elif p.kept is not None and not p.running:
+                    cand.append(b)
+                elif check_stopped and p.kept is None and not p.running and p.status != Status.CANCELLED \
+                        and grp[b] not in solved:
+                    # a start stopped (abandoned, limits) without a model-feasible point: its last
+                    # point is checked once before a refill replaces it. The sphere model is
+                    # conservative (d_safe and the cover's excess), so a point it rejects may be
+                    # exactly free: on MBM cage, 6 of 8 starts from roadmap paths were abandoned
+                    # at model violations 0.001-0.023 at exactly valid points, which the refill
+                    # then threw away (the planner's final check only sees the kept best start)
                     cand.append(b)
             if not cand:
                 return
