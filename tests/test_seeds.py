@@ -225,6 +225,18 @@ def test_roadmap_trees_reach_a_goal_in_a_pocket(mbm_panda):
     plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0))
     assert not plain.found[0]
     r = roadmap_paths(problem, model, seed=0, salt=2)
-    assert r.found[0]
+    assert r.found[0] and r.checks[0] > plain.checks[0]  # the plain pass, then the trees
     cfg = RoadmapSettings()
     assert free_states(model, p.world, r.traj, cfg.d_obs, cfg.d_self).all()
+
+
+def test_roadmap_grows_trees_only_where_the_plain_roadmap_finds_no_path():
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    model = make_collision_model(robot, "spheres")
+    problem = Problem(robot, start, goal, None, world, 12)
+    plain = roadmap_paths(problem, model, seed=0, settings=RoadmapSettings(tree_rounds=0))
+    r = roadmap_paths(problem, model, seed=0)
+    assert plain.found[0] and r.traj.equal(plain.traj) and r.checks.equal(plain.checks)

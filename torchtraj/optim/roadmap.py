@@ -46,6 +46,7 @@ runs on the problem's device; the graph search runs on the CPU (scipy).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -409,6 +410,26 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         raise TypeError(f"model: expected a CollisionModel, got {type(model).__name__}")
     if problem.goal is None:
         raise ValueError("problem: expected joint goals (problem.goal), got a pose goal")
+    if cfg.tree_rounds == 0 and cfg.exit_steps == 0:
+        return _roadmap(problem, model, seed, salt, cfg)
+    # escalation: the plain lazy PRM first, the trees only for the problems it finds no path for.
+    # On the 350 MBM dev problems, trees for every problem found more paths (66 of 108 against 55
+    # of 112) but fewer of them became valid (50 against 54: tree paths are jagged), and the
+    # roadmap took 3x longer; a problem's result still depends on the problem only (each pass
+    # does)
+    if problem.world is not None and problem.world.batch_size == 1 and problem.batch_size > 1:
+        problem = dataclasses.replace(problem, world=problem.world.expand(problem.batch_size))  # for select
+    r = _roadmap(problem, model, seed, salt, dataclasses.replace(cfg, tree_rounds=0, exit_steps=0))
+    miss = (~r.found).nonzero().flatten()
+    if len(miss):
+        r2 = _roadmap(problem.select(miss), model, seed, salt, cfg)
+        r.traj[miss], r.found[miss] = r2.traj, r2.found
+        r.checks[miss] += r2.checks
+    return r
+
+
+def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings) -> RoadmapResult:
+    """`roadmap_paths` with the settings `cfg` in one pass."""
     B, n, T = problem.batch_size, problem.robot.n, problem.n_steps
     dev, dt = problem.start.device, problem.start.dtype
     start, goal = problem.start.detach(), problem.goal.detach()
