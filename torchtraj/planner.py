@@ -225,7 +225,10 @@ class Planner(nn.Module):
         collision_coeff: coefficient of the collision penalty (times mu).
         search: how a call searches, "auto" (default), "race" or "converge".
             "race": several starts per problem race (the first whose point passes the exact
-            validator stops the others), a stopped start is replaced by the next seed, and the
+            validator stops the others), a start that stops without a point the sphere model
+            calls feasible still has its last point checked once by the exact validator
+            (`SCOSolver.solve`'s check_stopped: the model is conservative), a stopped start is
+            replaced by the next seed, and the
             winner polishes its smoothness `POLISH_ITERS` accepted steps (with
             ``SCOSettings.polish_iters=None``): the fastest and most successful way to plan.
             "converge": one start (by default) polished to a KKT point, which the adjoint needs.
@@ -240,7 +243,8 @@ class Planner(nn.Module):
             validator while its problem is unsolved is replaced by the next seed, until the problem
             has run max_starts of them: seed `ROADMAP_SEED` (2, the first replacement with the
             defaults) is a lazy-PRM path on the sphere model of the problem's own scene
-            (`torchtraj.optim.roadmap`; a via-point seed where it finds none), the others
+            (`torchtraj.optim.roadmap`, with RRT-Connect trees grown from start and goal where
+            the plain roadmap finds no path; a via-point seed where it finds none), the others
             via-point seeds. Every seed only initializes the SCO: its result is judged by the
             exact validator. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
