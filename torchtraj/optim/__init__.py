@@ -3,6 +3,7 @@
 Imports `torchtraj.kinematics` and `torchtraj.collision` only.
 """
 from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.roadmap import RoadmapResult, RoadmapSettings, roadmap_paths
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.terms import (
     Collision,
@@ -32,4 +33,8 @@ __all__ = [
     "SCOSettings",
     "SCOResult",
     "Status",
+    # seeds from a geometric planner on the problem's own scene
+    "roadmap_paths",
+    "RoadmapSettings",
+    "RoadmapResult",
 ]
