@@ -153,6 +153,23 @@ def test_user_inequality_term():
     assert res.status[0] == Status.CONVERGED and z.min() >= floor - 1e-4
 
 
+def test_success_requires_the_user_constraints():
+    """A racing call's exact checks (a stopped start before its refill, the late check) pass the
+    validator in free space; an unreachable user constraint must still make the problem fail."""
+    robot = make_robot("panda")
+    start, goal = free_space_problem(robot, batch=1)
+    hand = robot.link_index("panda_hand")
+
+    def unreachable(traj, problem):
+        z = problem.robot.link_poses(traj[:, 1:-1])[..., hand, 2, 3]  # (B, T-2)
+        return 5.0 - z  # <= 0: the hand 5 m up, out of the arm's reach
+
+    res = _planner(robot, collision=None, terms=[UserTerm(unreachable, kind="ineq")], n_steps=8,
+                   search="race")(start, goal)
+    assert bool(res.validation.valid[0])  # the validator alone would call it a success
+    assert not bool(res.success[0])
+
+
 @pytest.mark.parametrize(
     "make, exc, match",
     [

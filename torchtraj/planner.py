@@ -529,11 +529,27 @@ class Planner(nn.Module):
         world = problem.world if problem.world is not None else World.empty(problem.batch_size, dtype=problem.start.dtype,
                                                                                 device=problem.start.device)
 
+        # the user's constraint terms are not the validator's to judge: a candidate must also
+        # hold them within the SCO's constraint tolerance (a stopped start checked before a
+        # refill, or the late check, is not a point the SCO found feasible)
+        constraints = [t for t in self.terms if getattr(t, "constraint", False)]
+        tol = self.settings.cnt_tolerance
+
         def check(idx: Tensor, traj: Tensor) -> Tensor:
             v = validate(robot, world[idx], traj, resolution=self.validate_resolution)
             ok = v.valid.to(traj.device)
             if problem.pose_goal is not None:
                 ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
+            if constraints:
+                sub = problem.select(idx)
+                with torch.no_grad():
+                    for t in constraints:
+                        rows = t.linearize(traj.detach(), sub)
+                        bad = rows.value.abs() if t.kind == "eq" else rows.value.clamp(min=0)
+                        worst = torch.zeros(len(idx), dtype=traj.dtype, device=traj.device)
+                        if len(rows):
+                            worst = worst.index_reduce_(0, rows.batch, bad.to(traj.dtype), "amax")
+                        ok = ok & (worst <= tol)
             for j, i in enumerate(idx.tolist()):
                 # the verdict of the trajectory the SCO returns: a refused polished point sends
                 # the start back to its last passing point, whose verdict is kept
