@@ -54,6 +54,19 @@ def test_ik_is_deterministic_with_a_generator(robot64):
     assert torch.equal(a.q, b.q) and torch.equal(a.valid, b.valid)
 
 
+def test_ik_target_is_independent_of_its_batch_mates(robot64):
+    """With one generator per target, a target's solutions are the same alone and in a batch
+    (its draws are its own, and a finished target's seeds are frozen while others iterate)."""
+    _, target = _targets(robot64, 4, seed=11, orientation=True)
+    gens = lambda: [torch.Generator().manual_seed(100 + b) for b in range(4)]  # noqa: E731
+    batch = solve_ik(robot64, target, num_solutions=2, restarts=8, generator=gens())
+    for b in (0, 3):
+        one = PoseTarget(target.link, target.position[b:b + 1], target.quaternion[b:b + 1],
+                         position_tolerance=target.position_tolerance, orientation_tolerance=target.orientation_tolerance)
+        alone = solve_ik(robot64, one, num_solutions=2, restarts=8, generator=[gens()[b]])
+        assert torch.equal(alone.q[0], batch.q[b]) and torch.equal(alone.valid[0], batch.valid[b])
+
+
 def test_ik_seed_configuration_is_returned_first():
     r = torchtraj.robots.panda(load_geometry=False).to(torch.float64)
     r.hand = "panda_hand"
@@ -99,6 +112,7 @@ IK_BAD = [
     (dict(seed_q=torch.zeros(2, 7, dtype=torch.float64)), ValueError, r"seed_q: expected shape \(1, 7\)"),
     (dict(seed_q=torch.zeros(1, 7)), TypeError, r"seed_q has dtype torch.float32"),
     (dict(world="box"), TypeError, r"world: expected a torchtraj World"),
+    (dict(generator=[torch.Generator(), torch.Generator()]), ValueError, r"generator: expected a torch.Generator or a list of B = 1"),
 ]
 
 

@@ -104,24 +104,29 @@ def _lm(robot, li, q, pos, Rg, rot_weight, damping, max_iters, R, num_solutions)
     with torch.no_grad():
         e, J, ep, er = _errors(robot, li, q, pos, Rg, rot_weight)
         cost = (e * e).sum(-1)  # (M,)
+        frozen = torch.zeros(M // R, dtype=torch.bool, device=q.device)  # targets done earlier
         for it in range(1, max_iters + 1):
             A = J @ J.transpose(-1, -2) + lam[:, None, None] * eye  # (M, m, m)
             dq = (J.transpose(-1, -2) @ torch.linalg.solve(A, e[..., None]))[..., 0]  # (M, n)
             q_new = robot.clamp_to_limits(q + dq)
             e2, J2, ep2, er2 = _errors(robot, li, q_new, pos, Rg, rot_weight)
             cost2 = (e2 * e2).sum(-1)
-            better = cost2 < cost  # (M,)
+            better = (cost2 < cost) & ~frozen.repeat_interleave(R)  # (M,)
             b = better[:, None]
             q, e, ep, er, cost = torch.where(b, q_new, q), torch.where(b, e2, e), torch.where(better, ep2, ep), \
                 torch.where(better, er2, er), torch.where(better, cost2, cost)
             J = torch.where(better[:, None, None], J2, J)
             lam = torch.where(better, lam * 0.5, lam * 4.0).clamp(1e-12, 1e6)
-            # stop once every target has S seeds converged to machine level, or has no seed left
-            # that is still moving (LM damping at its cap: stuck at a limit or a local minimum)
+            # a target is done once S of its seeds converged to machine level, or none is still
+            # moving (LM damping at its cap: stuck at a limit or a local minimum); a done target's
+            # seeds are frozen, so a target's result never depends on its batch-mates (how long
+            # they take); the loop stops once every target is done
             conv = ((ep < 1e-10) & (er < 1e-9)).reshape(-1, R)
             moving = (~conv & (lam < 1e6).reshape(-1, R)).any(1)
-            if bool(((conv.sum(1) >= num_solutions) | ~moving).all()):
+            done = (conv.sum(1) >= num_solutions) | ~moving  # (M / R,)
+            if bool(done.all()):
                 break
+            frozen = done | frozen
     return q, ep, er, it
 
 
@@ -138,8 +143,9 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
         seed_q: optional ``(B, n)`` configuration to start from and to rank by (e.g. the start).
         world: optional `World` (batch 1 or B): solutions must be collision-free (obstacles and
             self-collision, the exact fcl validator); colliding ones are rejected.
-        generator: a `torch.Generator` for the random seeds (CPU); results are deterministic
-            for a seeded generator.
+        generator: a `torch.Generator` for the random seeds (CPU), or a list of B of them, one
+            per target (then a target's solutions depend on its own generator only, never on its
+            batch-mates); results are deterministic for seeded generators.
         max_iters: LM iterations.
         damping: initial LM damping lam (m^2).
         rot_weight: metres per radian in the task error.
@@ -164,6 +170,9 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
             raise ValueError(f"{name}: expected a finite number > 0, received {v!r}")
     li = target.check(robot)
     B, n, R = target.batch_size, robot.n, restarts
+    if isinstance(generator, (list, tuple)) and (len(generator) != B or not all(isinstance(g, torch.Generator) for g in generator)):
+        raise ValueError(f"generator: expected a torch.Generator or a list of B = {B} of them, received "
+                         f"{len(generator)} items")
     dt, dev = robot.dtype, robot.device
     if seed_q is not None:
         seed_q = robot.check_q(seed_q, "seed_q")
@@ -183,7 +192,10 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
     qs, oks, eps, ers, it = [], [], [], [], 0
     todo = torch.arange(B, device=dev)  # targets still without a valid solution
     for rnd in range(rounds):
-        q0 = robot.random_configurations(B * R, generator=generator).to(dev).reshape(B, R, n)
+        if isinstance(generator, (list, tuple)):  # one generator per target: independent draws
+            q0 = torch.stack([robot.random_configurations(R, generator=g) for g in generator]).to(dev)
+        else:
+            q0 = robot.random_configurations(B * R, generator=generator).to(dev).reshape(B, R, n)
         if rnd == 0 and seed_q is not None:
             q0[:, 0] = seed_q.detach()
         sel = todo.repeat_interleave(R)  # (M,) target of each seed of this round
