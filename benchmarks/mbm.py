@@ -255,6 +255,9 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-family", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="5 problems per family, 1 solo per family")
+    ap.add_argument("--half", choices=["all", "first", "second"], default="all",
+                    help="problems numbered 1..49 (first: the half to tune on) or 51..99 (second: the half to "
+                         "confirm a change on); --per-family then counts within the half")
     ap.add_argument("--robot", default="panda", choices=["panda", "ur5", "fetch"])
     ap.add_argument("--families", nargs="+", default=mbm_families())
     ap.add_argument("--n-steps", type=int, default=None, help="override Planner's default n_steps")
@@ -274,7 +277,12 @@ def main(argv=None) -> dict:
         args.per_family, args.solo_per_family = 5, 1
 
     robot = getattr(torchtraj.robots, args.robot)().to(torch.float64)
-    problems = [p for f in args.families for p in load_mbm_problems(f, joint_names=robot.joint_names, robot=args.robot)[: args.per_family]]
+    def in_half(p) -> bool:
+        return args.half == "all" or (p.index < 50) == (args.half == "first")
+
+    problems = [p for f in args.families
+                for p in [q for q in load_mbm_problems(f, joint_names=robot.joint_names, robot=args.robot)
+                          if in_half(q)][: args.per_family]]
     results = {"settings": vars(args), "machine_before": _machine(), "planners": {}}
     planner = torchtraj.Planner(robot, **_planner_kwargs(args))
     results["planner"] = {"n_steps": planner.n_steps, "n_starts": planner.n_starts, "max_starts": planner.max_starts,
