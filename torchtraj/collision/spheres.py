@@ -166,11 +166,13 @@ def tangent_bound(sd_b: Tensor, n_b: Tensor, pb: Tensor, a: Tensor, e: Tensor | 
     ``min_s sd(x(s)) >= min_{s in [0, 1]} max(h_0(x(s)), h_1(x(s)))``, attained at s = 0, s = 1 or
     where the two lines cross. Cost: one small product, no distance evaluation.
     """
-    pts = a.unsqueeze(1) if e is None else torch.stack([a, e], 1)  # (N, E, M, 3)
-    h = torch.einsum("nkd,nemd->nkem", n_b, pts) + (sd_b - sum3(n_b * pb))[..., None, None]  # (N, E, E, M)
+    N, M = a.shape[0], a.shape[1]
+    pts = a if e is None else torch.cat([a, e], 1)  # (N, E*M, 3): the points at a, then at e
+    # h[n, p, j] = n_j . x_p + (sd_j - n_j . pb_j): one batched product with contiguous operands
+    h = torch.bmm(pts, n_b.transpose(1, 2)) + (sd_b - sum3(n_b * pb)).unsqueeze(1)  # (N, E*M, E)
     if e is None:
-        return h[:, 0, 0]
-    u0, u1, v0, v1 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 0], h[:, 1, 1]  # (N, M): h_0, h_1 at a and e
+        return h[:, :, 0]
+    u0, u1, v0, v1 = h[:, :M, 0], h[:, M:, 0], h[:, :M, 1], h[:, M:, 1]  # (N, M): h_0, h_1 at a and e
     w0, w1 = u0 - v0, u1 - v1
     cross = (w0 * w1) < 0  # the lines cross inside the segment
     sx = (w0 / torch.where(cross, w0 - w1, torch.ones_like(w0))).clamp(0, 1)
@@ -220,6 +222,7 @@ class SphereCollisionModel(CollisionModel):
         # differentiated ("converge") calls, racing calls keep the faster bisection
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
+        self._table_cache = None  # (key, ObstacleTable) of the last world (`_table`)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -268,9 +271,20 @@ class SphereCollisionModel(CollisionModel):
             poses = r.link_poses(q)  # (BT, L, 4, 4)
         Tl = poses.index_select(1, self.link_ids)  # (BT, Lc, 4, 4): one gather for all links
         R, t = Tl[..., :3, :3], Tl[..., :3, 3]  # (BT, Lc, 3, 3), (BT, Lc, 3)
-        c = torch.einsum("blij,lmj->blmi", R, self.pad_center) + t.unsqueeze(-2)  # (BT, Lc, M, 3)
-        c = c.reshape(c.shape[0], -1, 3)  # (BT, S = Lc*M, 3), sphere s = l*M + m
-        ball = (R @ self.ball_center.unsqueeze(-1)).squeeze(-1) + t  # (BT, Lc, 3)
+        BT, Lc, M = q.shape[0], self.pad_center.shape[0], self.pad_center.shape[1]
+        # c[b, l, m, i] = sum_j R[b, l, i, j] p[l, m, j]: per link one (M + 1, 3) x (3, BT * 3) product
+        # (the link's local points, its ball centre last, against all BT rotations at once): Lc
+        # large products instead of BT * Lc tiny ones (the batched 3x3 products of an einsum), the
+        # same dot products (bitwise equal centres, measured)
+        X = R.permute(1, 3, 0, 2).reshape(Lc, 3, BT * 3)  # (Lc, 3, BT*3): X[l, j, (b, i)] = R[b, l, i, j]
+        local = torch.cat([self.pad_center, self.ball_center.unsqueeze(1)], 1)  # (Lc, M + 1, 3)
+        Y = torch.bmm(local, X).reshape(Lc, M + 1, BT, 3)  # (Lc, M + 1, BT, 3)
+        # into the batch-first layout in the same pass as the translation (an elementwise op on a
+        # permuted input would follow its strides, and every later reshape would copy)
+        c = torch.empty(BT, Lc, M, 3, dtype=q.dtype, device=q.device)
+        torch.add(Y[:, :M].permute(2, 0, 1, 3), t.unsqueeze(-2), out=c)
+        c = c.reshape(BT, -1, 3)  # (BT, S = Lc*M, 3), sphere s = l*M + m
+        ball = Y[:, M].transpose(0, 1) + t  # (BT, Lc, 3)
         return SphereKinematics(c, ball, z, o)
 
     def row_jacobian(self, kin: SphereKinematics, bt: Tensor, link: Tensor, point: Tensor, normal: Tensor) -> Tensor:
@@ -332,11 +346,28 @@ class SphereCollisionModel(CollisionModel):
             return CollisionRows.empty(n, traj.dtype, traj.device, continuous)
         return CollisionRows.cat(parts)
 
+    def _table(self, world: World) -> ObstacleTable:
+        """`ObstacleTable.from_world`, kept for the last world seen: the SCO linearizes one world
+        many times. Only without gradient (a table is built from the world's tensors as they
+        are): the key holds the world's tensors themselves (identity, not a copy) and their
+        in-place version counters, so a replaced or modified field builds a new table."""
+        if torch.is_grad_enabled():
+            return ObstacleTable.from_world(world)
+        fields = (world.kind, world.size, world.position, world.quaternion, world.mask)
+        key = (fields, tuple(t._version for t in fields), world.mesh_vertices)
+        hit = self._table_cache
+        if hit is not None and len(hit[0][0]) == 5 and all(a is b for a, b in zip(hit[0][0], fields)) \
+                and hit[0][1] == key[1] and hit[0][2] is key[2]:
+            return hit[1]
+        table = ObstacleTable.from_world(world)
+        self._table_cache = (key, table)
+        return table
+
     def _obstacle_rows(self, kin: SphereKinematics, world: World, B, T, d_max, continuous):
         c, ball = kin.centers, kin.balls
         Lc = self.link_ids.shape[0]
         K = world.num_slots
-        W = ObstacleTable.from_world(world)
+        W = self._table(world)
         br = self.ball_radius  # (Lc,)
         ball4 = ball.reshape(B, T, Lc, 3)
         # stage 1: centre-distance bound between enclosing balls (B, T, Lc, K)
@@ -396,9 +427,16 @@ class SphereCollisionModel(CollisionModel):
             ga, ge = sum3(na * dseg), sum3(ne * dseg)  # slopes d sd / d s at s = 0, 1
             dip = (ga < 0) & (ge > 0)
             s_x = ((sa - se + ge) / (ge - ga).clamp_min(1e-12)).clamp(0, 1)
-            near = dip & (sa + ga * s_x - r_i < d_max)
+            lb = sa + ga * s_x - r_i  # (Nc,) below the swept sphere's sd (the tangents' crossing)
             later = se < sa
             sd_c = torch.minimum(sa, se)
+            # a sphere's end values bound its candidate's minimum from above, ub_n = min_i
+            # (min(sa_i, se_i) - r_i); a dip whose lower bound is above ub_n (+ a margin far above
+            # round-off) cannot be that minimum, searched or not: only the others are searched
+            # (the rows' values, spheres and points are those of searching every dip)
+            grp = torch.div(i, M, rounding_mode="floor")  # (Nc,) the candidate of each measured sphere
+            ub = r_i.new_full((N,), float("inf")).scatter_reduce(0, grp, sd_c - r_i, "amin")  # (N,)
+            near = dip & (lb < d_max) & (lb < ub.index_select(0, grp) + self._CULL_MARGIN)
             s_c = later.to(sa.dtype)
             n_c = torch.where(later.unsqueeze(-1), ne, na)
             j = near.nonzero().squeeze(1)
