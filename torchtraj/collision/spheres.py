@@ -281,8 +281,11 @@ class SphereCollisionModel(CollisionModel):
         Y = torch.bmm(local, X).reshape(Lc, M + 1, BT, 3)  # (Lc, M + 1, BT, 3)
         # into the batch-first layout in the same pass as the translation (an elementwise op on a
         # permuted input would follow its strides, and every later reshape would copy)
-        c = torch.empty(BT, Lc, M, 3, dtype=q.dtype, device=q.device)
-        torch.add(Y[:, :M].permute(2, 0, 1, 3), t.unsqueeze(-2), out=c)
+        if torch.is_grad_enabled() and (Y.requires_grad or t.requires_grad):  # out= has no autograd
+            c = (Y[:, :M].permute(2, 0, 1, 3) + t.unsqueeze(-2)).contiguous()
+        else:
+            c = torch.empty(BT, Lc, M, 3, dtype=q.dtype, device=q.device)
+            torch.add(Y[:, :M].permute(2, 0, 1, 3), t.unsqueeze(-2), out=c)
         c = c.reshape(BT, -1, 3)  # (BT, S = Lc*M, 3), sphere s = l*M + m
         ball = Y[:, M].transpose(0, 1) + t  # (BT, Lc, 3)
         return SphereKinematics(c, ball, z, o)
