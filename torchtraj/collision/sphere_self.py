@@ -3,9 +3,10 @@
 Notation: B problems, T waypoints, Lc collision links, M spheres per link (padded),
 P self pairs, N candidate link pairs, Q candidate sphere pairs, R rows.
 
-Three bounds drop far pairs before any sphere pair is measured: link ball against link ball,
-then each sphere against the other link's ball, and a separating axis (the line between the
-two balls' centres: only the spheres on the facing sides of the two links are paired). For continuous rows both centres move
+Four bounds drop far pairs before any sphere pair is measured: link ball against link ball,
+group ball against group ball (the sphere groups of `SphereCollisionModel`), then each sphere
+against the other group's ball, and a separating axis (the line between the two group balls'
+centres: only the spheres on the facing sides of the two groups are paired). For continuous rows both centres move
 linearly, so their difference moves on a segment and `segment_closest_to_origin` gives the
 exact time of closest approach ``s``; the row is split ``1 - s`` / ``s`` between t and t + 1.
 
@@ -63,48 +64,71 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
     la, lb = pa[p], pb[p]  # (N,) link slots
     bt = b * T + t
     N = cand.shape[0]
-    # both sides at once: side 0 = the spheres of la against lb's ball, side 1 the reverse
-    own, oth = torch.stack([la, lb], 1), torch.stack([lb, la], 1)  # (N, 2)
-    ii = model.pad_index[own]  # (N, 2, M)
-    M = ii.shape[-1]
-    rs = model.sphere_radius[ii]  # (N, 2, M)
-    bf = ball.reshape(-1, 3)
+    G = model.group_center.shape[1]
+    Mg = model.pad_index.shape[1] // G
     steps = torch.stack([bt, bt + 1], 1) if continuous else bt.unsqueeze(1)  # (N, E)
     E = steps.shape[1]
-    cs = model.gather(c, steps.repeat_interleave(2, 1).reshape(-1), ii.repeat(1, E, 1).reshape(-1, M))
-    cs = cs.reshape(N, E, 2, M, 3)  # sphere centres at each end, each side
-    bo = bf.index_select(0, (steps.unsqueeze(2) * Lc + oth.unsqueeze(1)).reshape(-1)).reshape(N, E, 2, 1, 3)
-    g = (cs - bo).norm(dim=-1) - rs.unsqueeze(1) - br[oth][:, None, :, None]  # (N, E, 2, M)
+    # group ball against group ball (N, G, G), the same bound one level down: the pairs of sphere
+    # groups (`SphereCollisionModel._GROUPS`) that may come within d_max (an empty group has
+    # radius -inf: never)
+    gab = torch.stack([la, lb], 1).unsqueeze(-1) * G + torch.arange(G, device=la.device)  # (N, 2, G) group ids
+    gf = kin.groups.reshape(-1, 3)  # (BT*Lc*G, 3)
+    pg = gf.index_select(0, (steps[:, :, None, None] * (Lc * G) + gab.unsqueeze(1)).reshape(-1)).reshape(N, E, 2, G, 3)
+    grr = model.group_radius.reshape(-1)[gab]  # (N, 2, G)
+    dgg = (pg[:, :, 0, :, None] - pg[:, :, 1, None, :]).norm(dim=-1) \
+        - grr[:, None, 0, :, None] - grr[:, None, 1, None, :]  # (N, E, G, G)
     if continuous:
-        mv_s = (cs[:, 1] - cs[:, 0]).norm(dim=-1)  # (N, 2, M) sphere moves
-        mv_b = (bo[:, 1] - bo[:, 0]).norm(dim=-1)  # (N, 2, 1) the other ball's move
-        g = torch.minimum(g[:, 0], g[:, 1]) - (mv_s + mv_b) / 2  # (N, 2, M)
+        mvg = (pg[:, 1] - pg[:, 0]).norm(dim=-1)  # (N, 2, G) group ball moves
+        dgg = torch.minimum(dgg[:, 0], dgg[:, 1]) - (mvg[:, 0, :, None] + mvg[:, 1, None, :]) / 2
+    else:
+        dgg = dgg[:, 0]
+    cq = (dgg < d_max).nonzero()  # (Nq, 3): candidate, group of a, group of b
+    if cq.shape[0] == 0:
+        return None
+    cn, g_a, g_b = cq.unbind(1)
+    Nq = cq.shape[0]
+    # both sides at once: side 0 = the spheres of a's group against b's group ball, side 1 the reverse
+    own = torch.stack([gab[cn, 0, g_a], gab[cn, 1, g_b]], 1)  # (Nq, 2) group ids
+    oth = own.flip(1)
+    ii = model.pad_index.reshape(-1, Mg)[own]  # (Nq, 2, Mg) sphere indices
+    M = Mg
+    rs = model.sphere_radius[ii]  # (Nq, 2, Mg)
+    stq = steps.index_select(0, cn)  # (Nq, E)
+    cs = model.gather(c, stq.repeat_interleave(2, 1).reshape(-1), ii.repeat(1, E, 1).reshape(-1, M))
+    cs = cs.reshape(Nq, E, 2, M, 3)  # sphere centres at each end, each side
+    bo = gf.index_select(0, (stq.unsqueeze(2) * (Lc * G) + oth.unsqueeze(1)).reshape(-1)).reshape(Nq, E, 2, 1, 3)
+    g = (cs - bo).norm(dim=-1) - rs.unsqueeze(1) - model.group_radius.reshape(-1)[oth][:, None, :, None]  # (Nq, E, 2, M)
+    if continuous:
+        mv_s = (cs[:, 1] - cs[:, 0]).norm(dim=-1)  # (Nq, 2, M) sphere moves
+        mv_b = (bo[:, 1] - bo[:, 0]).norm(dim=-1)  # (Nq, 2, 1) the other group ball's move
+        g = torch.minimum(g[:, 0], g[:, 1]) - (mv_s + mv_b) / 2  # (Nq, 2, M)
     else:
         g = g[:, 0]
-    valid = model.pad_valid[own]  # (N, 2, M)
-    keep = valid & (g < d_max)  # (N, 2, M)
+    valid = model.pad_valid.reshape(-1, Mg)[own]  # (Nq, 2, M)
+    keep = valid & (g < d_max)  # (Nq, 2, M)
     # A separating-axis bound, per sphere: for any |u| <= 1, |c_j - c_i| >= u . (c_j - c_i), so a
-    # sphere pair's sd >= beta_j - alpha_i with alpha_i = u . c_i + r_i (link a's reach along u)
-    # and beta_j = u . c_j - r_j (link b's near side). Along a sweep both are linear in s (centres
+    # sphere pair's sd >= beta_j - alpha_i with alpha_i = u . c_i + r_i (group a's reach along u)
+    # and beta_j = u . c_j - r_j (group b's near side). Along a sweep both are linear in s (centres
     # move linearly), so the pair's swept sd >= min over the two ends of beta_j - alpha_i. With u
-    # from a's ball to b's, a sphere of a can be near some sphere of b only if at some end
+    # from a's group ball to b's, a sphere of a can be near some sphere of b only if at some end
     # alpha_i > min_j beta_j - d_max, one of b only if beta_j < max_i alpha_i + d_max: only the
     # spheres on the facing sides are paired. Conservative (a margin above round-off): the pairs
     # dropped can neither make a row nor beat one that does, and the others keep their order.
-    u = bo[:, 0, 0, 0] - bo[:, 0, 1, 0]  # (N, 3) from a's ball centre to b's, at t
+    u = bo[:, 0, 0, 0] - bo[:, 0, 1, 0]  # (Nq, 3) from a's group ball centre to b's, at t
     u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    proj = sum3(cs * u[:, None, None, None])  # (N, E, 2, M)
-    alpha = (proj[:, :, 0] + rs[:, None, 0]).masked_fill(~valid[:, None, 0], float("-inf"))  # (N, E, M)
-    beta = (proj[:, :, 1] - rs[:, None, 1]).masked_fill(~valid[:, None, 1], float("inf"))  # (N, E, M)
+    proj = sum3(cs * u[:, None, None, None])  # (Nq, E, 2, M)
+    alpha = (proj[:, :, 0] + rs[:, None, 0]).masked_fill(~valid[:, None, 0], float("-inf"))  # (Nq, E, M)
+    beta = (proj[:, :, 1] - rs[:, None, 1]).masked_fill(~valid[:, None, 1], float("inf"))  # (Nq, E, M)
     lim = d_max + model._CULL_MARGIN
-    facing_a = (alpha > beta.amin(-1, keepdim=True) - lim).any(1)  # (N, M)
-    facing_b = (beta < alpha.amax(-1, keepdim=True) + lim).any(1)  # (N, M)
+    facing_a = (alpha > beta.amin(-1, keepdim=True) - lim).any(1)  # (Nq, M)
+    facing_b = (beta < alpha.amax(-1, keepdim=True) + lim).any(1)  # (Nq, M)
     keep = keep & torch.stack([facing_a, facing_b], 1)
-    pq = (keep[:, 0].unsqueeze(2) & keep[:, 1].unsqueeze(1)).nonzero()  # (Q, 3): candidate, ma, mb
+    pq = (keep[:, 0].unsqueeze(2) & keep[:, 1].unsqueeze(1)).nonzero()  # (Q, 3): group pair, ma, mb
     if pq.shape[0] == 0:
         return None
-    ni, ma, mb = pq.unbind(1)
-    sa, sb = ii[ni, 0, ma], ii[ni, 1, mb]  # (Q,) sphere indices
+    qi, ma, mb = pq.unbind(1)
+    sa, sb = ii[qi, 0, ma], ii[qi, 1, mb]  # (Q,) sphere indices
+    ni = cn.index_select(0, qi)  # (Q,) the link-pair candidate of each sphere pair
     S = c.shape[1]
     cf = c.reshape(-1, 3)
     base = bt.index_select(0, ni) * S  # (Q,) first sphere of the pair's configuration

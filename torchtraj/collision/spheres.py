@@ -11,9 +11,11 @@ Continuous rows: the sphere swept from ``c_i(q_t)`` to ``c_i(q_{t+1})`` is a cap
 closest point along it, at ``s``, splits the row as TrajOpt does, ``alpha = 1 - s`` for
 ``q_t`` and ``s`` for ``q_{t+1}``. Self pairs use the same spheres (for continuous rows, the
 exact closest approach of the two linearly moving centers). Far pairs are dropped early by
-a link-level bound (an enclosing ball per link), then spheres by a sphere-level bound that
-needs no distance evaluation (`tangent_bound`: the tangent plane of the obstacle's convex sd
-at the link ball's centre; for self pairs a separating axis, in `sphere_self`), so the cost
+a link-level bound (an enclosing ball per link), then by a group-level bound (each link's
+spheres cut into `_GROUPS` clusters along their principal axis, an enclosing ball each), then
+spheres by a sphere-level bound that needs no distance evaluation (`tangent_bound`: the
+tangent plane of the obstacle's convex sd at the group ball's centre; for self pairs a
+separating axis, in `sphere_self`), so the cost
 follows the spheres that are near; self pairs that no configuration within the joint
 limits brings near are dropped once per robot (`sphere_self.self_pair_floor`).
 
@@ -72,12 +74,14 @@ class SphereKinematics:
         centers: ``(BT, S, 3)`` world sphere centres in the padded layout (s = l*M + m).
         balls: ``(BT, Lc, 3)`` world centres of the links' enclosing balls.
         z, o: ``(BT, n, 3)`` world axis and origin of every planned joint (None without Jacobian).
+        groups: ``(BT, Lc*G, 3)`` world centres of the links' sphere groups (group g of link l at l*G + g).
     """
 
     centers: Tensor
     balls: Tensor
     z: Tensor | None = None
     o: Tensor | None = None
+    groups: Tensor | None = None
 
 
 @dataclass
@@ -201,6 +205,7 @@ class SphereCollisionModel(CollisionModel):
     """
 
     _CULL_MARGIN = 1e-4  # m: far above the round-off of the bounds it guards (float32 included)
+    _GROUPS = 4  # sphere groups per link (the padded layout is (Lc, G, Mg))
 
     def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14,
                  cull_self_pairs: bool = True, **fit_options) -> None:
@@ -227,17 +232,34 @@ class SphereCollisionModel(CollisionModel):
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
         per = [np.flatnonzero(fit.links == l) for l in links]
-        M = max([len(p) for p in per] + [1])
-        # padded layout (Lc, M): slot m of link l holds its m-th sphere, padding repeats the first
-        pad = np.stack([np.concatenate([p, np.full(M - len(p), p[0])]) for p in per]) if Lc else np.zeros((0, M), int)
-        valid = np.stack([np.arange(M) < len(p) for p in per]) if Lc else np.zeros((0, M), bool)
-        dt = robot.dtype
-        # one enclosing ball per link (link frame)
-        bc, br = [], []
+        # each link's spheres in G groups (`_GROUPS`), cut along the principal axis of their
+        # centres: a group is a cluster of neighbouring spheres with its own enclosing ball, a
+        # level of the broad phase between the link's ball and its spheres
+        G = self._GROUPS
+        chunks = []
         for p in per:
+            cen = fit.centers[p] - fit.centers[p].mean(0)
+            axis = np.linalg.svd(cen, full_matrices=False)[2][0] if len(p) > 1 else np.zeros(3)
+            chunks.append(np.array_split(p[np.argsort(cen @ axis, kind="stable")], G))
+        Mg = max([len(ch) for cs in chunks for ch in cs] + [1])
+        M = G * Mg
+        # padded layout (Lc, G, Mg) = (Lc, M): slot g*Mg + j of link l holds the j-th sphere of its
+        # group g; padding repeats the group's first sphere (the link's first for an empty group)
+        pad = np.array([[np.concatenate([ch, np.full(Mg - len(ch), ch[0] if len(ch) else p[0])]) for ch in cs]
+                        for p, cs in zip(per, chunks)], dtype=np.int64).reshape(Lc, M) if Lc else np.zeros((0, M), int)
+        valid = np.array([[np.arange(Mg) < len(ch) for ch in cs] for cs in chunks]).reshape(Lc, M) if Lc \
+            else np.zeros((0, M), bool)
+        dt = robot.dtype
+        # one enclosing ball per link and per group (link frame); an empty group: radius -inf
+        bc, br, gc, gr = [], [], [], []
+        for p, cs in zip(per, chunks):
             c = fit.centers[p].mean(0)
             bc.append(c)
             br.append((np.linalg.norm(fit.centers[p] - c, axis=1) + fit.radii[p]).max())
+            for ch in cs:
+                cg = fit.centers[ch].mean(0) if len(ch) else c
+                gc.append(cg)
+                gr.append((np.linalg.norm(fit.centers[ch] - cg, axis=1) + fit.radii[ch]).max() if len(ch) else -np.inf)
         self.register_buffer("pad_center", torch.tensor(fit.centers[pad].reshape(Lc, M, 3), dtype=dt))  # (Lc, M, 3)
         self.register_buffer("sphere_radius", torch.tensor(fit.radii[pad].reshape(-1), dtype=dt))  # (Lc*M,)
         self.register_buffer("pad_index", torch.arange(Lc * M).reshape(Lc, M), persistent=False)  # (Lc, M)
@@ -245,6 +267,11 @@ class SphereCollisionModel(CollisionModel):
         self.register_buffer("link_ids", torch.tensor(links, dtype=torch.long), persistent=False)  # (Lc,)
         self.register_buffer("ball_center", torch.tensor(np.array(bc).reshape(-1, 3), dtype=dt))  # (Lc, 3)
         self.register_buffer("ball_radius", torch.tensor(np.array(br, dtype=np.float64), dtype=dt))  # (Lc,)
+        self.register_buffer("group_center", torch.tensor(np.array(gc).reshape(Lc, G, 3), dtype=dt),
+                             persistent=False)  # (Lc, G, 3)
+        self.register_buffer("group_radius", torch.tensor(np.array(gr, dtype=np.float64).reshape(Lc, G), dtype=dt),
+                             persistent=False)  # (Lc, G)
+        self.register_buffer("group_valid", torch.isfinite(self.group_radius), persistent=False)  # (Lc, G)
         slot = torch.full((robot.num_links,), -1, dtype=torch.long)
         slot[torch.tensor(links, dtype=torch.long)] = torch.arange(Lc)
         self.register_buffer("slot_of_link", slot, persistent=False)  # (L,)
@@ -272,13 +299,14 @@ class SphereCollisionModel(CollisionModel):
         Tl = poses.index_select(1, self.link_ids)  # (BT, Lc, 4, 4): one gather for all links
         R, t = Tl[..., :3, :3], Tl[..., :3, 3]  # (BT, Lc, 3, 3), (BT, Lc, 3)
         BT, Lc, M = q.shape[0], self.pad_center.shape[0], self.pad_center.shape[1]
-        # c[b, l, m, i] = sum_j R[b, l, i, j] p[l, m, j]: per link one (M + 1, 3) x (3, BT * 3) product
-        # (the link's local points, its ball centre last, against all BT rotations at once): Lc
-        # large products instead of BT * Lc tiny ones (the batched 3x3 products of an einsum), the
-        # same dot products (bitwise equal centres, measured)
+        G = self.group_center.shape[1]
+        # c[b, l, m, i] = sum_j R[b, l, i, j] p[l, m, j]: per link one (M + G + 1, 3) x (3, BT * 3)
+        # product (the link's local points, its group and ball centres last, against all BT
+        # rotations at once): Lc large products instead of BT * Lc tiny ones (the batched 3x3
+        # products of an einsum), the same dot products (bitwise equal centres, measured)
         X = R.permute(1, 3, 0, 2).reshape(Lc, 3, BT * 3)  # (Lc, 3, BT*3): X[l, j, (b, i)] = R[b, l, i, j]
-        local = torch.cat([self.pad_center, self.ball_center.unsqueeze(1)], 1)  # (Lc, M + 1, 3)
-        Y = torch.bmm(local, X).reshape(Lc, M + 1, BT, 3)  # (Lc, M + 1, BT, 3)
+        local = torch.cat([self.pad_center, self.group_center, self.ball_center.unsqueeze(1)], 1)  # (Lc, M+G+1, 3)
+        Y = torch.bmm(local, X).reshape(Lc, M + G + 1, BT, 3)  # (Lc, M + G + 1, BT, 3)
         # into the batch-first layout in the same pass as the translation (an elementwise op on a
         # permuted input would follow its strides, and every later reshape would copy)
         if torch.is_grad_enabled() and (Y.requires_grad or t.requires_grad):  # out= has no autograd
@@ -287,8 +315,9 @@ class SphereCollisionModel(CollisionModel):
             c = torch.empty(BT, Lc, M, 3, dtype=q.dtype, device=q.device)
             torch.add(Y[:, :M].permute(2, 0, 1, 3), t.unsqueeze(-2), out=c)
         c = c.reshape(BT, -1, 3)  # (BT, S = Lc*M, 3), sphere s = l*M + m
-        ball = Y[:, M].transpose(0, 1) + t  # (BT, Lc, 3)
-        return SphereKinematics(c, ball, z, o)
+        groups = (Y[:, M:M + G].permute(2, 0, 1, 3) + t.unsqueeze(-2)).reshape(BT, Lc * G, 3)  # (BT, Lc*G, 3)
+        ball = Y[:, M + G].transpose(0, 1) + t  # (BT, Lc, 3)
+        return SphereKinematics(c, ball, z, o, groups)
 
     def row_jacobian(self, kin: SphereKinematics, bt: Tensor, link: Tensor, point: Tensor, normal: Tensor) -> Tensor:
         """``n^T J_p(q_bt)`` (R, n) for world points ``p (R, 3)`` fixed on robot links ``(R,)``.
@@ -398,26 +427,50 @@ class SphereCollisionModel(CollisionModel):
         keep = (lb < d_max).nonzero().squeeze(1)
         if keep.shape[0] == 0:
             return None
-        b, t, l, k, bt, slot, sd_b, pb = (x.index_select(0, keep) for x in (b, t, l, k, bt, slot, sd_b, pb))
-        n_b = W.sd(pb, slot)[1]  # (N, E, 3) the balls' normals, for the kept pairs only
-        # stage 3: the link's spheres (N, M); both ends of a sweep gathered at once
-        idx = self.pad_index.index_select(0, l)  # (N, M)
-        valid = self.pad_valid.index_select(0, l)
-        r = self.sphere_radius[idx]  # (N, M)
-        N, M = idx.shape
-        ca = self.gather(c, bt, idx)  # (N, M, 3)
-        ce = self.gather(c, bt + 1, idx) if continuous else ca  # (N, M, 3)
-        # spheres whose bound (`tangent_bound`) minus radius is >= d_max (+ a margin far above
-        # round-off) can neither make a row nor beat one that does: only the others are measured.
-        # Same rows, sd, normals and Jacobians as measuring every sphere.
-        lo = tangent_bound(sd_b, n_b, pb, ca, ce if continuous else None)  # (N, M)
-        i = (valid & (lo - r < d_max + self._CULL_MARGIN)).reshape(-1).nonzero().squeeze(1)  # (Nc,)
-        if i.shape[0] == 0:
+        b, t, l, k, bt, slot, ends = (x.index_select(0, keep) for x in (b, t, l, k, bt, slot, ends))
+        N, E = ends.shape
+        G = self.group_center.shape[1]
+        Mg = self.pad_index.shape[1] // G
+        M = G * Mg
+        # stage 2b: exact sd of the link's group balls (N, G), both ends of a sweep in one call
+        gl = l.unsqueeze(1) * G + torch.arange(G, device=l.device)  # (N, G) group ids (l*G + g)
+        gid = (ends.unsqueeze(1) * (Lc * G) + gl.unsqueeze(2)).reshape(-1)  # (N*G*E,) group g at end e
+        pg = kin.groups.reshape(-1, 3).index_select(0, gid).reshape(N, G * E, 3)  # (N, G*E, 3)
+        sd_g, _ = W.sd(pg, slot, normal=False)  # (N, G*E)
+        lbg = sd_g.reshape(N, G, E) - self.group_radius.index_select(0, l).unsqueeze(-1)  # (N, G, E)
+        pg = pg.reshape(N * G, E, 3)
+        if continuous:
+            lbg = lbg.min(-1).values - (pg[:, 1] - pg[:, 0]).norm(dim=-1).reshape(N, G) / 2
+        else:
+            lbg = lbg[..., 0]
+        kg = (self.group_valid.index_select(0, l) & (lbg < d_max)).reshape(-1).nonzero().squeeze(1)  # (Ng,)
+        if kg.shape[0] == 0:
             return None
-        a_i = ca.reshape(-1, 3).index_select(0, i)  # (Nc, 3)
-        e_i = ce.reshape(-1, 3).index_select(0, i)
-        slot_c = slot.unsqueeze(1).expand(N, M).reshape(-1).index_select(0, i)  # (Nc,)
-        r_i = r.reshape(-1).index_select(0, i)
+        gn = torch.div(kg, G, rounding_mode="floor")  # (Ng,) the candidate of each kept group
+        pgk = pg.index_select(0, kg)  # (Ng, E, 3)
+        slot_g = slot.index_select(0, gn)  # (Ng,)
+        sd_gk = sd_g.reshape(N * G, E).index_select(0, kg)  # (Ng, E)
+        n_gk = W.sd(pgk, slot_g)[1]  # (Ng, E, 3) the group balls' normals, for the kept groups only
+        # stage 3: the group's spheres (Ng, Mg); both ends of a sweep gathered at once
+        idx = self.pad_index.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg)
+        valid = self.pad_valid.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))
+        r = self.sphere_radius[idx]  # (Ng, Mg)
+        btg = bt.index_select(0, gn)
+        ca = self.gather(c, btg, idx)  # (Ng, Mg, 3)
+        ce = self.gather(c, btg + 1, idx) if continuous else ca  # (Ng, Mg, 3)
+        # spheres whose bound (`tangent_bound`, on their group ball) minus radius is >= d_max (+ a
+        # margin far above round-off) can neither make a row nor beat one that does: only the
+        # others are measured. Same rows, sd, normals and Jacobians as measuring every sphere.
+        lo = tangent_bound(sd_gk, n_gk, pgk, ca, ce if continuous else None)  # (Ng, Mg)
+        ig = (valid & (lo - r < d_max + self._CULL_MARGIN)).reshape(-1).nonzero().squeeze(1)  # (Nc,) in Ng*Mg
+        if ig.shape[0] == 0:
+            return None
+        gi = torch.div(ig, Mg, rounding_mode="floor")  # (Nc,) kept group of each measured sphere
+        i = kg.index_select(0, gi) * Mg + (ig - gi * Mg)  # (Nc,) increasing, in the (N, M) layout: n*M + g*Mg + j
+        a_i = ca.reshape(-1, 3).index_select(0, ig)  # (Nc, 3)
+        e_i = ce.reshape(-1, 3).index_select(0, ig)
+        slot_c = slot_g.index_select(0, gi)  # (Nc,)
+        r_i = r.reshape(-1).index_select(0, ig)
         if not continuous:  # normals below, for the winning spheres only
             sd_c, _ = W.sd(a_i.unsqueeze(1), slot_c, normal=False)
             sd_c, s_c, n_c = sd_c[:, 0], torch.zeros_like(r_i), None
@@ -447,7 +500,7 @@ class SphereCollisionModel(CollisionModel):
                 sd_j, s_j, n_j = W.segment_sd(a_i.index_select(0, j), e_i.index_select(0, j),
                                               slot_c.index_select(0, j), self.iterations, self.exact_sweep)
                 sd_c, s_c, n_c = sd_c.index_copy(0, j, sd_j), s_c.index_copy(0, j, s_j), n_c.index_copy(0, j, n_j)
-        sd = r.new_full((N * M,), float("inf")).index_copy(0, i, sd_c - r_i).reshape(N, M)  # (N, M)
+        sd = r_i.new_full((N * M,), float("inf")).index_copy(0, i, sd_c - r_i).reshape(N, M)  # (N, M)
         best, m = sd.min(1)  # (N,)
         row = (best < d_max).nonzero().squeeze(1)  # (R,)
         if row.shape[0] == 0:
@@ -460,7 +513,7 @@ class SphereCollisionModel(CollisionModel):
         a0, e0 = a_i.index_select(0, jw), e_i.index_select(0, jw)  # (R, 3) the sphere's centre at t and t + 1
         nrm = W.sd(a0.unsqueeze(1), slot.index_select(0, row), normal=True)[1][:, 0] if n_c is None \
             else n_c.index_select(0, jw)
-        sph = idx[row, m]  # (R,) sphere index
+        sph = l * M + m  # (R,) sphere index (`pad_index`)
         ctr = a0 + s[:, None] * (e0 - a0)  # (R, 3) swept centre at s
         rad = self.sphere_radius[sph]
         link = self.link_ids[l]
