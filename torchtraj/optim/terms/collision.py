@@ -69,6 +69,14 @@ class Collision(Term):
         fine = traj[:, :-1, None] * (1 - s)[:, None] + traj[:, 1:, None] * s[:, None]  # (B, T-1, k, n)
         return torch.cat([fine.reshape(B, (T - 1) * k, n), traj[:, -1:]], 1)
 
+    def _pair_key(self, part, t: Tensor, T: int, world) -> Tensor:
+        """(R,) long: one number per (batch, t, link, other) of rows ``part`` at times ``t < T``, equal
+        exactly where the four are (a mixed-radix number: `torch.unique` of one column instead of
+        rows of four, which sorts lexicographically and costs several times more)."""
+        L = int(self.model.robot.num_links)
+        span = L + int(world.num_slots)  # other + L in [0, L + K)
+        return ((part.batch * T + t) * L + part.link) * span + (part.other + L)
+
     def _segment_rows(self, traj: Tensor, world):
         """Continuous rows of the sub-segments, mapped onto the segments' waypoints (t, t+1) and
         reduced to the closest sub-segment of each (segment, link, other) pair.
@@ -95,8 +103,7 @@ class Collision(Term):
         # where two of them are equally close; a single row there is a model the SCO cannot
         # converge on (its linearization misses the other piece), and the adjoint would miss a
         # constraint of the KKT system. Both rows, each smooth, describe the same feasible set.
-        key = torch.stack([part.batch, t, part.link, part.other], 1)  # (R, 4)
-        _, group = torch.unique(key, dim=0, return_inverse=True)  # (R,)
+        _, group = torch.unique(self._pair_key(part, t, traj.shape[1], world), return_inverse=True)  # (R,)
         best = torch.full((int(group.max()) + 1,), float("inf"), dtype=part.sd.dtype, device=part.sd.device)
         best = best.scatter_reduce(0, group, part.sd, reduce="amin")
         keep = part.sd <= best[group] + self.tie  # (R,)
@@ -107,8 +114,7 @@ class Collision(Term):
         dup = keep & (at >= 0)
         if bool(dup.any()):
             ids = torch.nonzero(dup).flatten()
-            pk = torch.stack([part.batch[ids], part.link[ids], part.other[ids], at[ids]], 1)
-            _, g2 = torch.unique(pk, dim=0, return_inverse=True)
+            _, g2 = torch.unique(self._pair_key(part.select(ids), at[ids], fine.shape[1], world), return_inverse=True)
             first = torch.full((int(g2.max()) + 1,), len(ids), dtype=torch.long, device=ids.device)
             first = first.scatter_reduce(0, g2, torch.arange(len(ids), device=ids.device), reduce="amin")
             drop = torch.ones(len(ids), dtype=torch.bool, device=ids.device)
