@@ -17,8 +17,9 @@ initialization, so many pairs are near or in contact); rows for every pair withi
 The baseline is the sphere backend of another commit (files
 ``torchtraj/collision/{shapes,sphere_self,spheres}.py`` of ``--baseline``, read with
 ``git show`` and loaded as private modules; the rest of the package is this tree's): by
-default the backend before the sphere-level culls (``BASELINE``); ``--baseline 27cc31f``
-gives the one before the first vectorization. For every
+default the backend before the group level of the broad phase (``BASELINE``, c5b3be4);
+``--baseline e9120a4`` gives the one before the sphere-level culls, ``--baseline 27cc31f``
+the one before the first vectorization. For every
 case both run on the same inputs, interleaved repeat by repeat; the table gives the median
 wall time of each, the ratio, the number of torch operations one call dispatches (counted
 with a ``TorchDispatchMode``), and the largest difference of the outputs (rows sorted; sd,
@@ -47,9 +48,11 @@ from torchtraj.collision import World, make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
 
-# the backend before the sphere-level culls (tangent-plane bound, sum3; issue 11, second pass);
-# 27cc31fa68e8bb5c9fa40a5b4912a82f832fbea0 is the one before the first vectorization
-BASELINE = "e9120a4dac9fd4bdf00a9a1ca2cad2d0cca47803"
+# the backend before the group level of the broad phase (sphere groups, per-link centre products,
+# the obstacle-table cache, the pruned dip search; issue 11, third pass);
+# e9120a4dac9fd4bdf00a9a1ca2cad2d0cca47803 is the one before the sphere-level culls (tangent-plane
+# bound, sum3), 27cc31fa68e8bb5c9fa40a5b4912a82f832fbea0 the one before the first vectorization
+BASELINE = "c5b3be46e391643b2c72d68e2ce4a19070712a8f"
 _FILES = ("shapes", "sphere_self", "spheres")
 
 
