@@ -395,6 +395,28 @@ class SphereCollisionModel(CollisionModel):
         self._table_cache = (key, table)
         return table
 
+    @staticmethod
+    def _best_first_bound(W, lg, jg, gn, N, ca, ce, r, slot_g, lim) -> Tensor:
+        """``(N,)`` upper bound of each candidate's smallest sphere sd (``inf`` where no sphere's
+        bound is below ``lim``): the end values of its sphere of lowest bound (``lg, jg``: each
+        kept group's lowest bound and sphere; ``gn``: the candidate of each kept group)."""
+        Ng = lg.shape[0]
+        lc = lg.new_full((N,), float("inf")).scatter_reduce(0, gn, lg, "amin")  # (N,)
+        ar = torch.arange(Ng, device=lg.device)
+        fg = torch.full((N,), Ng, dtype=torch.long, device=lg.device).scatter_reduce(
+            0, gn, torch.where(lg == lc.index_select(0, gn), ar, Ng), "amin")  # (N,) the group holding it
+        ci = (lc < lim).nonzero().squeeze(1)  # candidates that may make a row
+        ub = lg.new_full((N,), float("inf"))
+        if ci.shape[0] == 0:
+            return ub
+        g1 = fg.index_select(0, ci)
+        f1 = g1 * ca.shape[1] + jg.index_select(0, g1)  # (C,) the sphere, in Ng*Mg
+        pts = ca.reshape(-1, 3).index_select(0, f1).unsqueeze(1)  # (C, 1, 3)
+        if ce is not None:
+            pts = torch.cat([pts, ce.reshape(-1, 3).index_select(0, f1).unsqueeze(1)], 1)  # (C, 2, 3)
+        sd1, _ = W.sd(pts, slot_g.index_select(0, g1), normal=False)  # (C, E)
+        return ub.index_copy(0, ci, sd1.amin(1) - r.reshape(-1).index_select(0, f1))
+
     def _obstacle_rows(self, kin: SphereKinematics, world: World, B, T, d_max, continuous):
         c, ball = kin.centers, kin.balls
         Lc = self.link_ids.shape[0]
@@ -462,7 +484,17 @@ class SphereCollisionModel(CollisionModel):
         # margin far above round-off) can neither make a row nor beat one that does: only the
         # others are measured. Same rows, sd, normals and Jacobians as measuring every sphere.
         lo = tangent_bound(sd_gk, n_gk, pgk, ca, ce if continuous else None)  # (Ng, Mg)
-        ig = (valid & (lo - r < d_max + self._CULL_MARGIN)).reshape(-1).nonzero().squeeze(1)  # (Nc,) in Ng*Mg
+        lor = (lo - r).masked_fill(~valid, float("inf"))  # (Ng, Mg) below each sphere's (swept) sd
+        lim = d_max + self._CULL_MARGIN
+        # best first: each candidate's sphere of lowest bound, measured at the sweep's ends (no
+        # normal), bounds the candidate's minimum from above, ub_n = min_e sd_e - r (what the rows
+        # take is the minimum over spheres, and a sphere's value is at most its end values); a
+        # sphere whose bound is above ub_n (+ the margin) can neither be that minimum nor change
+        # it: only the others are measured below (the same rows as measuring all of them)
+        lg, jg = lor.min(1)  # (Ng,) each kept group's lowest bound and its sphere
+        ub = self._best_first_bound(W, lg, jg, gn, N, ca, ce if continuous else None, r, slot_g, lim)  # (N,)
+        keep3 = (lor < lim) & (lor < ub.index_select(0, gn).unsqueeze(1) + self._CULL_MARGIN)
+        ig = keep3.reshape(-1).nonzero().squeeze(1)  # (Nc,) in Ng*Mg
         if ig.shape[0] == 0:
             return None
         gi = torch.div(ig, Mg, rounding_mode="floor")  # (Nc,) kept group of each measured sphere
