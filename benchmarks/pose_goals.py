@@ -8,7 +8,7 @@ the exact validator on the returned trajectory, plus the joint goal within 1e-3 
 pose within the target's tolerances (a claim that fails counts as refuted).
 
     python -m benchmarks.pose_goals --robot panda --per-family 5
-    python -m benchmarks.pose_goals --robot ur5 --per-family 3 --quick
+    python -m benchmarks.pose_goals --robot ur5 --per-family 3 --half second
 
 Writes benchmarks/results/pose_goals_<robot>.json (``--out`` to change) and prints a table.
 """
@@ -38,6 +38,11 @@ def hand_target(robot, goal: torch.Tensor, link: str) -> PoseTarget:
 
     T = robot.link_poses(goal)[:, robot.link_index(link)]  # (B, 4, 4)
     return PoseTarget(link, T[:, :3, 3].clone(), matrix_to_quaternion(T[:, :3, :3]).clone())
+
+
+def in_half(index: int, half: str) -> bool:
+    """Problem number ``index`` belongs to ``half``: "first" 1..49 (tune), "second" 51..99 (confirm), or "all"."""
+    return half == "all" or (index < 50) == (half == "first")
 
 
 def run(robot, planner, problems, families, link, kind: str) -> list:
@@ -80,7 +85,10 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="panda", choices=sorted(HAND))
     ap.add_argument("--per-family", type=int, default=5)
-    ap.add_argument("--offset", type=int, default=0, help="skip the first problems of each family")
+    ap.add_argument("--offset", type=int, default=0, help="skip the first problems of each family (within the half)")
+    ap.add_argument("--half", choices=["all", "first", "second"], default="all",
+                    help="problems numbered 1..49 (first: the half to tune on) or 51..99 (second: the half to "
+                         "confirm a change on); --offset and --per-family then count within the half")
     ap.add_argument("--families", nargs="+", default=None)
     ap.add_argument("--kinds", nargs="+", default=["joint", "pose"], choices=["joint", "pose"])
     ap.add_argument("--out", default=None)
@@ -88,8 +96,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     robot = getattr(torchtraj.robots, args.robot)().to(torch.float64)
     families = args.families or mbm_families(args.robot)
-    problems = [p for f in families for p in load_mbm_problems(f, joint_names=robot.joint_names, robot=args.robot)
-                [args.offset: args.offset + args.per_family]]
+    problems = [p for f in families for p in [q for q in load_mbm_problems(f, joint_names=robot.joint_names, robot=args.robot)
+                                              if in_half(q.index, args.half)][args.offset: args.offset + args.per_family]]
     planner = torchtraj.Planner(robot)
     results = {"settings": vars(args), "machine_before": machine_info(), "rows": {}}
     for kind in args.kinds:

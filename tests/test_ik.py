@@ -273,3 +273,68 @@ def test_nearest_turn_keeps_poses_and_limits():
     # within the Panda's own limits (+-2.9) no turn fits: unchanged
     q2 = torch.tensor([[2.5, 0.1, 0.2, -1.5, 0.0, 1.5, 2.5]], dtype=torch.float64)
     torch.testing.assert_close(nearest_turn(r, q2, -torch.ones(1, 7, dtype=torch.float64) * 2.5), q2)
+
+
+def _hand_beside_a_ball(clearance: float):
+    """A Panda pose goal whose hand and fingers end ``clearance`` (sphere model) from a ball
+    beside them, the rest of the arm farther than d_safe: (robot, planner, q_goal, target, world)."""
+    r = torchtraj.robots.panda().to(torch.float64)
+    planner = torchtraj.Planner(r)
+    model = planner.collision.model
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]], dtype=torch.float64)
+    T = r.link_poses(q)[:, r.link_index("panda_hand")]  # (1, 4, 4)
+    centre = T[0, :3, 3] + 0.10 * T[0, :3, 2] + 0.12 * T[0, :3, 0]  # beside the fingers
+    probe = World.from_obstacles([{"kind": "sphere", "position": centre.tolist(), "size": [0.02]}], dtype=torch.float64)
+    rows = model.rows(q[:, None], probe, 1.0, continuous=False, self_collision=False)
+    radius = 0.02 + float(rows.sd.min()) - clearance  # sphere-sphere sd is linear in the radius
+    world = World.from_obstacles([{"kind": "sphere", "position": centre.tolist(), "size": [radius]}],
+                                 dtype=torch.float64)
+    target = PoseTarget("panda_hand", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    return r, planner, q, target, world
+
+
+@pytest.mark.parametrize("orientation", [True, False])
+def test_pose_goal_relaxes_the_end_rows_of_the_links_fixed_to_the_target(orientation):
+    """With a pose goal the hand's pose at the goal is the target's whatever the configuration, so
+    the last segment's obstacle rows of the links rigidly attached to the target link ask for the
+    clearance the hand has at the trajectory's last waypoint (below d_safe here: 5 mm), not d_safe
+    (which no trajectory ending at the target meets); the other links, self pairs and a
+    position-only target keep d_safe. Without the relaxation no row of the last segment is relaxed."""
+    r, planner, q, target, world = _hand_beside_a_ball(0.005)
+    if not orientation:
+        target = PoseTarget(target.link, target.position)
+    coll = planner.collision
+    start = torch.zeros(1, 7, dtype=torch.float64)
+    problem = Problem(r, start, None, target, world, 12)
+    traj = Problem(r, start, q, None, world, 12).straight_line()  # (1, 12, 7) ending at the goal
+    rows = coll.linearize(traj, problem)
+    Rd = 0 if rows.discrete is None else len(rows.discrete)
+    cont = rows.continuous
+    link = cont.link[rows.key[Rd:] - Rd]
+    last = rows.time[Rd:, 0] == 10
+    relaxed = rows.end_index[Rd:] >= 0
+    moved = r.moved_by
+    rigid = (moved == moved[r.link_index("panda_hand")]).all(-1)[link]
+    hand_last = last & rigid & (cont.other[rows.key[Rd:] - Rd] >= 0)
+    assert bool(hand_last.any())
+    if not orientation:
+        assert not bool((relaxed & last).any())
+        return
+    assert bool(relaxed[hand_last].any()) and not bool((relaxed & last & ~hand_last).any())
+    # the relaxed margin is the pair's clearance at the last waypoint (5 mm for the nearest pair),
+    # below d_safe; the rows of pairs that are farther than d_safe at the end keep d_safe
+    eff = rows.value[Rd:] + cont.sd[rows.key[Rd:] - Rd]  # value = margin_eff - sd
+    assert float(eff[relaxed & last].min()) == pytest.approx(0.005, abs=1e-6)
+    assert bool((eff[relaxed] < coll.d_safe).all())
+    torch.testing.assert_close(eff[~relaxed], rows.margin[Rd:][~relaxed])
+    hand_last = hand_last & relaxed
+    # row_values recomputes that margin at the trajectory: moving the last waypoint moves it
+    # (a function of the free end, so differentiated there); the SCO's merit uses the same values
+    torch.testing.assert_close(coll.row_values(traj, problem, rows), rows.value)
+    moved_traj = traj.clone()
+    moved_traj[:, -1] += 0.01
+    v2 = coll.row_values(moved_traj, problem, rows)
+    end = rows.end_rows.select(rows.end_index[Rd:][hand_last])
+    cap2 = coll.model.distance(moved_traj[:, [0, 11]], world, end)
+    sd2 = coll.model.distance(coll._fine(moved_traj), world, cont.select(rows.key[Rd:][hand_last] - Rd))
+    torch.testing.assert_close(v2[Rd:][hand_last], cap2 - sd2)

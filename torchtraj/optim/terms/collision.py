@@ -118,28 +118,51 @@ class Collision(Term):
         return part.select(keep), t[keep], jac[keep]
 
     def _endpoint_caps(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor):
-        """Rows of the first and last segment whose margin is relaxed to the clearance of the fixed
-        start (and joint goal) pose of the same pair.
+        """Rows of the first and last segment whose margin is relaxed to the clearance that the
+        same pair has at an end pose the problem itself fixes.
 
         A swept volume holds its end poses: when a fixed end pose is itself closer than d_safe to
         something (a conservative sphere cover puts some MotionBenchMaker goals in contact), no
         trajectory satisfies the row, and the penalty would only distort the path. Such rows ask
-        for the clearance the end pose has instead: ``sd_end(start or goal; θ) - sd_swept <= 0``.
-        The relaxed margin is a function of the start/goal and the world, recomputed (and so
-        differentiated) by `row_values` from the end pose's own pair (`CollisionTermRows.end_rows`).
+        for the clearance the end pose has instead: ``sd_end(q_end; θ) - sd_swept <= 0``, i.e. the
+        segment comes no closer than its end pose is. The relaxed margin is a function of the
+        trajectory's end waypoint and the world, recomputed (and so differentiated) by
+        `row_values` from the end pose's own pair (`CollisionTermRows.end_rows`). Which end poses
+        are fixed, and for which pairs:
+
+        - the start (segment 0, every pair) and a joint goal (segment T - 2, every pair): the
+          waypoint itself is fixed;
+        - a pose goal with an orientation (segment T - 2, obstacle pairs of the links rigidly
+          attached to the target link, i.e. moved by the same planned joints: the hand, its
+          fingers and the last arm link): the goal configuration is free, but the pose of these
+          links at the goal is the target's, whatever the configuration; so their clearance at
+          the goal is the target's own, and a trajectory can end there only with it. The cap is
+          their clearance at the trajectory's own last waypoint (where the `PoseGoal` term holds
+          them at the target), never more than d_safe: the exact validator still decides
+          success (at distance 0), d_safe is a margin. The arm's other links, the self pairs and
+          a position-only target (the hand may still turn away from an obstacle) keep d_safe.
 
         Returns:
-            end_rows (discrete `CollisionRows` of the end poses, time 0 = start, 1 = goal, or None),
-            end_index (R,) long (the end pair of each relaxed row, -1 elsewhere), end_times.
+            end_rows (discrete `CollisionRows` of the end poses, time 0 = start, 1 = the last
+            waypoint, or None), end_index (R,) long (the end pair of each relaxed row, -1
+            elsewhere), end_times (the waypoints of the end poses in ``traj``).
         """
         B, T, _ = traj.shape
-        L = problem.robot.num_links
-        fixed = [(0, 0)] + ([(T - 1, T - 2)] if problem.fixed_end else [])  # (waypoint, its segment)
-        end_times = tuple(wp for wp, _ in fixed)
+        robot = problem.robot
+        L = robot.num_links
+        every = torch.ones_like(t, dtype=torch.bool)  # (R,)
+        fixed = [(0, 0, every)]  # (waypoint, its segment, the rows it may relax)
+        if problem.fixed_end:
+            fixed.append((T - 1, T - 2, every))
+        elif problem.pose_goal is not None and problem.pose_goal.quaternion is not None:
+            moved = robot.moved_by.to(t.device)  # (L, n)
+            rigid = (moved == moved[problem.pose_goal.check(robot)]).all(-1)  # (L,) fixed to the target link
+            fixed.append((T - 1, T - 2, rigid[part.link] & (part.other >= 0)))
+        end_times = tuple(wp for wp, _, _ in fixed)
         end_index = torch.full_like(t, -1)
-        if not any(bool((t == seg).any()) for _, seg in fixed):
+        if not any(bool(((t == seg) & rows).any()) for _, seg, rows in fixed):
             return None, end_index, end_times
-        # one query for both end poses: waypoint index 0 = start, 1 = goal
+        # one query for both end poses: waypoint index 0 = start, 1 = the last waypoint
         ends = self.model.rows(traj[:, list(end_times)], problem.world, float(margin.max()) + 1e-9,
                                continuous=False, self_collision=self.self_collision)
         if len(ends) == 0:
@@ -147,10 +170,10 @@ class Collision(Term):
         K = int(problem.world.num_slots)
         table = torch.full((len(fixed), B, L, L + K), -1, dtype=torch.long, device=t.device)
         table[ends.time, ends.batch, ends.link, ends.other + L] = torch.arange(len(ends), device=t.device)
-        for i, (_, seg) in enumerate(fixed):
+        for i, (_, seg, rows) in enumerate(fixed):
             j = table[i, part.batch, part.link, part.other + L]  # (R,)
             cap = ends.sd.to(margin)[j.clamp_min(0)]
-            end_index = torch.where((t == seg) & (j >= 0) & (cap < margin), j, end_index)
+            end_index = torch.where((t == seg) & rows & (j >= 0) & (cap < margin), j, end_index)
         return ends, end_index, end_times
 
     def linearize(self, traj: Tensor, problem: Problem) -> "CollisionTermRows":
