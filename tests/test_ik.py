@@ -113,6 +113,8 @@ IK_BAD = [
     (dict(seed_q=torch.zeros(1, 7)), TypeError, r"seed_q has dtype torch.float32"),
     (dict(world="box"), TypeError, r"world: expected a torchtraj World"),
     (dict(generator=[torch.Generator(), torch.Generator()]), ValueError, r"generator: expected a torch.Generator or a list of B = 1"),
+    (dict(near=1.5), ValueError, r"near: expected a number in \[0, 1\]"),
+    (dict(spread=0.0), ValueError, r"spread: expected a finite number > 0"),
 ]
 
 
@@ -194,21 +196,52 @@ def test_goal_candidates_are_distinct_valid_and_ranked():
     model = torchtraj.collision.make_collision_model(r, "spheres")
     c = goal_candidates(r, target, start, world, num=4, model=model, generator=torch.Generator().manual_seed(0))
     k = int(c.count[0])
-    assert c.q.shape == (1, 4, 7) and k >= 2  # measured: 4
+    assert c.q.shape == (1, 4, 7) and k >= 3  # measured: 4
     got = c.q[0, :k]
     assert validate_states(r, world.expand(k), got).all()
     pos, rot = target.errors(r, got)
     assert float(pos.max()) <= 5e-3 and float(rot.max()) <= 0.05
     d = torch.cdist(got, got) + 10 * torch.eye(k, dtype=torch.float64)
     assert float(d.min()) > 0.5  # at least `distinct` apart
-    # ranked by the penetration of their straight lines from the start, least first
+    # the nearest to the start first, then the least penetrating straight line of the others,
+    # then the rest by distance
     lines = Problem(r, start.expand(k, 7), got, None, world.expand(k), 12).straight_line()
     score = penetration(model, world.expand(k), lines, 0.01)
     torch.testing.assert_close(score, c.score[0, :k])
-    assert bool((score[1:] >= score[:-1]).all())
+    dist = (got - start).norm(dim=-1)
+    assert int(dist.argmin()) == 0
+    assert float(score[1]) <= float(score[2:].min())
+    assert bool((dist[3:] >= dist[2:-1]).all())
 
 
-def test_pose_goal_starts_aim_at_different_ik_solutions():
+def test_near_restarts_find_solutions_nearer_the_start():
+    """On the redundant Fetch (8 joints), LM from uniform restarts lands far along the self-motion
+    manifold or on other branches; restarts drawn around the start (``near``) find solutions a
+    shorter motion away (fails without them: near = 0 gives the uniform draws only)."""
+    r = torchtraj.robots.fetch(load_geometry=False).to(torch.float64)
+    g = torch.Generator().manual_seed(3)
+    goal = r.random_configurations(6, generator=g)
+    start = r.clamp_to_limits(goal + 1.0 * torch.randn(6, r.n, generator=g, dtype=torch.float64))
+    T = r.link_poses(goal)[:, r.link_index("gripper_link")]
+    target = PoseTarget("gripper_link", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    nearest = {}
+    for near in (0.0, 0.5):
+        ik = solve_ik(r, target, num_solutions=4, restarts=16, seed_q=start, near=near,
+                      generator=torch.Generator().manual_seed(0))
+        assert ik.success.all()
+        d = torch.where(ik.valid, (ik.q - start[:, None]).norm(dim=-1), torch.full_like(ik.valid, math.inf, dtype=start.dtype))
+        nearest[near] = d.min(dim=1).values  # (6,)
+    assert float(nearest[0.5].mean()) < 0.9 * float(nearest[0.0].mean()), nearest  # measured: 2.23 against 2.67 rad
+    assert bool((nearest[0.5] <= nearest[0.0] + 1e-9).all()), nearest
+
+
+def test_pose_goal_seeds_cycle_over_the_two_promising_candidates():
+    """Seeds 0 and 1 of a pose goal: straight lines to its first two IK candidates (the nearest and
+    the least penetrating); seed j >= 2 is the joint-goal seed j // 2 (via points, the roadmap) to
+    candidate j mod 2, so far candidates get no starts."""
+    from torchtraj.optim.ik import SEED_CANDIDATES
+
+    assert SEED_CANDIDATES == 2
     r = torchtraj.robots.panda().to(torch.float64)
     q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]] * 2, dtype=torch.float64)
     T = r.link_poses(q)[:, r.link_index("panda_hand")]
@@ -217,21 +250,38 @@ def test_pose_goal_starts_aim_at_different_ik_solutions():
     planner = torchtraj.Planner(r, n_steps=8)
     world = World.empty(2, dtype=torch.float64)
     problem = Problem(r, start, None, target, world, 8)
-    paths = planner._ik_seed_problem(r, problem, target, 3, planner.collision)
-    bs, js = [0, 0, 0, 1, 1, 1, 0, 0], [0, 1, 2, 0, 1, 2, 3, 4]
+    paths = planner._ik_seed_problem(r, problem, target, 8, planner.collision)
+    bs, js = [0, 0, 1, 1, 0, 0, 0, 0], [0, 1, 0, 1, 2, 3, 4, 5]
     out = paths(bs, js)
     assert out.shape == (8, 8, 7)
     torch.testing.assert_close(out[:, 0], start[bs])
     ends = out[:, -1]
     assert target.select(torch.tensor(bs)).reached(r, ends).all()  # every seed ends at an IK solution
-    for b in range(2):  # seeds 0, 1, 2 of a problem: straight lines to three distinct IK solutions
-        g = ends[3 * b: 3 * b + 3]
-        assert float((torch.cdist(g, g) + 10 * torch.eye(3, dtype=torch.float64)).min()) > 0.5
-        mid = out[3 * b: 3 * b + 3, 4]
-        torch.testing.assert_close(mid, start[b] + 4 / 7 * (g - start[b]))
-    # seeds 3 and 4 go back to candidates 0 and 1, through a via point (not the straight line)
-    torch.testing.assert_close(ends[6:], ends[:2])
-    assert float((out[6:, 4] - out[:2, 4]).norm(dim=-1).min()) > 1e-3
+    for b in range(2):  # seeds 0, 1 of a problem: straight lines to two distinct IK solutions
+        g = ends[2 * b: 2 * b + 2]
+        assert float((g[0] - g[1]).norm()) > 0.5
+        torch.testing.assert_close(out[2 * b: 2 * b + 2, 4], start[b] + 4 / 7 * (g - start[b]))
+    # seeds 2..5 of problem 0 go back to candidates 0, 1, 0, 1, off the straight line
+    torch.testing.assert_close(ends[4:], ends[[0, 1, 0, 1]])
+    line = start[0] + 4 / 7 * (ends[4:] - start[0])
+    assert float((out[4:, 4] - line).norm(dim=-1).min()) > 1e-3
+
+
+def test_pose_goal_seeds_do_not_depend_on_batch_mates():
+    """A problem's IK candidates (and so its seeds) are the same alone and beside another problem
+    (one generator per problem; a shared one made them depend on the batch)."""
+    r = torchtraj.robots.panda().to(torch.float64)
+    q = torch.tensor([[0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8], [0.5, 0.2, -0.3, -1.5, 0.2, 1.6, 0.0]], dtype=torch.float64)
+    T = r.link_poses(q)[:, r.link_index("panda_hand")]
+    target = PoseTarget("panda_hand", T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+    start = torch.zeros(2, 7, dtype=torch.float64)
+    planner = torchtraj.Planner(r, n_steps=8)
+    both = planner._ik_seed_problem(r, Problem(r, start, None, target, World.empty(2, dtype=torch.float64), 8),
+                                    target, 8, planner.collision)
+    one = target.select(torch.tensor([1]))
+    alone = planner._ik_seed_problem(r, Problem(r, start[1:], None, one, World.empty(1, dtype=torch.float64), 8),
+                                     one, 8, planner.collision)
+    torch.testing.assert_close(both([1, 1], [0, 1]), alone([0, 0], [0, 1]))
 
 
 def test_pose_goal_beside_an_obstacle_is_reached():

@@ -24,7 +24,7 @@ from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import ValidationResult, validate, validate_states
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
-from torchtraj.optim.ik import goal_candidates
+from torchtraj.optim.ik import SEED_CANDIDATES, goal_candidates
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
@@ -493,31 +493,35 @@ class Planner(nn.Module):
         number j of problem b, for lists of (b, j).
 
         Problem b's stand-in goals are its IK candidates (`torchtraj.optim.ik.goal_candidates`:
-        up to S distinct collision-free solutions, those whose straight line from the start runs
-        least through the scene first; c_b of them, or the best attempt when none is valid).
-        Seed j runs to candidate j mod c_b: the straight line while j < c_b (each candidate's
-        first try), else via-point seed j to it. So the racing starts and the refills of a problem
-        go through its IK solutions in turn, as the seeds of a joint goal go through via points.
+        up to S distinct collision-free solutions, the nearest to the start first, then the one
+        whose straight line runs least through the scene; c_b of them, or the best attempt when
+        none is valid). The seeds cycle over the first m_b = min(c_b, SEED_CANDIDATES) of them:
+        seed j is the joint-goal seed number j // m_b (`_seed_paths`: the straight line for 0,
+        the roadmap's path for `ROADMAP_SEED`, else via points) to candidate j mod m_b. So the
+        racing starts and the refills of a problem try both promising goals first and then give
+        each the seeds a joint goal gets, rather than spreading the starts over far IK branches
+        (on the redundant Fetch those use up the starts that refining a near one needs).
         Only the seeds use these goals: the SCO's problem keeps the pose goal (its last waypoint
         free under the `PoseGoal` term), and the validator and pose tolerance decide success.
         """
         model = coll.model if coll is not None and problem.world is not None else None
         with torch.no_grad():
+            # one generator per problem: a problem's candidates never depend on its batch-mates
             cand = goal_candidates(robot, pose, problem.start, problem.world, num=S, model=model,
                                    d_safe=coll.d_safe if coll is not None else 0.0, n_steps=self.n_steps,
-                                   generator=torch.Generator().manual_seed(self.seed))
-        c = cand.count.clamp(min=1).tolist()  # (B,)
+                                   generator=[torch.Generator().manual_seed(self.seed) for _ in range(problem.batch_size)])
+        m = cand.count.clamp(min=1, max=SEED_CANDIDATES).tolist()  # (B,)
         dev = problem.start.device
 
         def paths(bs: list, js: list) -> Tensor:  # (P, T, n): seed js[i] of problem bs[i]
             rows = problem.select(torch.tensor(bs, device=dev))
-            goals = cand.q[torch.tensor(bs, device=dev), torch.tensor([j % c[b] for b, j in zip(bs, js)], device=dev)]
+            goals = cand.q[torch.tensor(bs, device=dev), torch.tensor([j % m[b] for b, j in zip(bs, js)], device=dev)]
             rows = Problem(robot, rows.start, goals.to(rows.start), None, rows.world, self.n_steps)
             out = rows.straight_line()  # (P, T, n)
-            via = [i for i, (b, j) in enumerate(zip(bs, js)) if j >= c[b]]
+            via = [i for i, (b, j) in enumerate(zip(bs, js)) if j >= m[b]]
             if via:
                 idx = torch.tensor(via, device=dev)
-                out[idx] = self._seed_paths(rows.select(idx), [js[i] for i in via], coll)
+                out[idx] = self._seed_paths(rows.select(idx), [js[i] // m[bs[i]] for i in via], coll)
             return out
 
         return paths

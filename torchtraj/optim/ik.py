@@ -39,7 +39,11 @@ from torchtraj.collision.world import World
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.seeds import penetration
 
-__all__ = ["IKResult", "solve_ik", "GoalCandidates", "goal_candidates", "nearest_turn"]
+__all__ = ["IKResult", "solve_ik", "GoalCandidates", "goal_candidates", "nearest_turn", "SEED_CANDIDATES"]
+
+# the candidates of `goal_candidates` that a planner's seeds go to (the nearest and the least
+# penetrating): each gets the seeds a joint goal would (straight line, via points, roadmap)
+SEED_CANDIDATES = 2
 
 
 @dataclass
@@ -132,7 +136,8 @@ def _lm(robot, li, q, pos, Rg, rot_weight, damping, max_iters, R, num_solutions)
 
 def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 16, seed_q: Tensor | None = None,
              world: World | None = None, generator: torch.Generator | None = None, max_iters: int = 200,
-             damping: float = 1e-3, rot_weight: float = 0.5, distinct: float = 1e-2, rounds: int = 3) -> IKResult:
+             damping: float = 1e-3, rot_weight: float = 0.5, distinct: float = 1e-2, rounds: int = 3,
+             near: float = 0.0, spread: float = 0.5) -> IKResult:
     """Several IK solutions per target, by LM from seeded random restarts (see the module doc).
 
     Args:
@@ -152,6 +157,13 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
         distinct: joint-space distance below which two solutions count as one.
         rounds: targets left without a valid solution (e.g. every converged seed in collision) get
             up to ``rounds - 1`` more rounds of ``restarts`` fresh random seeds.
+        near: share of the random restarts drawn around ``seed_q`` (normal, ``spread`` rad per
+            joint, clamped to the limits) instead of uniformly within the limits (0: all uniform;
+            needs ``seed_q``). LM from a nearby seed tends to the solutions of the seed's own IK
+            branch and near it on the self-motion manifold of a redundant arm, which uniform seeds
+            reach rarely (on the 8-joint Fetch the uniform restarts' solutions were 2.8-6.9 rad
+            from the start where a valid one 1.7 rad away existed).
+        spread: the standard deviation (rad, or m for prismatic joints) of the near restarts.
 
     Returns:
         an `IKResult`.
@@ -165,7 +177,9 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
                         ("rounds", rounds, 1)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ValueError(f"{name}: expected an int >= {lo}, received {v!r}")
-    for name, v in (("damping", damping), ("rot_weight", rot_weight), ("distinct", distinct)):
+    if isinstance(near, bool) or not isinstance(near, (int, float)) or not 0 <= near <= 1:
+        raise ValueError(f"near: expected a number in [0, 1], received {near!r}")
+    for name, v in (("damping", damping), ("rot_weight", rot_weight), ("distinct", distinct), ("spread", spread)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{name}: expected a finite number > 0, received {v!r}")
     li = target.check(robot)
@@ -196,6 +210,11 @@ def solve_ik(robot, target: PoseTarget, num_solutions: int = 4, restarts: int = 
             q0 = torch.stack([robot.random_configurations(R, generator=g) for g in generator]).to(dev)
         else:
             q0 = robot.random_configurations(B * R, generator=generator).to(dev).reshape(B, R, n)
+        k_near = int(round(near * (R - 1))) if seed_q is not None else 0
+        if k_near:  # restarts 1..k_near around the seed configuration (drawn per target likewise)
+            gens = generator if isinstance(generator, (list, tuple)) else [generator]
+            z = torch.stack([torch.randn(len(q0) // len(gens), k_near, n, generator=g, dtype=dt) for g in gens])
+            q0[:, 1: 1 + k_near] = robot.clamp_to_limits(seed_q.detach()[:, None] + spread * z.reshape(B, k_near, n).to(dev))
         if rnd == 0 and seed_q is not None:
             q0[:, 0] = seed_q.detach()
         sel = todo.repeat_interleave(R)  # (M,) target of each seed of this round
@@ -287,26 +306,34 @@ class GoalCandidates:
 
 def goal_candidates(robot, target: PoseTarget, start: Tensor, world: World | None = None, num: int = 4,
                     model=None, d_safe: float = 0.01, n_steps: int = 12, restarts: int = 32, distinct: float = 0.5,
-                    generator: torch.Generator | None = None) -> GoalCandidates:
+                    generator: torch.Generator | None = None, near: float = 0.5) -> GoalCandidates:
     """Several distinct collision-free IK solutions per target, ranked as goals of seed trajectories.
 
     A redundant arm reaches a pose on a continuum of configurations (for 7 joints and a full pose,
     a one-dimensional self-motion manifold per IK branch), and in clutter the configuration nearest
     to the start is often behind an obstacle as seen from the start. So: ``num`` solutions at
     least ``distinct`` rad apart in joint space (different branches, or far along one), from
-    ``restarts`` LM seeds per target (`solve_ik`, the start first), each scored by how deep the
-    straight line start -> solution runs through the scene under the sphere ``model``
-    (`torchtraj.optim.seeds.penetration`, the same score that ranks via-point seeds: a seed that
-    collides less needs fewer QPs to become feasible); ties by joint distance to the start.
+    ``restarts`` LM seeds per target (`solve_ik`, the start first, a share ``near`` of the others
+    around the start: solutions a short motion away), ranked by two measures of a seed's promise:
+
+    1. the nearest to the start in joint space: the shortest motion (what the smoothness cost
+       measures), and the goal a planner given the start would look for first;
+    2. the one whose straight line start -> solution runs least deep through the scene under the
+       sphere ``model`` (`torchtraj.optim.seeds.penetration`, the score that ranks via-point
+       seeds: a seed that collides less needs fewer QPs to become feasible), among the others;
+    3. the rest by distance to the start.
+
+    The first two are the candidates a planner should spend most starts on (`Planner` cycles
+    its seeds over them); far candidates (other IK branches, 3-7 rad away on the Fetch) come after.
 
     Args:
         robot, target, start ``(B, n)``, world: as `solve_ik` (start is its ``seed_q``).
         num: S candidates kept per target.   model, d_safe: the `CollisionModel` (or None) and
         margin of the score.   n_steps: waypoints of the scored straight line.
-        restarts, distinct, generator: passed to `solve_ik`.
+        restarts, distinct, generator, near: passed to `solve_ik`.
     """
     ik = solve_ik(robot, target, num_solutions=num, restarts=restarts, seed_q=start, world=world,
-                  generator=generator, distinct=distinct)
+                  generator=generator, distinct=distinct, near=near)
     B, S, n = ik.q.shape
     ik.q = nearest_turn(robot, ik.q, start[:, None])  # same poses (and validity), shorter lines
     dist = (ik.q - start[:, None]).norm(dim=-1)  # (B, S)
@@ -317,9 +344,17 @@ def goal_candidates(robot, target: PoseTarget, start: Tensor, world: World | Non
         rep = torch.arange(B, device=start.device).repeat_interleave(S)  # (B*S,)
         lines = Problem(robot, start[rep], ik.q.reshape(B * S, n), None, w[rep], n_steps).straight_line()
         score = penetration(model, w[rep], lines, d_safe).reshape(B, S)  # (B, S)
-    # valid candidates by score, then distance; the invalid fill (repeats of the best attempt) last
-    key = torch.where(ik.valid, score + 1e-6 * dist, torch.full_like(score, math.inf))
-    order = key.argsort(dim=1, stable=True)  # (B, S)
+    # valid candidates: the nearest, then the least penetrating of the others, then by distance;
+    # the invalid fill (repeats of the best attempt) last
+    inf = torch.full_like(dist, math.inf)
+    key = torch.where(ik.valid, dist, inf)  # (B, S)
+    first = key.argmin(dim=1)  # (B,)
+    rest = torch.where(ik.valid, score + 1e-6 * dist, inf).scatter(1, first[:, None], math.inf)
+    second = rest.argmin(dim=1)  # (B,)
+    rank = key.clone()
+    rank.scatter_(1, second[:, None], -1.0)
+    rank.scatter_(1, first[:, None], -2.0)
+    order = rank.argsort(dim=1, stable=True)  # (B, S)
     q = torch.gather(ik.q, 1, order[..., None].expand(B, S, n))
     sc = torch.gather(score, 1, order)
     c = ik.count.clamp(min=1)
