@@ -148,6 +148,15 @@ def _planner_kwargs(args) -> dict:
     for name in ("n_steps", "n_starts", "max_starts"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
+    if getattr(args, "sco", None):
+        import dataclasses
+
+        over = {}
+        for item in args.sco:
+            key, _, value = item.partition("=")
+            cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after") else float
+            over[key] = None if value == "None" else cast(value)
+        kw["settings"] = dataclasses.replace(torchtraj.SCOSettings(), **over)
     return kw
 
 
@@ -184,6 +193,7 @@ def run_torchtraj(robot, problems, args, solo: bool, planner=None, comp=None) ->
                 "path_length": _path_length(res.traj[i].numpy()),
                 "breakdown_s": {k: v / len(group) for k, v in res.timings.items()},
                 "components_s": {k: v / len(group) for k, v in parts.items()},
+                "work": {k: int(v[i]) for k, v in (res.sco.work or {}).items()},
             })
     return out
 
@@ -251,6 +261,30 @@ def _components_table(rows: list) -> dict:
     return {k: float(np.mean(v)) for k, v in comps.items()}
 
 
+def _work_table(rows: list) -> dict:
+    """Mean per problem of each work count (`SCOResult.work`: QPs, convexifications, exact checks
+    of the search to the first valid point, of the polish after it, and of the failed attempts),
+    over all valid problems and over the problems that ended valid / not valid."""
+    out = {}
+    for name, sel in (("all", lambda r: True), ("solved", lambda r: r["success"]), ("unsolved", lambda r: not r["success"])):
+        group = [r for r in rows if r["valid_problem"] and r.get("work") and sel(r)]
+        if group:
+            out[name] = {"problems": len(group), **{k: float(np.mean([r["work"][k] for r in group])) for k in group[0]["work"]}}
+    return out
+
+
+def _work_lines(planners: dict) -> list:
+    lines = ["", "| planner | problems | QPs search / polish / failed | convexifications search / polish / failed "
+                 "| exact checks search / polish / failed |", "|---|---|---|---|---|"]
+    for name, rows in planners.items():
+        if isinstance(rows, dict):
+            continue
+        for which, w in _work_table(rows).items():
+            cell = lambda k: " / ".join(f"{w[f'{k}_{p}']:.1f}" for p in ("search", "polish", "failed"))  # noqa: E731
+            lines.append(f"| {name} ({which}) | {w['problems']} | {cell('qps')} | {cell('lins')} | {cell('checks')} |")
+    return lines
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-family", type=int, default=50)
@@ -264,6 +298,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--n-starts", type=int, default=None, help="override Planner's default n_starts")
     ap.add_argument("--max-starts", type=int, default=None, help="override Planner's default max_starts")
     ap.add_argument("--collision", default="spheres", choices=["spheres", "fcl"])
+    ap.add_argument("--sco", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override SCOSettings fields of the planner (e.g. polish_iters=5 check_violation=0.01)")
     ap.add_argument("--solo-per-family", type=int, default=3, help="problems per family also planned alone (B = 1)")
     ap.add_argument("--baselines", nargs="*", default=[], choices=["ompl", "tesseract"])
     ap.add_argument("--reference", action="store_true",
@@ -341,6 +377,8 @@ def main(argv=None) -> dict:
             if fam:
                 table[planner_name][f] = _summary(fam)
     results["summary"] = table
+    results["work_per_problem"] = {name: _work_table(rows) for name, rows in results["planners"].items()
+                                   if not isinstance(rows, dict)}
     lines = ["| planner | family | problems | invalid | success (valid) | refuted | median s | p95 s | median path (rad) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for planner_name, fams in table.items():
@@ -354,6 +392,7 @@ def main(argv=None) -> dict:
         if k in comps:
             lines.append(f"| {k} | {comps[k]:.1f} |")
     lines.append(f"| total | {sum(comps.values()):.1f} |")
+    lines += _work_lines(results["planners"])
     rm = results["roadmap"]
     lines.append(f"\nroadmap seed (seed {rm['seed_index']}): {rm['found']} paths found for {rm['problems']} problems that "
                  f"reached it, {rm['successes_from_it']} successes from it, {1000 * rm['inclusive_s_per_problem']:.1f} ms "

@@ -229,3 +229,28 @@ def test_state_dict_holds_the_robot_once_and_loads_into_both_references():
     other.to(torch.float64)
     assert torch.allclose(other.robot.upper, sd["robot.upper"].double(), atol=1e-6)
     assert other.collision.model.robot is other.robot
+
+
+def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminishing_returns(monkeypatch):
+    """Planner(robot) racing defaults: check_violation = d_safe (the sphere cover is conservative,
+    the exact validator decides) and polish_tol = POLISH_TOL; settings the user gives are kept, and
+    a converging call gets neither."""
+    import torchtraj.planner as plan_mod
+
+    seen = []
+
+    class Recording(plan_mod.SCOSolver):
+        def __init__(self, settings=None):
+            seen.append(settings)
+            super().__init__(settings)
+
+    monkeypatch.setattr(plan_mod, "SCOSolver", Recording)
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    res = Planner(robot, d_safe=0.015)(start, goal, world)
+    assert res.success[0] and seen[-1].check_violation == 0.015 and seen[-1].polish_tol == plan_mod.POLISH_TOL
+    assert seen[-1].polish_iters == plan_mod.POLISH_ITERS
+    Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3))(start, goal, world)
+    assert seen[-1].check_violation == 0.0 and seen[-1].polish_iters == 3 and seen[-1].polish_tol == 0.0
+    Planner(robot, search="converge", backward="none")(start, goal, world)
+    assert seen[-1].check_violation is None and seen[-1].polish_tol == 0.0

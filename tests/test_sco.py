@@ -209,3 +209,79 @@ def test_a_stopped_start_is_checked_once_with_check_stopped():
                                                          check_stopped=True)
     assert res2.status[0] == Status.FEASIBLE and res2.valid[0] and len(always.calls) == 1
     assert res2.traj.equal(res.traj)  # the same abandoned point, now accepted
+
+
+def _stalled(robot, floor):
+    """An equality whose violation falls to ``floor`` and no further: joint 0 of waypoint 1 squared
+    plus floor equals 0 (the model of a conservative cover that never calls a point free)."""
+    return UserTerm(lambda traj, problem: traj[:, 1, :1] ** 2 + floor, kind="eq")
+
+
+def test_check_violation_checks_points_the_model_calls_nearly_feasible():
+    """check_violation: a start whose model violation stalls within it is checked (and kept by an
+    accepting check) long before it would be abandoned; with the default (None) it is never
+    checked. A refused point is re-checked only after its violation halved."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _stalled(robot, 0.004)]
+    init = _detour(problem)
+    never = _Recorder(lambda call, i: True)
+    old = SCOSolver(SCOSettings(abandon_after=5, polish_iters=0)).solve(problem, terms, init, check=never)
+    assert len(never.calls) == 0 and not old.valid[0] and old.status[0] == Status.ABANDONED
+    rec = _Recorder(lambda call, i: True)
+    res = SCOSolver(SCOSettings(abandon_after=5, polish_iters=0, check_violation=0.01)).solve(problem, terms, init,
+                                                                                              check=rec)
+    assert res.valid[0] and res.status[0] == Status.FEASIBLE and len(rec.calls) == 1
+    assert res.qp_solves[0] < old.qp_solves[0]
+    assert int(res.work["qps_search"][0]) == int(res.qp_solves[0]) and int(res.work["checks_search"][0]) == 1
+    # a check that refuses: re-checked only at points with at most half the last refused violation
+    terms2 = [JointVelocity(1.0, n=robot.n), _stalled(robot, 1e-3)]
+    init2 = problem.straight_line().clone()
+    init2[:, 1, 0] += 0.3  # violation 0.3² + 1e-3 at the start, down to 1e-3
+    refuse = _Recorder(lambda call, i: False)
+    res3 = SCOSolver(SCOSettings(abandon_after=5, check_violation=0.5)).solve(problem, terms2, init2, check=refuse)
+    viol = [float(traj[0, 1, 0] ** 2 + 1e-3) for _, traj in refuse.calls]
+    assert len(viol) >= 2 and all(b <= 0.5 * a + 1e-12 for a, b in zip(viol, viol[1:]))
+    assert len(viol) < int(res3.iterations[0]) + 1  # not every accepted point
+    with pytest.raises(ValueError, match="check_violation"):
+        SCOSettings(check_violation=-1.0)
+
+
+def test_polish_tol_stops_the_polish_at_diminishing_returns():
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n)]
+    init = _detour(problem)
+    full = SCOSolver(SCOSettings(polish_iters=50)).solve(problem, terms, init, check=_Recorder(lambda c, i: True))
+    gains = [(a - b) / a for a, b in zip(full.history[0], full.history[0][1:])]
+    assert full.status[0] == Status.CONVERGED and len(gains) >= 2 and gains[0] < 0.6 < max(gains)
+    # the first polish step gains less than 60%: the polish stops after it
+    tol = SCOSolver(SCOSettings(polish_iters=50, polish_tol=0.6)).solve(problem, terms, init,
+                                                                        check=_Recorder(lambda c, i: True))
+    assert tol.status[0] == Status.FEASIBLE and tol.valid[0] and int(tol.iterations[0]) == 1
+    assert tol.history[0] == pytest.approx(full.history[0][:2])
+    with pytest.raises(ValueError, match="polish_tol"):
+        SCOSettings(polish_tol=-0.1)
+
+
+def test_work_counts_add_up():
+    """SCOResult.work splits every QP, convexification and check of a problem's starts into the
+    search to its first valid point, the polish after it, and the attempts that failed."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=2)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    given = []
+
+    def refill(rows):
+        given.append(list(rows))
+        return {r: problem.straight_line()[r] for r in rows} if len(given) == 1 else {}
+
+    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(),
+                                                        check=_Recorder(lambda c, i: False), refill=refill)
+    w = res.work
+    assert w["qps_failed"].equal(res.qp_solves_all) and (w["qps_search"] == 0).all() and (w["qps_polish"] == 0).all()
+    assert (w["lins_failed"] >= res.qp_solves_all).all()  # one per initial point and per candidate step
+    ok = SCOSolver(SCOSettings(polish_iters=3)).solve(problem, [JointVelocity(1.0, n=robot.n)], _detour(problem),
+                                                      check=_Recorder(lambda c, i: True))
+    assert (ok.work["qps_search"] + ok.work["qps_polish"]).equal(ok.qp_solves_all)
+    assert ok.work["steps_polish"].equal(ok.iterations) and (ok.work["checks_search"] == 1).all()

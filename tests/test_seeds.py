@@ -240,3 +240,30 @@ def test_roadmap_grows_trees_only_where_the_plain_roadmap_finds_no_path():
     plain = roadmap_paths(problem, model, seed=0, settings=RoadmapSettings(tree_rounds=0))
     r = roadmap_paths(problem, model, seed=0)
     assert plain.found[0] and r.traj.equal(plain.traj) and r.checks.equal(plain.checks)
+
+
+def test_the_roadmap_retry_seed_is_a_second_roadmap_with_a_larger_budget():
+    """Seed ROADMAP_RETRY[0] of a problem is a roadmap path drawn with its own salt and the larger
+    budget ROADMAP_RETRY[1] (not a via-point seed); with ROADMAP_SEED < 0 there is no roadmap at all."""
+    import torchtraj.planner as plan_mod
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+    from torchtraj.planner import ROADMAP_RETRY
+
+    robot = make_robot("panda")
+    start, goal, world = _wall_problem(robot)
+    j, budget = ROADMAP_RETRY
+    assert j > plan_mod.ROADMAP_SEED >= 0 and budget["samples"] > RoadmapSettings().samples
+    planner = Planner(robot, n_steps=12, backward="none")
+    problem = Problem(robot, start, goal, None, world, 12)
+    seed = planner._seed_paths(problem, [j], planner.collision)
+    r = roadmap_paths(problem, planner.collision.model, seed=planner.seed, salt=j,
+                      settings=RoadmapSettings(d_self=planner.collision.d_self, **budget))
+    assert r.found[0] and seed.equal(r.traj)
+    via = planner._seed_paths(problem, [j - 1], planner.collision)  # a via-point seed
+    assert not via.equal(seed)
+    keep, plan_mod.ROADMAP_SEED = plan_mod.ROADMAP_SEED, -1
+    try:
+        off = planner._seed_paths(problem, [j], planner.collision)
+    finally:
+        plan_mod.ROADMAP_SEED = keep
+    assert not off.equal(seed)

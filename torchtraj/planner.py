@@ -38,6 +38,12 @@ BACKWARD_MODES = ("adjoint", "unroll", "none")
 # (SCOSettings.polish_iters None); measured on 35 MBM dev problems: median path
 # 4.92 rad with 0, 4.80 with 3, 4.75 with 10, for 0.7x / 0.8x / 1x the term evaluations
 POLISH_ITERS = 10
+# ... and stops before that budget after an accepted step that lowered its merit by less than this
+# fraction (SCOSettings.polish_tol; diminishing returns: the cost is the smoothness once the point is
+# valid). Measured on the first half of MBM (numbers 1..49), 25 problems per family: polish QPs per
+# problem 11.9 -> 6.1 (box), 11.3 -> 6.6 (table_under_pick), 10.2 -> 5.5 (cage), median path length
+# 3.98 -> 4.00, 6.14 -> 6.14, 5.65 -> 5.64 rad
+POLISH_TOL = 0.01
 # (n_starts, max_starts) of a call that is not differentiated ("race"). A differentiated call
 # ("converge") defaults to one start (the straight line or the given init) polished to
 # convergence, so that its solution is a continuous function of the inputs, which is what the
@@ -50,6 +56,15 @@ SEARCH_MODES = ("auto", "race", "converge")
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
+# (seed index, RoadmapSettings fields) of a second roadmap attempt, for the problems still unsolved
+# at that seed (index < 0: none; it also needs ROADMAP_SEED >= 0): fresh samples (its own salt) and
+# a larger budget. The roadmap is probabilistically complete: a problem it found no path for at
+# one budget may have one at a larger one, and only the problems that reach the seed pay for it.
+# Measured on the 5 problems of the first half of the MBM dev set (numbers 1..49) that every seed
+# failed (all 8 starts abandoned in the sphere model's penetration of a thin wall or leg; every
+# plain roadmap attempt found no path): with another salt, the default budget found paths for 2 of
+# 5, 1024 samples and 64 tree rounds for 3 of 5, and the SCO made each found path valid.
+ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -247,16 +262,20 @@ class Planner(nn.Module):
         terms: extra `Term`s (user costs and constraints).
         settings: `SCOSettings` (TrajOpt's defaults, with the first-feasible stop, polishing
             and abandonment of `torchtraj.optim.sco`). With ``polish_iters=None`` (default) a
-            valid start polishes `POLISH_ITERS` steps with ``backward="none"``, and to
-            convergence otherwise (the adjoint is exact at a KKT point only).
+            valid start of a racing call polishes at most `POLISH_ITERS` steps, stopping earlier
+            at a step that gains less than `POLISH_TOL` of its merit, and to convergence otherwise
+            (the adjoint is exact at a KKT point only). With ``check_violation=None`` (default) a
+            racing call checks points whose sphere-model violation is within ``d_safe``
+            (`SCOSolver._candidate`).
         collision_coeff: coefficient of the collision penalty (times mu).
         search: how a call searches, "auto" (default), "race" or "converge".
             "race": several starts per problem race (the first whose point passes the exact
             validator stops the others), a start that stops without a point the sphere model
             calls feasible still has its last point checked once by the exact validator
             (`SCOSolver.solve`'s check_stopped: the model is conservative), a stopped start is
-            replaced by the next seed, and the
-            winner polishes its smoothness `POLISH_ITERS` accepted steps (with
+            replaced by the next seed, a point the model calls nearly feasible (violation within
+            ``d_safe``) is checked too, and the winner polishes its smoothness up to `POLISH_ITERS`
+            accepted steps, until a step gains less than `POLISH_TOL` (with
             ``SCOSettings.polish_iters=None``): the fastest and most successful way to plan.
             "converge": one start (by default) polished to a KKT point, which the adjoint needs.
             "auto": "converge" when the call builds a backward graph (``backward`` is not "none",
@@ -460,17 +479,21 @@ class Planner(nn.Module):
     def _seed_paths(self, problem: Problem, which: list, coll, timings: dict | None = None) -> Tensor:
         """(P, T, n): seed number ``which[i]`` of problem i, a function of the problem and j only:
         seed `ROADMAP_SEED` is the lazy-PRM path on the sphere model (`torchtraj.optim.roadmap`,
-        drawn with salt j) where one is found, every other one (and a roadmap seed without a path)
-        the via-point seed drawn with salt j."""
+        drawn with salt j) where one is found, and so is seed ``ROADMAP_RETRY[0]`` (with the larger
+        budget ``ROADMAP_RETRY[1]``); every other one (and a roadmap seed without a path) is the
+        via-point seed drawn with salt j."""
         model = coll.model if coll is not None and problem.world is not None else None
         d_safe = coll.d_safe if coll is not None else 0.0
         out = [None] * problem.batch_size
-        road = [i for i, w in enumerate(which) if w == ROADMAP_SEED]
-        if road and model is not None and problem.goal is not None:
+        attempts = [(ROADMAP_SEED, {})] + ([ROADMAP_RETRY] if ROADMAP_SEED >= 0 and ROADMAP_RETRY[0] >= 0 else [])
+        for j_road, budget in attempts:
+            road = [i for i, w in enumerate(which) if w == j_road]
+            if not road or j_road < 0 or model is None or problem.goal is None:
+                continue
             t0 = time.perf_counter()
             sel = torch.tensor(road, device=problem.start.device)
-            r = roadmap_paths(problem.select(sel), model, seed=self.seed, salt=ROADMAP_SEED,
-                              settings=RoadmapSettings(d_self=coll.d_self))
+            r = roadmap_paths(problem.select(sel), model, seed=self.seed, salt=j_road,
+                              settings=RoadmapSettings(d_self=coll.d_self, **budget))
             for k, i in enumerate(road):
                 if bool(r.found[k]):
                     out[i] = r.traj[k]
@@ -632,7 +655,18 @@ class Planner(nn.Module):
         settings = self.settings
         if settings.polish_iters is None and racing:
             # a call that is not differentiated: a valid start polishes a bounded number of steps
-            settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS)
+            settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS,
+                                           polish_tol=max(settings.polish_tol, POLISH_TOL))
+        if settings.check_violation is None and racing and coll is not None:
+            # the exact validator is the whole acceptance test of a racing call, and the sphere
+            # cover is conservative (its distances are at most the meshes'): a point whose model
+            # violation is within d_safe has sphere distances >= 0 to every obstacle, so it may well
+            # be exactly free although the model calls it infeasible; it is checked then (and again
+            # only after its violation halved, `SCOSolver._candidate`). Measured on the first half
+            # of MBM cage (25 problems): the search to the first valid point fell from 12.4 to 6.4
+            # QPs per problem (the model's violation stalls at 1e-3 to 1e-2 on exactly valid
+            # points, where the starts used to run on until abandoned), with the same successes
+            settings = dataclasses.replace(settings, check_violation=coll.d_safe)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the
@@ -686,6 +720,7 @@ class Planner(nn.Module):
         t_sco = time.perf_counter() - t0
         for key in ("terms", "qp_build", "qp", "check"):
             timings[key] += res.timings[key]
+        timings["sco_steps"] = res.timings["steps"]
         # keep, per problem, its best start: valid first, then converged, then lowest merit
         valid, status, merit = res.valid.cpu(), res.status.cpu(), res.merit.cpu()
         keys = [(not bool(valid[i]), int(status[i]) != int(Status.CONVERGED), float(merit[i])) for i in range(B * K)]
@@ -730,7 +765,8 @@ class Planner(nn.Module):
             merit=merit, violation=violation, mu=mu, trust=trust, valid=success.clone(), checks=take("checks"),
             history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
             init=take("init"), rows=rows, multipliers=multipliers,
-            timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")})
+            timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
+            work={k: v.reshape(B, K).sum(1) for k, v in res.work.items()})
         gradient, report, polished, kkt_res = None, None, None, None
         if not racing and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
                 and not (wants_grad and self.backward == "unroll"):

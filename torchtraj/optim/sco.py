@@ -105,6 +105,14 @@ class SCOSettings:
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
             constraint violation has not halved within its last `abandon_after` QPs; 0: never.
+        polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
+            lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
+        check_violation: a searching start's point is a candidate for `check` when the model's
+            largest constraint violation there is at most this (None: cnt_tolerance, a point the
+            model calls feasible); after a failed check, its next candidate must have at most
+            half the violation of the refused point (or be model-feasible). For a check that is
+            the whole acceptance test of a conservative model (the planner's exact validator
+            behind the sphere cover), see `Planner`.
         qp: the `QPSettings` of the QP layer.
     """
 
@@ -122,6 +130,8 @@ class SCOSettings:
     cnt_tolerance: float = 1e-4
     polish_iters: Optional[int] = None
     abandon_after: int = 10
+    check_violation: Optional[float] = None
+    polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -134,6 +144,10 @@ class SCOSettings:
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
+            raise ValueError(f"SCOSettings.polish_tol: expected a finite number >= 0, got {self.polish_tol}")
+        if self.check_violation is not None and not self.check_violation >= 0:
+            raise ValueError(f"SCOSettings.check_violation: expected None or >= 0, got {self.check_violation}")
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SCOSettings.{name}: expected > 0, got {getattr(self, name)}")
@@ -170,6 +184,11 @@ class SCOResult:
             convention of the Lagrangian `f + λᵀ c` (λ >= 0 for active `g <= 0`).
         timings: seconds: "terms" (term evaluation), "qp_build", "qp" (solves), "check",
             "total".
+        work: per problem, counts of what its initial trajectories cost, split by where it went
+            (`WORK_KEYS`: "<what>_<where>" with what in qps, lins (convexifications), checks and
+            where in "search" (the attempt that passed `check`, up to its first passing point),
+            "polish" (the same attempt after it), "failed" (attempts that never passed: abandoned,
+            cancelled, limits, refused)); `(B,)` long tensors.
     """
 
     traj: Tensor
@@ -190,6 +209,22 @@ class SCOResult:
     rows: list
     multipliers: list
     timings: dict
+    work: dict = field(default_factory=dict)
+
+
+WORK_KEYS = tuple(f"{w}_{p}" for w in ("qps", "lins", "checks", "steps") for p in ("search", "polish", "failed"))
+
+
+def _tally(work: dict, b: int, p: "_Start") -> None:
+    """Add start p's counts (one initial trajectory of row b) to `work` (lists per key)."""
+    total = (p.qp_solves, p.lins, p.checks, len(p.steps))
+    if p.kept is None:
+        parts = {"failed": total}
+    else:
+        parts = {"search": p.at_kept, "polish": tuple(t - k for t, k in zip(total, p.at_kept))}
+    for where, counts in parts.items():
+        for what, c in zip(("qps", "lins", "checks", "steps"), counts):
+            work[f"{what}_{where}"][b] += c
 
 
 @dataclass
@@ -212,6 +247,9 @@ class _Start:
     # the point that passed `check` (None while searching): (x (F, n), merit, len(steps), lin)
     kept: Optional[tuple] = None
     polish_left: int = 0
+    lins: int = 0  # convexifications (term evaluations at a point) of this start
+    refused: float = float("inf")  # model violation at its last point that failed `check`
+    at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
 
     @property
     def running(self) -> bool:
@@ -334,6 +372,7 @@ class SCOSolver:
     def _accept(self, p: _Start, lin: Convexification, merit: float) -> None:
         """Take the step: the new point's convexification, a larger trust box."""
         st = self.settings
+        gain = (p.merit - merit) / max(abs(p.merit), 1e-300)  # relative merit decrease of the step
         p.steps.append((float(p.s), float(p.mu)))
         p.lin, p.merit = lin, merit
         p.history.append(float(merit))
@@ -341,7 +380,7 @@ class SCOSolver:
         p.checked = False
         if p.kept is not None:
             p.polish_left -= 1
-            if p.polish_left <= 0:
+            if p.polish_left <= 0 or gain < st.polish_tol:
                 self._finish(p, Status.FEASIBLE)
                 return
         if len(p.steps) >= st.max_iter:
@@ -353,6 +392,21 @@ class SCOSolver:
         p.s *= st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
             self._inner_converged(p)
+
+    def _candidate(self, p: _Start) -> bool:
+        """Whether a searching start's current point goes to `check` (`SCOSettings.check_violation`).
+
+        A model-feasible point always does (TrajOpt's own test). With ``check_violation`` above
+        cnt_tolerance, a point the model still calls infeasible does too when its violation is
+        within check_violation, the first time, and then each time it has at most half the
+        violation of the last refused point: a check is worth several convexifications, so an
+        infeasible start is re-checked only after it has made progress."""
+        st = self.settings
+        v = p.lin.violation()
+        if v <= st.cnt_tolerance:
+            return True
+        limit = st.cnt_tolerance if st.check_violation is None else st.check_violation
+        return v <= limit and v <= 0.5 * p.refused
 
     def _hopeless(self, p: _Start) -> bool:
         """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs."""
@@ -458,8 +512,10 @@ class SCOSolver:
         t0 = time.perf_counter()
         lins, _ = self._linearize(problem, terms, X)
         timings["terms"] += time.perf_counter() - t0
+        work = {k: [0] * B for k in WORK_KEYS}
         for p, lin in zip(P, lins):
             p.lin, p.merit = lin, lin.merit(p.mu)
+            p.lins += 1
             p.history.append(float(p.merit))
             if p.running and st.max_iter == 0:
                 self._finish(p, Status.ITERATION_LIMIT)
@@ -475,7 +531,7 @@ class SCOSolver:
             for b, p in enumerate(P):
                 if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED):
                     continue
-                if p.kept is None and p.status != Status.CANCELLED and p.lin.violation() <= st.cnt_tolerance:
+                if p.kept is None and p.status != Status.CANCELLED and self._candidate(p):
                     cand.append(b)
                 elif p.kept is not None and not p.running:
                     cand.append(b)
@@ -499,6 +555,7 @@ class SCOSolver:
                 p.checked, p.checks = True, p.checks + 1
                 if p.kept is None and good:
                     p.kept = (X[b].clone(), p.merit, len(p.steps), p.lin)
+                    p.at_kept = (p.qp_solves, p.lins, p.checks, len(p.steps))
                     p.polish_left = st.max_iter + 1 if st.polish_iters is None else st.polish_iters
                     if p.running and p.polish_left == 0:
                         self._finish(p, Status.FEASIBLE)
@@ -507,6 +564,8 @@ class SCOSolver:
                     for c, q in enumerate(P):  # racing: the other starts of the group stop
                         if c != b and grp[c] == grp[b] and q.running and q.kept is None:
                             self._finish(q, Status.CANCELLED)
+                elif p.kept is None:
+                    p.refused = p.lin.violation()
                 elif p.kept is not None and not good:  # the polished point failed: back to the kept one
                     x, merit, k, lin = p.kept
                     X[b] = x
@@ -517,10 +576,12 @@ class SCOSolver:
                     p.status = Status.FEASIBLE  # valid, stopped by a limit before convergence
 
         run_checks()
+        timings["steps"] = 0  # global steps of the loop (one QP per running start each)
         while True:
             act = [b for b in range(B) if P[b].running]
             if not act:
                 break
+            timings["steps"] += 1
             Xn = X.detach().double().cpu().numpy().reshape(B, N)
             t0 = time.perf_counter()
             for b in act:
@@ -554,6 +615,7 @@ class SCOSolver:
                 timings["terms"] += time.perf_counter() - t0
                 for k, b in enumerate(cand):
                     p = P[b]
+                    p.lins += 1
                     new_merit = new_lins[k].merit(p.mu)
                     if (p.merit - new_merit) / approx[k] > st.improve_ratio_threshold:
                         X[b] = Xc[k]
@@ -570,12 +632,13 @@ class SCOSolver:
                 solved = {grp[b] for b in range(B) if P[b].kept is not None}
                 done = [b for b in range(B) if not P[b].running and P[b].kept is None and grp[b] not in solved
                         and P[b].status not in (Status.INVALID_START, Status.INVALID_GOAL, Status.CANCELLED)
-                        and (check is None or P[b].checked or P[b].lin.violation() > st.cnt_tolerance)]
+                        and (check is None or P[b].checked or not self._candidate(P[b]))]
                 new = refill(done) if done else {}
                 if new:
                     rows_new = sorted(new)
                     for b in rows_new:
                         inits[b] = new[b].to(inits)
+                        _tally(work, b, P[b])
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
                         P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap)
@@ -587,6 +650,7 @@ class SCOSolver:
                     timings["terms"] += time.perf_counter() - t0
                     for b, lin in zip(rows_new, new_lins):
                         P[b].lin, P[b].merit = lin, lin.merit(P[b].mu)
+                        P[b].lins += 1
                         P[b].history.append(float(P[b].merit))
                     run_checks()
 
@@ -605,6 +669,8 @@ class SCOSolver:
             rows, multipliers, lins = [], [], [p.lin for p in P]
         timings["total"] = time.perf_counter() - t_all
         dev, dt = init.device, init.dtype
+        for b, p in enumerate(P):
+            _tally(work, b, p)
         return SCOResult(
             traj=problem.assemble(X).detach(),
             status=torch.tensor([int(p.status) for p in P], device=dev),
@@ -624,4 +690,5 @@ class SCOSolver:
             rows=rows,
             multipliers=multipliers,
             timings=timings,
+            work={k: torch.tensor(v, device=dev) for k, v in work.items()},
         )
