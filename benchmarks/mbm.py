@@ -298,6 +298,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--n-starts", type=int, default=None, help="override Planner's default n_starts")
     ap.add_argument("--max-starts", type=int, default=None, help="override Planner's default max_starts")
     ap.add_argument("--collision", default="spheres", choices=["spheres", "fcl"])
+    ap.add_argument("--search-before", action="store_true",
+                    help="the search of c5b3be4 (no check of nearly feasible points, no polish_tol, no roadmap "
+                         "retry), to count its work with this branch's counters")
     ap.add_argument("--sco", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override SCOSettings fields of the planner (e.g. polish_iters=5 check_violation=0.01)")
     ap.add_argument("--solo-per-family", type=int, default=3, help="problems per family also planned alone (B = 1)")
@@ -313,6 +316,9 @@ def main(argv=None) -> dict:
         args.per_family, args.solo_per_family = 5, 1
 
     robot = getattr(torchtraj.robots, args.robot)().to(torch.float64)
+    if args.search_before:
+        plan_mod.POLISH_TOL, plan_mod.ROADMAP_RETRY = 0.0, (-1, {})
+        args.sco = list(args.sco) + ["check_violation=0.0"]
     def in_half(p) -> bool:
         return args.half == "all" or (p.index < 50) == (args.half == "first")
 
@@ -343,7 +349,10 @@ def main(argv=None) -> dict:
     results["planners"][name + ", batched"] = batched
     results["roadmap"] = dict(count.take(), seed_index=plan_mod.ROADMAP_SEED,
                               inclusive_s_per_problem=float(np.mean([r["breakdown_s"].get("roadmap", 0.0) for r in batched])),
-                              successes_from_it=sum(1 for r in batched if r["success"] and r["start_index"] == plan_mod.ROADMAP_SEED))
+                              retry_index=plan_mod.ROADMAP_RETRY[0],
+                              successes_from_it=sum(1 for r in batched if r["success"] and r["start_index"] == plan_mod.ROADMAP_SEED),
+                              successes_from_retry=sum(1 for r in batched if r["success"]
+                                                       and r["start_index"] == plan_mod.ROADMAP_RETRY[0]))
     if old_planner is not None:
         results["planners"][name + ", batched, without roadmap"] = old
     solo_set = [p for f in args.families for p in [q for q in problems if q.family == f][: args.solo_per_family]]
@@ -394,9 +403,9 @@ def main(argv=None) -> dict:
     lines.append(f"| total | {sum(comps.values()):.1f} |")
     lines += _work_lines(results["planners"])
     rm = results["roadmap"]
-    lines.append(f"\nroadmap seed (seed {rm['seed_index']}): {rm['found']} paths found for {rm['problems']} problems that "
-                 f"reached it, {rm['successes_from_it']} successes from it, {1000 * rm['inclusive_s_per_problem']:.1f} ms "
-                 f"per problem (its collision checks included)")
+    lines.append(f"\nroadmap seeds (seeds {rm['seed_index']} and {rm['retry_index']}): {rm['found']} paths found in "
+                 f"{rm['problems']} attempts, {rm['successes_from_it']} + {rm['successes_from_retry']} successes from them, "
+                 f"{1000 * rm['inclusive_s_per_problem']:.1f} ms per problem (their collision checks included)")
     lines.append(f"\nload average before {results['machine_before']['load_average']}, "
                  f"after {results['machine_after']['load_average']} ({results['machine_before']['cpus']} cores)")
     print("\n".join(lines))

@@ -35,6 +35,13 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible).
 
+Two refinements of the first: `check_violation` also makes points the model calls nearly
+feasible candidates (for a check that is the whole acceptance test behind a conservative model;
+a refused one is re-checked only after its violation halved), and `polish_tol` ends the polish
+at the first accepted step that gains less than that fraction of the merit. `SCOResult.work`
+counts, per problem, the QPs, convexifications, checks and accepted steps of the search to the
+first valid point, of the polish after it, and of the attempts that failed.
+
 Nothing depends on wall time or on the other problems of the batch: every decision of a problem
 (steps accepted, checks, stops) uses its own numbers only. Results are reproducible to rounding,
 not bitwise: proxsuite's solutions of one QP vary by up to ~1e-11 between runs (Eigen's
