@@ -290,8 +290,9 @@ class Planner(nn.Module):
             has run max_starts of them: seed `ROADMAP_SEED` (2, the first replacement with the
             defaults) is a lazy-PRM path on the sphere model of the problem's own scene
             (`torchtraj.optim.roadmap`, with RRT-Connect trees grown from start and goal where
-            the plain roadmap finds no path; a via-point seed where it finds none), the others
-            via-point seeds. Every seed only initializes the SCO: its result is judged by the
+            the plain roadmap finds no path; a via-point seed where it finds none), seed
+            ``ROADMAP_RETRY[0]`` (4) a second roadmap with fresh samples and a larger budget, the
+            others via-point seeds. Every seed only initializes the SCO: its result is judged by the
             exact validator. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).
