@@ -208,6 +208,13 @@ class Collision(Term):
             e = torch.full_like(t, -1)
             if len(cont):
                 end_rows, e, end_times = self._endpoint_caps(traj, problem, cont, t, m)
+            if end_rows is not None and not problem.fixed_end and len(end_times) > 1:
+                # A pose goal's cap is the clearance at the free last waypoint q_{T-1}: the row
+                # cap(q_{T-1}) - sd(q_{T-2}, q_{T-1}) has d cap / d q_{T-1} in its second block
+                # (merit, `row_values` and the adjoint have it; the QP model must too).
+                r = (e >= 0) & (end_rows.time[e.clamp_min(0)] == 1)
+                jac = jac.clone()
+                jac[r, 1] -= end_rows.jac[e[r], 0]
             eff = m if end_rows is None else torch.where(e >= 0, end_rows.sd.to(m)[e.clamp_min(0)], m)
             batches.append(cont.batch)
             times.append(torch.stack([t, t + 1], -1))
@@ -258,7 +265,8 @@ class CollisionTermRows(Rows):
         end_rows: discrete pairs at the fixed end poses (time 0 = start, 1 = goal), or None.
         end_index: (Rd + Rc,) long, the `end_rows` entry whose sd replaces the margin of a relaxed
             end-segment row (`Collision._endpoint_caps`), -1 elsewhere.
-        end_times: the waypoints of the end poses (0 and, with a joint goal, T - 1).
+        end_times: the waypoints of the end poses (0 and, with a joint goal or a pose goal with an
+            orientation, T - 1).
     """
 
     discrete: CollisionRows | None = None
