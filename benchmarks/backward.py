@@ -138,7 +138,7 @@ ACCURACY_INPUTS = ("start", "goal", "world.position", "world.quaternion", "world
 
 
 def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, inputs=ACCURACY_INPUTS,
-                  newton_polish: bool = True) -> list:
+                  newton_polish=None) -> list:
     """Table 3: per family x input, the relative error of the default call's gradient against
     central differences of re-solves (`check_gradients`: FD_SETTINGS for the re-solves, each
     Newton-polished, steps eps and eps/10, one random direction per input), its smoothness
@@ -152,7 +152,8 @@ def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, input
     for family in families or mbm_families():
         p = load_mbm_problems(family)[index]
         start, goal, world = p.start[None].double(), p.goal[None].double(), p.world.to(dtype=torch.float64)
-        planner = torchtraj.Planner(robot, learn_weights=True, newton_polish=newton_polish)
+        kw = {} if newton_polish is None else {"newton_polish": newton_polish}
+        planner = torchtraj.Planner(robot, learn_weights=True, **kw)
         W = torch.randn(planner.n_steps, robot.n, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
         t0 = time.perf_counter()
         rep = check_gradients(planner, start, goal, world, inputs=list(inputs), loss=lambda traj: (W * traj[0]).sum(),
@@ -217,10 +218,13 @@ if __name__ == "__main__":
     ap.add_argument("--accuracy", nargs="*", default=None, metavar="FAMILY",
                     help="only table 3 (gradient accuracy at the defaults), for these families (none: all)")
     ap.add_argument("--index", type=int, default=0, help="problem index of each family (table 3)")
+    ap.add_argument("--newton-polish", default=None, choices=["True", "False", "refine"],
+                    help="Planner(newton_polish=...) of the timing and accuracy tables (default: the Planner's)")
     a = ap.parse_args()
     if a.accuracy is not None:
         torch.set_num_threads(1)
-        rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index)
+        polish = {"True": True, "False": False, "refine": "refine", None: None}[a.newton_polish]
+        rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index, newton_polish=polish)
         out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "backward_accuracy.json")
         os.makedirs(os.path.dirname(out), exist_ok=True)
         with open(out, "w") as f:

@@ -55,6 +55,9 @@ ROADMAP_SEED = 2
 # points at the default tolerances 1e-3 to 4)
 KKT_TOL = 1e-9
 NEWTON_POLISH = (True, False, "refine")
+# first trust box of the SCO continued by newton_polish="refine" (`Planner._refine`): ten times
+# TrajOpt's smallest (min_trust_box_size 1e-4), from a point TrajOpt's tolerances call converged
+REFINE_TRUST = 1e-3
 
 
 def _finite(name: str, value) -> float:
@@ -307,7 +310,7 @@ class Planner(nn.Module):
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
-                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = True):
+                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = "refine"):
         super().__init__()
         if newton_polish not in NEWTON_POLISH or not isinstance(newton_polish, (bool, str)):
             raise ValueError(f"newton_polish: expected one of {NEWTON_POLISH}, got {newton_polish!r}")
@@ -738,6 +741,17 @@ class Planner(nn.Module):
             # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
             # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
             t0 = time.perf_counter()
+            # the rows of every piece of a collision pair (`_kink_terms`): a pair's distance is the
+            # min over its sub-segments, and TrajOpt's loop can stop at a kink of that min (two
+            # pieces equally close: measured on box, a row whose other sub-segment comes closer by
+            # 3e-7 under a 1e-6 move); with one row per pair there is no KKT point there, with one
+            # row per piece it is a regular one (same feasible set)
+            kink_terms = self._kink_terms(terms)
+            if kink_terms is not terms:
+                rows_k, mult_k, _, _, t_fin = solver.at_solution(problem, kink_terms, sco.traj, sco.mu, sco.trust)
+                for key in ("terms", "qp_build", "qp"):
+                    timings[key] += t_fin[key]
+                sco = dataclasses.replace(sco, rows=rows_k, multipliers=mult_k)
             polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
             refined = torch.zeros_like(polished)
             if self.newton_polish == "refine":
@@ -748,25 +762,40 @@ class Planner(nn.Module):
                 final_res = torch.where(polished, kkt_res[1], kkt_res[0])
                 fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
                 if bool(fail.any()):
-                    sco, refined = self._refine(problem, terms, sco, fail, timings)
+                    def accept(idx: Tensor, traj: Tensor) -> Tensor:
+                        # a continued point replaces the SCO's where the exact validator passes it
+                        # (or the SCO's point did not pass either): a differentiated call never
+                        # loses a success to the refinement
+                        v = validate(robot, free_world[idx], traj, resolution=self.validate_resolution)
+                        ok = v.valid.to(dev)
+                        if pose is not None:
+                            ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
+                        take = ok | ~success[idx]
+                        for j, b in enumerate(idx.tolist()):
+                            if bool(take[j]):
+                                verdicts[b] = (v, j, bool(ok[j]))
+                        return take
+
+                    sco, refined = self._refine(problem, terms, sco, fail, timings, accept)
                     merit, violation = sco.merit, sco.violation
                     polished_sco, polished, kkt_res = self._polish(problem, terms, sco)
             timings["polish"] = time.perf_counter() - t0
             if bool((polished | refined).any()):
-                # the exact validator judges the polished (and refined) points (they moved by the
-                # SCO's distance from stationarity); a polished one that fails where the SCO's
-                # point passed is dropped
+                # the exact validator judges the polished points (they moved by the SCO's distance
+                # from stationarity; the refined ones were judged by `accept`); a polished one that
+                # fails where the SCO's point passed is dropped
                 t0 = time.perf_counter()
-                idx = torch.nonzero(polished | refined).flatten()
-                v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
-                ok = v.valid.to(dev)
-                if pose is not None:
-                    ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
-                for j, b in enumerate(idx.tolist()):
-                    if bool(ok[j]) or not bool(success[b]) or bool(refined[b]):
-                        verdicts[b] = (v, j, bool(ok[j]))
-                    else:
-                        polished[b] = False
+                idx = torch.nonzero(polished).flatten()
+                if idx.numel():
+                    v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
+                    ok = v.valid.to(dev)
+                    if pose is not None:
+                        ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
+                    for j, b in enumerate(idx.tolist()):
+                        if bool(ok[j]) or not bool(success[b]):
+                            verdicts[b] = (v, j, bool(ok[j]))
+                        else:
+                            polished[b] = False
                 t_val += time.perf_counter() - t0
                 kkt_res = torch.where(polished, kkt_res[1], kkt_res[0])
                 keep = polished.to(sco.traj.device)
@@ -791,7 +820,11 @@ class Planner(nn.Module):
             # not converged point), never OK; PlanResult.status keeps the true values
             stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
                                                            int(Status.CANCELLED)], device=sco.status.device))
-            approximate = None
+            approximate = kkt_point = None
+            if polished is not None:
+                # the polished points that are KKT points to KKT_TOL: their rows are classified
+                # with the tolerance of such a point, not the SCO's (`differentiable_traj`)
+                kkt_point = polished.to(sco.status.device) & (kkt_res.to(sco.status.device) <= KKT_TOL)
             if polished is not None and self.newton_polish:
                 # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
                 # stopped it first and the polish did not take it to one: its active set keeps
@@ -805,7 +838,7 @@ class Planner(nn.Module):
             report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
                                                      mode=self.backward, adjoint=self.adjoint_settings, report=report,
-                                                     approximate=approximate)
+                                                     approximate=approximate, kkt_point=kkt_point)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
@@ -857,26 +890,39 @@ class Planner(nn.Module):
         residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
         return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
 
-    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict):
+    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, accept=None):
         """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
         KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
-        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12), from TrajOpt's
-        initial penalty and trust box; the final rows and multipliers of the whole batch at the
-        new trajectories. Returns (sco, refined (B,) bool: rows whose continued solve converged)."""
+        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12) and a row for every
+        piece of a collision pair (`_kink_terms`), from TrajOpt's initial penalty and a trust box
+        of ten times TrajOpt's smallest (`REFINE_TRUST`: the point is converged by TrajOpt's
+        tolerances, the box grows back by ``trust_expand_ratio`` per accepted step; measured on
+        box, problem 0: from 0.1 the continued point was one the polish could not finish, from
+        1e-3 it polished to 2e-15); the final rows and multipliers of the whole batch at the new
+        trajectories. ``accept(idx (k,), traj (k, T, n)) -> (k,) bool`` decides which converged
+        continued points replace the SCO's (default all). Returns (sco, refined (B,) bool: rows
+        whose continued solve converged and was accepted)."""
         dev = sco.traj.device
         idx = torch.nonzero(rows).flatten()
-        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0))
+        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0, trust_box_size=REFINE_TRUST))
         sub = problem.select(idx)
+        terms = self._kink_terms(terms)
         res = solver.solve(sub, terms, sco.traj[idx], final=False)
         for key in ("terms", "qp_build", "qp"):
             timings[key] += res.timings[key]
-        ok = (res.status.to(dev) == int(Status.CONVERGED))
+        # an iteration-limited continuation is kept too when it is feasible: the polish decides
+        # whether it is a KKT point (measured on bookshelf_small, problem 0: 200 iterations
+        # without TrajOpt's stop, then polished from 2.5e-3 to 2e-14)
+        ok = ((res.status.to(dev) == int(Status.CONVERGED)) | (res.status.to(dev) == int(Status.ITERATION_LIMIT))) \
+            & (res.violation.to(dev) <= self.settings.cnt_tolerance)
+        if accept is not None and bool(ok.any()):
+            ok[ok.clone()] = accept(idx[ok], res.traj[ok].to(sco.traj))
         refined = torch.zeros_like(rows)
         refined[idx[ok]] = True
         traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
         traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
         iterations = sco.iterations.clone()
-        iterations[idx] += res.iterations.to(iterations)
+        iterations[idx[ok]] += res.iterations.to(iterations)[ok]
         qp_solves = sco.qp_solves.clone()
         qp_solves[idx] += res.qp_solves.to(qp_solves)
         # the final rows and QP multipliers of the batch, the QP at the tight tolerance (its box is
@@ -887,6 +933,26 @@ class Planner(nn.Module):
         return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,
                                    multipliers=multipliers, merit=merit, violation=violation, iterations=iterations,
                                    qp_solves=qp_solves), refined
+
+    @staticmethod
+    def _kink_terms(terms: list) -> list:
+        """``terms`` with each `Collision` term replaced by a copy that keeps a row for every
+        sub-segment of a pair within ``d_check`` of its closest one (``tie = d_check``: the pieces
+        that the pair rule itself would keep), or ``terms`` itself when it has none to change.
+
+        A continuous row is the min of its pair's swept distance over the sub-segments; where two
+        of them are equally close that min has a kink, a point TrajOpt's loop can stop at and no
+        KKT point of one smooth row. Each piece as its own row describes the same feasible set
+        and makes it a regular KKT point. The copy shares everything else (model, parameters):
+        its rows are the original term's rows (`Collision.row_values` reads them alike)."""
+        out, changed = [], False
+        for t in terms:
+            if isinstance(t, Collision) and t.continuous and t.tie < t.d_check:
+                t = copy.copy(t)
+                t.tie = t.d_check
+                changed = True
+            out.append(t)
+        return out if changed else terms
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:

@@ -54,8 +54,12 @@ class RowClasses:
     weak: list
 
 
-def classify_rows(terms, rows, multipliers, active_tol: float, multiplier_tol: float) -> RowClasses:
-    """Classify every eq/ineq row (see the module doc); cost rows get ``lam = 0``, inactive."""
+def classify_rows(terms, rows, multipliers, active_tol, multiplier_tol: float) -> RowClasses:
+    """Classify every eq/ineq row (see the module doc); cost rows get ``lam = 0``, inactive.
+
+    ``active_tol``: a float, or a ``(P,)`` tensor of per-problem tolerances (indexed by each
+    row's problem: the planner classifies Newton-polished points, KKT points to round-off, with a
+    tight one)."""
     lam_out, act_out, weak_out = [], [], []
     for term, r, lam in zip(terms, rows, multipliers):
         v = r.value.detach()  # (R,)
@@ -66,22 +70,29 @@ def classify_rows(terms, rows, multipliers, active_tol: float, multiplier_tol: f
             act_out.append(no)
             weak_out.append(no)
             continue
-        near = v.abs() <= active_tol
+        if isinstance(active_tol, Tensor):
+            active_tol_r = active_tol.to(v)[r.batch.to(v.device)]  # (R,)
+        else:
+            active_tol_r = active_tol
+        near = v.abs() <= active_tol_r
         if term.kind == "eq":
             active, weak = near, no
             keep = torch.ones_like(near)  # violated eq rows keep their (fixed) multiplier
         else:
-            active = (lam > multiplier_tol) & (v <= active_tol)
+            active = (lam > multiplier_tol) & (v <= active_tol_r)
             weak = near & ~active
-            keep = active | (v > active_tol)
+            keep = active | (v > active_tol_r)
         lam_out.append(torch.where(keep, lam, torch.zeros_like(lam)))
         act_out.append(active)
         weak_out.append(weak)
     return RowClasses(lam_out, act_out, weak_out)
 
 
-def active_bounds(free: Tensor, lower: Tensor, upper: Tensor, tol: float) -> Tensor:
-    """``(P, F, n)`` bool: free coordinates within ``tol`` of a finite joint limit."""
+def active_bounds(free: Tensor, lower: Tensor, upper: Tensor, tol) -> Tensor:
+    """``(P, F, n)`` bool: free coordinates within ``tol`` (a float or ``(P,)`` per problem) of a
+    finite joint limit."""
+    if isinstance(tol, Tensor):
+        tol = tol.to(free)[:, None, None]  # (P, 1, 1)
     lo = torch.isfinite(lower) & (free - lower <= tol)
     hi = torch.isfinite(upper) & (upper - free <= tol)
     return lo | hi

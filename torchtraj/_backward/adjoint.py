@@ -54,6 +54,9 @@ __all__ = ["GradientStatus", "COMPUTED", "AdjointSettings", "GradientReport", "A
            "gradient_report", "theta_vjp", "route", "ADJOINT_SOLVERS"]
 
 ADJOINT_SOLVERS = ("auto", "dense", "banded")
+# boundary tolerance of the rows at a KKT point to round-off (`differentiable_traj(kkt_point=)`):
+# ten times the planner's KKT_TOL (1e-9): the active rows of a polished point hold to 1e-13
+KKT_POINT_TOL = 1e-8
 
 
 class GradientStatus(enum.IntEnum):
@@ -383,7 +386,8 @@ def _theta_grads(s_vec: Tensor, wanted: list, use: Tensor):
 
 def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tensor, settings: SCOSettings,
                         mode: str = "adjoint", adjoint: AdjointSettings | None = None,
-                        report: GradientReport | None = None, approximate: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                        report: GradientReport | None = None, approximate: Tensor | None = None,
+                        kkt_point: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The kept trajectories ``(B, T, n)`` with a graph to everything ``theta`` is built from.
 
     Args:
@@ -401,6 +405,14 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
         approximate: optional (P,) bool, converged problems whose point is not a KKT point to
             round-off (the planner's Newton polish did not reach one): APPROXIMATE where the
             status would be OK or WEAKLY_ACTIVE.
+        kkt_point: optional (P,) bool, problems whose point is a KKT point to round-off (the
+            planner's Newton polish reached one): their rows and joint limits are classified with
+            `KKT_POINT_TOL` instead of the SCO's tolerance. At such a point a row farther than
+            that from its boundary is strictly inactive (or violated): with the SCO's 1e-4 a row
+            60 µm inside its boundary with a zero multiplier was called weakly active (measured
+            on box, bookshelf_small, bookshelf_thin after the refinement), though no
+            infinitesimal change of the inputs makes it active. The polish's own active set is
+            the same under both (its active rows hold to 1e-13, its held limits exactly).
 
     Returns:
         traj (B, T, n) and the gradient status (B,) long (`GradientStatus`) known at the forward.
@@ -410,6 +422,9 @@ def differentiable_traj(theta: Problem, terms: list, res: SCOResult, pick: Tenso
     adjoint = adjoint or AdjointSettings()
     tol = adjoint.active_tol if adjoint.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
     P = theta.batch_size
+    if kkt_point is not None and bool(kkt_point.any()):
+        tol = torch.where(kkt_point.cpu(), torch.full((P,), min(tol, KKT_POINT_TOL), dtype=torch.float64),
+                          torch.full((P,), tol, dtype=torch.float64))  # (P,)
     status_p = _sco_to_gradient_status(res.status.to(pick.device))  # (P,)
     classes = classify_rows(terms, res.rows, res.multipliers, tol, adjoint.multiplier_tol)
     weak = torch.zeros(P, dtype=torch.bool, device=pick.device)
