@@ -61,6 +61,48 @@ def test_default_gradients_every_family(family):
         pytest.xfail(f"{family}: solution map not smooth at eps for {rough}\n{rep.summary()}")
 
 
+def test_default_call_ends_at_a_kkt_point():
+    """`Planner(robot)` at its defaults, differentiated, on bookshelf_thin problem 0: TrajOpt's
+    loop stops with |∇ₓLag| 0.07 and the polish alone cannot finish it (``newton_polish=True``:
+    APPROXIMATE, the status before this change); the SCO continued with the tolerances of a KKT
+    point and a row per piece of each collision pair (`Planner._kink_terms`: without them the
+    continued solve stalls at a kink of a continuous row), then polished, ends at a KKT point to
+    round-off: status OK, and the problem still a success."""
+    from torchtraj.planner import KKT_TOL
+
+    start, goal, world = mbm_case("bookshelf_thin")
+    pl = torchtraj.Planner(default_planner().robot)
+    assert pl.newton_polish == "refine"
+    res = pl(start.clone().requires_grad_(True), goal, world)
+    assert int(res.status[0]) == torchtraj.Status.CONVERGED and bool(res.success[0])
+    assert bool(res.polished[0]) and float(res.kkt_residual[0]) <= KKT_TOL
+    assert int(res.gradient[0]) == GradientStatus.OK
+
+
+def test_rows_of_a_polished_point_use_the_tight_tolerance():
+    """At a KKT point to round-off a row 60 µm inside its boundary with a zero multiplier is
+    inactive, not weakly active: `classify_rows` with a per-problem tolerance."""
+    from torchtraj._backward.active_set import active_bounds, classify_rows
+    from torchtraj.optim.terms.base import Rows
+
+    class Ineq:
+        kind = "ineq"
+
+    rows = Rows(batch=torch.tensor([0, 0, 1, 1]), value=torch.tensor([1e-14, -6e-5, 1e-14, -6e-5], dtype=torch.float64),
+                time=torch.zeros(4, 1, dtype=torch.long), jac=torch.zeros(4, 1, 2, dtype=torch.float64),
+                key=torch.arange(4))
+    lam = [torch.tensor([2.0, 0.0, 2.0, 0.0], dtype=torch.float64)]
+    loose = classify_rows([Ineq()], [rows], lam, 1e-4, 1e-7)
+    assert loose.weak[0].tolist() == [False, True, False, True]
+    mixed = classify_rows([Ineq()], [rows], lam, torch.tensor([1e-4, 1e-8], dtype=torch.float64), 1e-7)
+    assert mixed.weak[0].tolist() == [False, True, False, False]
+    assert mixed.active[0].tolist() == [True, False, True, False]
+    free = torch.tensor([[[0.0]], [[0.0]]], dtype=torch.float64) + torch.tensor([[[5e-5]], [[5e-5]]])
+    held = active_bounds(free, torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64),
+                         torch.tensor([1e-4, 1e-8], dtype=torch.float64))
+    assert held.flatten().tolist() == [True, False]
+
+
 def test_converging_calls_use_the_exact_sweep_and_racing_calls_the_bisection():
     start, goal, world = mbm_case("table_pick")
     pl = torchtraj.Planner(default_planner().robot, n_steps=6, settings=torchtraj.SCOSettings(max_iter=2))

@@ -778,7 +778,12 @@ class Planner(nn.Module):
 
                     sco, refined = self._refine(problem, terms, sco, fail, timings, accept)
                     merit, violation = sco.merit, sco.violation
-                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco)
+                    # the boundary tolerance of the continued solve's points is that of its own
+                    # settings (cnt_tolerance 1e-9: 1e-6), not TrajOpt's 1e-4 (measured on box:
+                    # with 1e-4 a row 5e-5 inside its boundary, with a multiplier the tiny final
+                    # trust box distorts, was held active and Newton diverged from 4.5e-5)
+                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco,
+                                                                   settings=fd_settings(self.settings))
             timings["polish"] = time.perf_counter() - t0
             if bool((polished | refined).any()):
                 # the exact validator judges the polished points (they moved by the SCO's distance
@@ -864,7 +869,8 @@ class Planner(nn.Module):
             timings=timings,
         )
 
-    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True):
+    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True,
+                settings: SCOSettings | None = None):
         """The kept solutions Newton-polished on their active sets (converged ones only).
 
         Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
@@ -875,9 +881,11 @@ class Planner(nn.Module):
         ``max(cnt_tolerance, 1e-6)``, and ``multiplier_tol``), so the polish solves exactly the
         system whose implicit derivative the adjoint takes. 4 Newton steps (quadratic
         convergence: from the SCO's stopping point, about 1e-3 to 1e-7 from stationary, to
-        round-off). With ``polish=False`` only the residual is measured (no step)."""
+        round-off). With ``polish=False`` only the residual is measured (no step). ``settings``:
+        the SCO settings the points were solved with (default the planner's)."""
         adj = self.adjoint_settings or AdjointSettings()
-        tol = adj.active_tol if adj.active_tol is not None else max(self.settings.cnt_tolerance, 1e-6)
+        settings = settings or self.settings
+        tol = adj.active_tol if adj.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
         dev = sco.traj.device
         use = (sco.status == int(Status.CONVERGED)).to(dev)
         zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
@@ -925,9 +933,13 @@ class Planner(nn.Module):
         iterations[idx[ok]] += res.iterations.to(iterations)[ok]
         qp_solves = sco.qp_solves.clone()
         qp_solves[idx] += res.qp_solves.to(qp_solves)
-        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (its box is
-        # the continued solve's last trust box: a loose QP's row multipliers are off by its eps)
-        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (a loose
+        # QP's row multipliers are off by its eps), in a box of REFINE_TRUST at least: the
+        # continued solve ends on a box of 1e-9, whose bounds then take up the stationarity
+        # residual in place of the rows' multipliers (measured on box: the polish from there
+        # diverged or converged from run to run, by round-off in those multipliers)
+        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu,
+                                                                              trust.clamp_min(REFINE_TRUST))
         for key in ("terms", "qp_build", "qp"):
             timings[key] += t_fin[key]
         return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,

@@ -19,7 +19,11 @@ inactive        ineq: the rest (``v < -tol``, ``λ ≈ 0``)     dropped (λ set 
 
 An inequality's activity is decided by its multiplier (the final QP is solved at x*: a positive
 multiplier means the row binds there, even when a loosely converged x* left it a little inside);
-the value tolerance only separates weakly active rows from inactive and violated ones.
+the value tolerance only separates weakly active rows from inactive and violated ones. At a
+point the SCO left to TrajOpt's tolerances that is its cnt_tolerance (1e-4); at a Newton-polished
+KKT point (`torchtraj._backward.polish`, residual <= 1e-9) the planner passes a tight one per
+problem (`torchtraj._backward.adjoint.KKT_POINT_TOL`): a row 60 µm inside its boundary is inactive
+there, not weakly active.
 
 Joint limits are the QP's box: a free coordinate within tol of a finite limit is held there
 (a constant row of the KKT system; its multiplier does not enter the θ-derivative).
