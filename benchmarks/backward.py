@@ -14,7 +14,8 @@ and during the backward itself, for ``backward="adjoint"`` and ``backward="unrol
 
 Table 3 (``--accuracy [FAMILY ...]``, alone): per family x input, the relative error of the
 gradient a user's ``loss.backward()`` gets from ``Planner(robot, learn_weights=True)`` (TrajOpt's
-default SCO settings, Newton polish on) against central differences of re-solves
+default SCO settings, ``newton_polish="refine"``: the default; ``--newton-polish`` to compare) against
+central differences of re-solves
 (`check_gradients(tight=True)`: FD_SETTINGS, each re-solve Newton-polished, steps 1e-4 and 1e-5,
 one random direction per input), the smoothness verdict and the gradient status.
 
@@ -86,8 +87,8 @@ class SavedBytes:
         return int(sum(self.seen.values()))
 
 
-def timing_row(robot, B: int, repeats: int, problems: str = "sweep") -> dict:
-    planner = torchtraj.Planner(robot)
+def timing_row(robot, B: int, repeats: int, problems: str = "sweep", newton_polish=None) -> dict:
+    planner = torchtraj.Planner(robot, **({} if newton_polish is None else {"newton_polish": newton_polish}))
     start, goal, world = make_batch(B) if problems == "sweep" else mbm_batch(B)
     fwd, bwd, nograd, statuses = [], [], [], None
     for _ in range(repeats):
@@ -180,13 +181,14 @@ def machine() -> dict:
 
 
 def main(batches=(1, 16, 64), iters=(2, 5, 10, 20, 40), repeats: int = 2, out: str | None = None,
-         problem_sets=("sweep", "mbm")) -> dict:
+         problem_sets=("sweep", "mbm"), newton_polish=None) -> dict:
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     robot = panda().to(torch.float64)
     timing = []
     for problems in problem_sets:
         for B in batches:
-            row = timing_row(robot, B, repeats, problems)
+            row = timing_row(robot, B, repeats, problems, newton_polish)
+            row["newton_polish"] = newton_polish
             timing.append(row)
             print(f"{problems:5s} B={B:3d} forward {row['forward_s']:.3f}s backward {row['backward_s']:.3f}s "
                   f"ratio {row['ratio']:.3f} (no-grad forward {row['forward_no_grad_s']:.3f}s) "
@@ -221,15 +223,16 @@ if __name__ == "__main__":
     ap.add_argument("--newton-polish", default=None, choices=["True", "False", "refine"],
                     help="Planner(newton_polish=...) of the timing and accuracy tables (default: the Planner's)")
     a = ap.parse_args()
+    polish = {"True": True, "False": False, "refine": "refine", None: None}[a.newton_polish]
     if a.accuracy is not None:
         torch.set_num_threads(1)
-        polish = {"True": True, "False": False, "refine": "refine", None: None}[a.newton_polish]
         rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index, newton_polish=polish)
         out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "backward_accuracy.json")
         os.makedirs(os.path.dirname(out), exist_ok=True)
         with open(out, "w") as f:
             json.dump({"machine": machine(), "accuracy": rows}, f, indent=2)
     elif a.quick:
-        main(batches=(1, 4), iters=(2, 10), repeats=1, out=a.out, problem_sets=a.problems)
+        main(batches=(1, 4), iters=(2, 10), repeats=1, out=a.out, problem_sets=a.problems, newton_polish=polish)
     else:
-        main(batches=a.batches, iters=a.iters, repeats=a.repeats, out=a.out, problem_sets=a.problems)
+        main(batches=a.batches, iters=a.iters, repeats=a.repeats, out=a.out, problem_sets=a.problems,
+             newton_polish=polish)

@@ -296,13 +296,19 @@ class Planner(nn.Module):
             set, leaves the joint limits or does not lower the KKT residual is dropped for that
             problem (`PlanResult.polished`); a converged problem whose returned point is not a
             KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
-            SCO's point: not the exact derivative of the solution map). "refine": such a
-            problem's SCO also goes on from its point with the tolerances of a KKT point
-            (`fd_settings`) and is polished again (measured on problems 0-2 of bookshelf_tall,
-            bookshelf_thin, bookshelf_small and cage at the defaults: 7 of the 12 needed it, 2
-            were rescued; those calls took 47-73 s against 3-13 s for the others).
-            Racing calls and ``backward="unroll"`` gradients are never polished. Default True
-            (measured at B = 1: the polish adds 0.7-1.4 s to a 2-4 s differentiated call).
+            SCO's point: not the exact derivative of the solution map). Before the polish the
+            rows are rebuilt with one row per sub-segment piece of each collision pair
+            (`_kink_terms`; TrajOpt's loop can stop at a kink of a pair's min over its pieces,
+            where no KKT point of one row exists). "refine" (default): such a problem's SCO also
+            goes on from its point with the tolerances of a KKT point (`fd_settings`, a row per
+            piece, a first trust box `REFINE_TRUST`, at most 200 more iterations) and is polished
+            again; the continued point replaces the SCO's only where the exact validator passes
+            it (or the SCO's point failed too). Measured on problem 0 of box, bookshelf_small,
+            bookshelf_thin (APPROXIMATE with True): OK with KKT residuals 1e-15 to 4e-14 on
+            bookshelf_small and bookshelf_thin; on box the polish from the continued point
+            (residual 4.4e-5) converged in 2 of 3 runs (APPROXIMATE otherwise). The refinement
+            costs only the problems that need it: B = 1, 15-50 s against 2-14 s under load 5-8.
+            Racing calls and ``backward="unroll"`` gradients are never polished.
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
