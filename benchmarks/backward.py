@@ -19,6 +19,10 @@ central differences of re-solves
 (`check_gradients(tight=True)`: FD_SETTINGS, each re-solve Newton-polished, steps 1e-4 and 1e-5,
 one random direction per input), the smoothness verdict and the gradient status.
 
+Table 4 (``--status-counts N --half first|second``, alone): gradient statuses of one differentiated
+default call on N problems of every family of that half (problem numbers 1.. / 51..), with
+``newton_polish="refine"`` and True side by side (results in backward_status_<half>.json).
+
 Run: ``python -m benchmarks.backward`` (``--quick`` for B = 1, 4 only, ``--repeats``, ``--out``).
 Writes benchmarks/results/backward.json (table 3: backward_accuracy.json) with the machine's
 cores, load average and versions.
@@ -172,6 +176,41 @@ def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, input
     return rows
 
 
+def status_counts(robot, half: str = "first", per: int = 3, modes=("refine", True)) -> dict:
+    """Table 4: gradient statuses of one differentiated default call on a batch of ``per``
+    problems of every family from one half of the bundled problems ("first": problem numbers
+    1, 3, 5 ... of 1..49, "second": 51, 53 ... of 51..99), for each ``newton_polish`` mode side by
+    side in one process (forward and backward seconds, status counts, successes)."""
+    from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
+
+    idx = list(range(per)) if half == "first" else list(range(25, 25 + per))
+    problems, names = [], []
+    for f in mbm_families():
+        ps = load_mbm_problems(f)
+        for i in idx:
+            problems.append(ps[i])
+            names.append(f"{f}:{2 * i + 1}")
+    world, start, goal = stack_problems(problems)
+    start, goal, world = start.double(), goal.double(), world.to(dtype=torch.float64)
+    out = {}
+    for mode in modes:
+        planner = torchtraj.Planner(robot, newton_polish=mode)
+        s = start.clone().requires_grad_(True)
+        t0 = time.perf_counter()
+        res = planner(s, goal, world)
+        t1 = time.perf_counter()
+        ((res.traj - res.traj.detach().mean(1, keepdim=True)) ** 2).sum().backward()
+        t2 = time.perf_counter()
+        st = [GradientStatus(int(v)).name for v in res.backward_status]
+        counts = {k: st.count(k) for k in sorted(set(st))}
+        out[str(mode)] = {"forward_s": t1 - t0, "backward_s": t2 - t1, "counts": counts,
+                          "per_problem": dict(zip(names, st)), "success": int(res.success.sum()),
+                          "sco": [torchtraj.Status(int(v)).name for v in res.status], "kkt": res.kkt_residual.tolist()}
+        print(f"{half} newton_polish={mode} B={len(names)} forward {t1 - t0:.1f}s backward {t2 - t1:.2f}s {counts} "
+              f"success {int(res.success.sum())}", flush=True)
+    return out
+
+
 def machine() -> dict:
     import numpy
 
@@ -220,11 +259,21 @@ if __name__ == "__main__":
     ap.add_argument("--accuracy", nargs="*", default=None, metavar="FAMILY",
                     help="only table 3 (gradient accuracy at the defaults), for these families (none: all)")
     ap.add_argument("--index", type=int, default=0, help="problem index of each family (table 3)")
+    ap.add_argument("--status-counts", type=int, default=None, metavar="PER_FAMILY",
+                    help="only table 4: gradient statuses of PER_FAMILY problems per family, refine vs True")
+    ap.add_argument("--half", default="first", choices=["first", "second"], help="table 4: which half of the problems")
     ap.add_argument("--newton-polish", default=None, choices=["True", "False", "refine"],
                     help="Planner(newton_polish=...) of the timing and accuracy tables (default: the Planner's)")
     a = ap.parse_args()
     polish = {"True": True, "False": False, "refine": "refine", None: None}[a.newton_polish]
-    if a.accuracy is not None:
+    if a.status_counts is not None:
+        torch.set_num_threads(1)
+        counts = status_counts(panda().to(torch.float64), a.half, a.status_counts)
+        out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                    f"backward_status_{a.half}.json")
+        with open(out, "w") as f:
+            json.dump({"machine": machine(), "status_counts": counts}, f, indent=2)
+    elif a.accuracy is not None:
         torch.set_num_threads(1)
         rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index, newton_polish=polish)
         out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "backward_accuracy.json")

@@ -154,7 +154,10 @@ def test_gradient_status_on_the_bundled_problems():
     OK 3 (table_pick, table_under_pick, bookshelf_tall), APPROXIMATE 3 (box, bookshelf_small,
     bookshelf_thin: converged by TrajOpt's tolerances with |∇ₓLag| 0.2 to 4, and no KKT point of
     a consistent active set within the polish's reach), NOT_CONVERGED 1 (cage, penalty limit),
-    WEAKLY_ACTIVE 0, DEGENERATE 0.
+    WEAKLY_ACTIVE 0, DEGENERATE 0. With a row per piece of each collision pair and
+    ``newton_polish="refine"`` (the default since): OK 6, NOT_CONVERGED 1 (cage) in the batch of
+    benchmarks/backward.py --status-counts 3 --half first (box alone: OK in 2 of 3 runs,
+    APPROXIMATE otherwise, the polish from its continued point at the edge of converging).
     """
     from torchtraj._backward.active_set import classify_rows
     from torchtraj.data.mbm import load_mbm_problems, stack_problems
