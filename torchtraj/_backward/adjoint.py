@@ -18,6 +18,11 @@ Gradient policy, per problem (`GradientStatus`, returned as ``PlanResult.gradien
   Hessian); the minimum-norm least-squares solution is used.
 - NOT_CONVERGED (iteration or penalty limit), INVALID (start or goal invalid), QP_FAILED:
   zero gradient for every input of that problem (the fixed start/goal waypoints included).
+  A penalty-limited point violates its constraints: it is at best a stationary point of the ℓ1
+  merit at the last μ (violated rows with the fixed slope μ·coeff), not a KKT point of the
+  constrained problem, and what it solves depends on when the penalty schedule stopped; its
+  derivative is that of a colliding trajectory's penalty minimizer, not of a plan. Hence zero
+  (``AdjointSettings(unconverged="adjoint")`` differentiates the last point anyway, flag kept).
 - APPROXIMATE: converged by TrajOpt's tolerances at a point that is not a KKT point to
   round-off (the planner's Newton polish could not take it to one, `Planner(newton_polish=)`):
   the adjoint there is not the exact derivative of the solution map (measured on the bundled
