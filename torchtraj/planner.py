@@ -307,7 +307,12 @@ class Planner(nn.Module):
             bookshelf_thin (APPROXIMATE with True): OK with KKT residuals 1e-15 to 4e-14 on
             bookshelf_small and bookshelf_thin; on box the polish from the continued point
             (residual 4.4e-5) converged in 2 of 3 runs (APPROXIMATE otherwise). The refinement
-            costs only the problems that need it: B = 1, 15-50 s against 2-14 s under load 5-8.
+            costs only the problems that need it (measured side by side, 2 loaded cores: B = 1
+            table_under_pick 2.0-2.3 s either way; bookshelf_thin 17-54 s against 25-41 s for
+            True, whose failing polish tries 3 active sets; B = 21, 3 problems per family, forward
+            520-580 s against 250-260 s, OK 14 of 42 against 7, APPROXIMATE 10 against 18,
+            `benchmarks/backward.py --status-counts 3`). Chosen as the default: a differentiated
+            call is for its gradient, which is exact only at a KKT point.
             Racing calls and ``backward="unroll"`` gradients are never polished.
     """
 
