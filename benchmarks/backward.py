@@ -14,9 +14,14 @@ and during the backward itself, for ``backward="adjoint"`` and ``backward="unrol
 
 Table 3 (``--accuracy [FAMILY ...]``, alone): per family x input, the relative error of the
 gradient a user's ``loss.backward()`` gets from ``Planner(robot, learn_weights=True)`` (TrajOpt's
-default SCO settings, Newton polish on) against central differences of re-solves
+default SCO settings, ``newton_polish="refine"``: the default; ``--newton-polish`` to compare) against
+central differences of re-solves
 (`check_gradients(tight=True)`: FD_SETTINGS, each re-solve Newton-polished, steps 1e-4 and 1e-5,
 one random direction per input), the smoothness verdict and the gradient status.
+
+Table 4 (``--status-counts N --half first|second``, alone): gradient statuses of one differentiated
+default call on N problems of every family of that half (problem numbers 1.. / 51..), with
+``newton_polish="refine"`` and True side by side (results in backward_status_<half>.json).
 
 Run: ``python -m benchmarks.backward`` (``--quick`` for B = 1, 4 only, ``--repeats``, ``--out``).
 Writes benchmarks/results/backward.json (table 3: backward_accuracy.json) with the machine's
@@ -86,8 +91,8 @@ class SavedBytes:
         return int(sum(self.seen.values()))
 
 
-def timing_row(robot, B: int, repeats: int, problems: str = "sweep") -> dict:
-    planner = torchtraj.Planner(robot)
+def timing_row(robot, B: int, repeats: int, problems: str = "sweep", newton_polish=None) -> dict:
+    planner = torchtraj.Planner(robot, **({} if newton_polish is None else {"newton_polish": newton_polish}))
     start, goal, world = make_batch(B) if problems == "sweep" else mbm_batch(B)
     fwd, bwd, nograd, statuses = [], [], [], None
     for _ in range(repeats):
@@ -138,7 +143,7 @@ ACCURACY_INPUTS = ("start", "goal", "world.position", "world.quaternion", "world
 
 
 def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, inputs=ACCURACY_INPUTS,
-                  newton_polish: bool = True) -> list:
+                  newton_polish=None) -> list:
     """Table 3: per family x input, the relative error of the default call's gradient against
     central differences of re-solves (`check_gradients`: FD_SETTINGS for the re-solves, each
     Newton-polished, steps eps and eps/10, one random direction per input), its smoothness
@@ -152,7 +157,8 @@ def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, input
     for family in families or mbm_families():
         p = load_mbm_problems(family)[index]
         start, goal, world = p.start[None].double(), p.goal[None].double(), p.world.to(dtype=torch.float64)
-        planner = torchtraj.Planner(robot, learn_weights=True, newton_polish=newton_polish)
+        kw = {} if newton_polish is None else {"newton_polish": newton_polish}
+        planner = torchtraj.Planner(robot, learn_weights=True, **kw)
         W = torch.randn(planner.n_steps, robot.n, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
         t0 = time.perf_counter()
         rep = check_gradients(planner, start, goal, world, inputs=list(inputs), loss=lambda traj: (W * traj[0]).sum(),
@@ -170,6 +176,41 @@ def accuracy_rows(robot, families=None, index: int = 0, eps: float = 1e-4, input
     return rows
 
 
+def status_counts(robot, half: str = "first", per: int = 3, modes=("refine", True)) -> dict:
+    """Table 4: gradient statuses of one differentiated default call on a batch of ``per``
+    problems of every family from one half of the bundled problems ("first": problem numbers
+    1, 3, 5 ... of 1..49, "second": 51, 53 ... of 51..99), for each ``newton_polish`` mode side by
+    side in one process (forward and backward seconds, status counts, successes)."""
+    from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
+
+    idx = list(range(per)) if half == "first" else list(range(25, 25 + per))
+    problems, names = [], []
+    for f in mbm_families():
+        ps = load_mbm_problems(f)
+        for i in idx:
+            problems.append(ps[i])
+            names.append(f"{f}:{2 * i + 1}")
+    world, start, goal = stack_problems(problems)
+    start, goal, world = start.double(), goal.double(), world.to(dtype=torch.float64)
+    out = {}
+    for mode in modes:
+        planner = torchtraj.Planner(robot, newton_polish=mode)
+        s = start.clone().requires_grad_(True)
+        t0 = time.perf_counter()
+        res = planner(s, goal, world)
+        t1 = time.perf_counter()
+        ((res.traj - res.traj.detach().mean(1, keepdim=True)) ** 2).sum().backward()
+        t2 = time.perf_counter()
+        st = [GradientStatus(int(v)).name for v in res.backward_status]
+        counts = {k: st.count(k) for k in sorted(set(st))}
+        out[str(mode)] = {"forward_s": t1 - t0, "backward_s": t2 - t1, "counts": counts,
+                          "per_problem": dict(zip(names, st)), "success": int(res.success.sum()),
+                          "sco": [torchtraj.Status(int(v)).name for v in res.status], "kkt": res.kkt_residual.tolist()}
+        print(f"{half} newton_polish={mode} B={len(names)} forward {t1 - t0:.1f}s backward {t2 - t1:.2f}s {counts} "
+              f"success {int(res.success.sum())}", flush=True)
+    return out
+
+
 def machine() -> dict:
     import numpy
 
@@ -179,13 +220,14 @@ def machine() -> dict:
 
 
 def main(batches=(1, 16, 64), iters=(2, 5, 10, 20, 40), repeats: int = 2, out: str | None = None,
-         problem_sets=("sweep", "mbm")) -> dict:
+         problem_sets=("sweep", "mbm"), newton_polish=None) -> dict:
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     robot = panda().to(torch.float64)
     timing = []
     for problems in problem_sets:
         for B in batches:
-            row = timing_row(robot, B, repeats, problems)
+            row = timing_row(robot, B, repeats, problems, newton_polish)
+            row["newton_polish"] = newton_polish
             timing.append(row)
             print(f"{problems:5s} B={B:3d} forward {row['forward_s']:.3f}s backward {row['backward_s']:.3f}s "
                   f"ratio {row['ratio']:.3f} (no-grad forward {row['forward_no_grad_s']:.3f}s) "
@@ -217,15 +259,29 @@ if __name__ == "__main__":
     ap.add_argument("--accuracy", nargs="*", default=None, metavar="FAMILY",
                     help="only table 3 (gradient accuracy at the defaults), for these families (none: all)")
     ap.add_argument("--index", type=int, default=0, help="problem index of each family (table 3)")
+    ap.add_argument("--status-counts", type=int, default=None, metavar="PER_FAMILY",
+                    help="only table 4: gradient statuses of PER_FAMILY problems per family, refine vs True")
+    ap.add_argument("--half", default="first", choices=["first", "second"], help="table 4: which half of the problems")
+    ap.add_argument("--newton-polish", default=None, choices=["True", "False", "refine"],
+                    help="Planner(newton_polish=...) of the timing and accuracy tables (default: the Planner's)")
     a = ap.parse_args()
-    if a.accuracy is not None:
+    polish = {"True": True, "False": False, "refine": "refine", None: None}[a.newton_polish]
+    if a.status_counts is not None:
         torch.set_num_threads(1)
-        rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index)
+        counts = status_counts(panda().to(torch.float64), a.half, a.status_counts)
+        out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                    f"backward_status_{a.half}.json")
+        with open(out, "w") as f:
+            json.dump({"machine": machine(), "status_counts": counts}, f, indent=2)
+    elif a.accuracy is not None:
+        torch.set_num_threads(1)
+        rows = accuracy_rows(panda().to(torch.float64), a.accuracy or None, a.index, newton_polish=polish)
         out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "backward_accuracy.json")
         os.makedirs(os.path.dirname(out), exist_ok=True)
         with open(out, "w") as f:
             json.dump({"machine": machine(), "accuracy": rows}, f, indent=2)
     elif a.quick:
-        main(batches=(1, 4), iters=(2, 10), repeats=1, out=a.out, problem_sets=a.problems)
+        main(batches=(1, 4), iters=(2, 10), repeats=1, out=a.out, problem_sets=a.problems, newton_polish=polish)
     else:
-        main(batches=a.batches, iters=a.iters, repeats=a.repeats, out=a.out, problem_sets=a.problems)
+        main(batches=a.batches, iters=a.iters, repeats=a.repeats, out=a.out, problem_sets=a.problems,
+             newton_polish=polish)

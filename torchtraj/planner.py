@@ -70,6 +70,9 @@ ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # points at the default tolerances 1e-3 to 4)
 KKT_TOL = 1e-9
 NEWTON_POLISH = (True, False, "refine")
+# first trust box of the SCO continued by newton_polish="refine" (`Planner._refine`): ten times
+# TrajOpt's smallest (min_trust_box_size 1e-4), from a point TrajOpt's tolerances call converged
+REFINE_TRUST = 1e-3
 
 
 def _finite(name: str, value) -> float:
@@ -313,13 +316,24 @@ class Planner(nn.Module):
             set, leaves the joint limits or does not lower the KKT residual is dropped for that
             problem (`PlanResult.polished`); a converged problem whose returned point is not a
             KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
-            SCO's point: not the exact derivative of the solution map). "refine": such a
-            problem's SCO also goes on from its point with the tolerances of a KKT point
-            (`fd_settings`) and is polished again (measured on problems 0-2 of bookshelf_tall,
-            bookshelf_thin, bookshelf_small and cage at the defaults: 7 of the 12 needed it, 2
-            were rescued; those calls took 47-73 s against 3-13 s for the others).
-            Racing calls and ``backward="unroll"`` gradients are never polished. Default True
-            (measured at B = 1: the polish adds 0.7-1.4 s to a 2-4 s differentiated call).
+            SCO's point: not the exact derivative of the solution map). Before the polish the
+            rows are rebuilt with one row per sub-segment piece of each collision pair
+            (`_kink_terms`; TrajOpt's loop can stop at a kink of a pair's min over its pieces,
+            where no KKT point of one row exists). "refine" (default): such a problem's SCO also
+            goes on from its point with the tolerances of a KKT point (`fd_settings`, a row per
+            piece, a first trust box `REFINE_TRUST`, at most 200 more iterations) and is polished
+            again; the continued point replaces the SCO's only where the exact validator passes
+            it (or the SCO's point failed too). Measured on problem 0 of box, bookshelf_small,
+            bookshelf_thin (APPROXIMATE with True): OK with KKT residuals 1e-15 to 4e-14 on
+            bookshelf_small and bookshelf_thin; on box the polish from the continued point
+            (residual 4.4e-5) converged in 2 of 3 runs (APPROXIMATE otherwise). The refinement
+            costs only the problems that need it (measured side by side, 2 loaded cores: B = 1
+            table_under_pick 2.0-2.3 s either way; bookshelf_thin 17-54 s against 25-41 s for
+            True, whose failing polish tries 3 active sets; B = 21, 3 problems per family, forward
+            520-580 s against 250-260 s, OK 14 of 42 against 7, APPROXIMATE 10 against 18,
+            `benchmarks/backward.py --status-counts 3`). Chosen as the default: a differentiated
+            call is for its gradient, which is exact only at a KKT point.
+            Racing calls and ``backward="unroll"`` gradients are never polished.
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
@@ -327,7 +341,7 @@ class Planner(nn.Module):
                  terms: list[Term] | None = None, settings: SCOSettings | None = None, n_starts: int | None = None,
                  max_starts: int | None = None, seed: int = 0, validate_resolution: float = 0.005, collision_coeff: float = 20.0,
                  backward: str = "adjoint", d_self: float | None = None, adjoint: AdjointSettings | None = None,
-                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = True):
+                 search: str = "auto", learn_weights: bool | None = None, newton_polish: bool | str = "refine"):
         super().__init__()
         if newton_polish not in NEWTON_POLISH or not isinstance(newton_polish, (bool, str)):
             raise ValueError(f"newton_polish: expected one of {NEWTON_POLISH}, got {newton_polish!r}")
@@ -779,6 +793,17 @@ class Planner(nn.Module):
             # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
             # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
             t0 = time.perf_counter()
+            # the rows of every piece of a collision pair (`_kink_terms`): a pair's distance is the
+            # min over its sub-segments, and TrajOpt's loop can stop at a kink of that min (two
+            # pieces equally close: measured on box, a row whose other sub-segment comes closer by
+            # 3e-7 under a 1e-6 move); with one row per pair there is no KKT point there, with one
+            # row per piece it is a regular one (same feasible set)
+            kink_terms = self._kink_terms(terms)
+            if kink_terms is not terms:
+                rows_k, mult_k, _, _, t_fin = solver.at_solution(problem, kink_terms, sco.traj, sco.mu, sco.trust)
+                for key in ("terms", "qp_build", "qp"):
+                    timings[key] += t_fin[key]
+                sco = dataclasses.replace(sco, rows=rows_k, multipliers=mult_k)
             polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
             refined = torch.zeros_like(polished)
             if self.newton_polish == "refine":
@@ -789,25 +814,45 @@ class Planner(nn.Module):
                 final_res = torch.where(polished, kkt_res[1], kkt_res[0])
                 fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
                 if bool(fail.any()):
-                    sco, refined = self._refine(problem, terms, sco, fail, timings)
+                    def accept(idx: Tensor, traj: Tensor) -> Tensor:
+                        # a continued point replaces the SCO's where the exact validator passes it
+                        # (or the SCO's point did not pass either): a differentiated call never
+                        # loses a success to the refinement
+                        v = validate(robot, free_world[idx], traj, resolution=self.validate_resolution)
+                        ok = v.valid.to(dev)
+                        if pose is not None:
+                            ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
+                        take = ok | ~success[idx]
+                        for j, b in enumerate(idx.tolist()):
+                            if bool(take[j]):
+                                verdicts[b] = (v, j, bool(ok[j]))
+                        return take
+
+                    sco, refined = self._refine(problem, terms, sco, fail, timings, accept)
                     merit, violation = sco.merit, sco.violation
-                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco)
+                    # the boundary tolerance of the continued solve's points is that of its own
+                    # settings (cnt_tolerance 1e-9: 1e-6), not TrajOpt's 1e-4 (measured on box:
+                    # with 1e-4 a row 5e-5 inside its boundary, with a multiplier the tiny final
+                    # trust box distorts, was held active and Newton diverged from 4.5e-5)
+                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco,
+                                                                   settings=fd_settings(self.settings))
             timings["polish"] = time.perf_counter() - t0
             if bool((polished | refined).any()):
-                # the exact validator judges the polished (and refined) points (they moved by the
-                # SCO's distance from stationarity); a polished one that fails where the SCO's
-                # point passed is dropped
+                # the exact validator judges the polished points (they moved by the SCO's distance
+                # from stationarity; the refined ones were judged by `accept`); a polished one that
+                # fails where the SCO's point passed is dropped
                 t0 = time.perf_counter()
-                idx = torch.nonzero(polished | refined).flatten()
-                v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
-                ok = v.valid.to(dev)
-                if pose is not None:
-                    ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
-                for j, b in enumerate(idx.tolist()):
-                    if bool(ok[j]) or not bool(success[b]) or bool(refined[b]):
-                        verdicts[b] = (v, j, bool(ok[j]))
-                    else:
-                        polished[b] = False
+                idx = torch.nonzero(polished).flatten()
+                if idx.numel():
+                    v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
+                    ok = v.valid.to(dev)
+                    if pose is not None:
+                        ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
+                    for j, b in enumerate(idx.tolist()):
+                        if bool(ok[j]) or not bool(success[b]):
+                            verdicts[b] = (v, j, bool(ok[j]))
+                        else:
+                            polished[b] = False
                 t_val += time.perf_counter() - t0
                 kkt_res = torch.where(polished, kkt_res[1], kkt_res[0])
                 keep = polished.to(sco.traj.device)
@@ -832,7 +877,11 @@ class Planner(nn.Module):
             # not converged point), never OK; PlanResult.status keeps the true values
             stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
                                                            int(Status.CANCELLED)], device=sco.status.device))
-            approximate = None
+            approximate = kkt_point = None
+            if polished is not None:
+                # the polished points that are KKT points to KKT_TOL: their rows are classified
+                # with the tolerance of such a point, not the SCO's (`differentiable_traj`)
+                kkt_point = polished.to(sco.status.device) & (kkt_res.to(sco.status.device) <= KKT_TOL)
             if polished is not None and self.newton_polish:
                 # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
                 # stopped it first and the polish did not take it to one: its active set keeps
@@ -846,7 +895,7 @@ class Planner(nn.Module):
             report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
                                                      mode=self.backward, adjoint=self.adjoint_settings, report=report,
-                                                     approximate=approximate)
+                                                     approximate=approximate, kkt_point=kkt_point)
         start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
@@ -872,7 +921,8 @@ class Planner(nn.Module):
             timings=timings,
         )
 
-    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True):
+    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True,
+                settings: SCOSettings | None = None):
         """The kept solutions Newton-polished on their active sets (converged ones only).
 
         Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
@@ -883,9 +933,11 @@ class Planner(nn.Module):
         ``max(cnt_tolerance, 1e-6)``, and ``multiplier_tol``), so the polish solves exactly the
         system whose implicit derivative the adjoint takes. 4 Newton steps (quadratic
         convergence: from the SCO's stopping point, about 1e-3 to 1e-7 from stationary, to
-        round-off). With ``polish=False`` only the residual is measured (no step)."""
+        round-off). With ``polish=False`` only the residual is measured (no step). ``settings``:
+        the SCO settings the points were solved with (default the planner's)."""
         adj = self.adjoint_settings or AdjointSettings()
-        tol = adj.active_tol if adj.active_tol is not None else max(self.settings.cnt_tolerance, 1e-6)
+        settings = settings or self.settings
+        tol = adj.active_tol if adj.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
         dev = sco.traj.device
         use = (sco.status == int(Status.CONVERGED)).to(dev)
         zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
@@ -898,36 +950,73 @@ class Planner(nn.Module):
         residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
         return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
 
-    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict):
+    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, accept=None):
         """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
         KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
-        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12), from TrajOpt's
-        initial penalty and trust box; the final rows and multipliers of the whole batch at the
-        new trajectories. Returns (sco, refined (B,) bool: rows whose continued solve converged)."""
+        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12) and a row for every
+        piece of a collision pair (`_kink_terms`), from TrajOpt's initial penalty and a trust box
+        of ten times TrajOpt's smallest (`REFINE_TRUST`: the point is converged by TrajOpt's
+        tolerances, the box grows back by ``trust_expand_ratio`` per accepted step; measured on
+        box, problem 0: from 0.1 the continued point was one the polish could not finish, from
+        1e-3 it polished to 2e-15); the final rows and multipliers of the whole batch at the new
+        trajectories. ``accept(idx (k,), traj (k, T, n)) -> (k,) bool`` decides which converged
+        continued points replace the SCO's (default all). Returns (sco, refined (B,) bool: rows
+        whose continued solve converged and was accepted)."""
         dev = sco.traj.device
         idx = torch.nonzero(rows).flatten()
-        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0))
+        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0, trust_box_size=REFINE_TRUST))
         sub = problem.select(idx)
+        terms = self._kink_terms(terms)
         res = solver.solve(sub, terms, sco.traj[idx], final=False)
         for key in ("terms", "qp_build", "qp"):
             timings[key] += res.timings[key]
-        ok = (res.status.to(dev) == int(Status.CONVERGED))
+        # an iteration-limited continuation is kept too when it is feasible: the polish decides
+        # whether it is a KKT point (measured on bookshelf_small, problem 0: 200 iterations
+        # without TrajOpt's stop, then polished from 2.5e-3 to 2e-14)
+        ok = ((res.status.to(dev) == int(Status.CONVERGED)) | (res.status.to(dev) == int(Status.ITERATION_LIMIT))) \
+            & (res.violation.to(dev) <= self.settings.cnt_tolerance)
+        if accept is not None and bool(ok.any()):
+            ok[ok.clone()] = accept(idx[ok], res.traj[ok].to(sco.traj))
         refined = torch.zeros_like(rows)
         refined[idx[ok]] = True
         traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
         traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
         iterations = sco.iterations.clone()
-        iterations[idx] += res.iterations.to(iterations)
+        iterations[idx[ok]] += res.iterations.to(iterations)[ok]
         qp_solves = sco.qp_solves.clone()
         qp_solves[idx] += res.qp_solves.to(qp_solves)
-        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (its box is
-        # the continued solve's last trust box: a loose QP's row multipliers are off by its eps)
-        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (a loose
+        # QP's row multipliers are off by its eps), in a box of REFINE_TRUST at least: the
+        # continued solve ends on a box of 1e-9, whose bounds then take up the stationarity
+        # residual in place of the rows' multipliers (measured on box: the polish from there
+        # diverged or converged from run to run, by round-off in those multipliers)
+        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu,
+                                                                              trust.clamp_min(REFINE_TRUST))
         for key in ("terms", "qp_build", "qp"):
             timings[key] += t_fin[key]
         return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,
                                    multipliers=multipliers, merit=merit, violation=violation, iterations=iterations,
                                    qp_solves=qp_solves), refined
+
+    @staticmethod
+    def _kink_terms(terms: list) -> list:
+        """``terms`` with each `Collision` term replaced by a copy that keeps a row for every
+        sub-segment of a pair within ``d_check`` of its closest one (``tie = d_check``: the pieces
+        that the pair rule itself would keep), or ``terms`` itself when it has none to change.
+
+        A continuous row is the min of its pair's swept distance over the sub-segments; where two
+        of them are equally close that min has a kink, a point TrajOpt's loop can stop at and no
+        KKT point of one smooth row. Each piece as its own row describes the same feasible set
+        and makes it a regular KKT point. The copy shares everything else (model, parameters):
+        its rows are the original term's rows (`Collision.row_values` reads them alike)."""
+        out, changed = [], False
+        for t in terms:
+            if isinstance(t, Collision) and t.continuous and t.tie < t.d_check:
+                t = copy.copy(t)
+                t.tie = t.d_check
+                changed = True
+            out.append(t)
+        return out if changed else terms
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:

@@ -19,7 +19,11 @@ inactive        ineq: the rest (``v < -tol``, ``λ ≈ 0``)     dropped (λ set 
 
 An inequality's activity is decided by its multiplier (the final QP is solved at x*: a positive
 multiplier means the row binds there, even when a loosely converged x* left it a little inside);
-the value tolerance only separates weakly active rows from inactive and violated ones.
+the value tolerance only separates weakly active rows from inactive and violated ones. At a
+point the SCO left to TrajOpt's tolerances that is its cnt_tolerance (1e-4); at a Newton-polished
+KKT point (`torchtraj._backward.polish`, residual <= 1e-9) the planner passes a tight one per
+problem (`torchtraj._backward.adjoint.KKT_POINT_TOL`): a row 60 µm inside its boundary is inactive
+there, not weakly active.
 
 Joint limits are the QP's box: a free coordinate within tol of a finite limit is held there
 (a constant row of the KKT system; its multiplier does not enter the θ-derivative).
@@ -54,8 +58,12 @@ class RowClasses:
     weak: list
 
 
-def classify_rows(terms, rows, multipliers, active_tol: float, multiplier_tol: float) -> RowClasses:
-    """Classify every eq/ineq row (see the module doc); cost rows get ``lam = 0``, inactive."""
+def classify_rows(terms, rows, multipliers, active_tol, multiplier_tol: float) -> RowClasses:
+    """Classify every eq/ineq row (see the module doc); cost rows get ``lam = 0``, inactive.
+
+    ``active_tol``: a float, or a ``(P,)`` tensor of per-problem tolerances (indexed by each
+    row's problem: the planner classifies Newton-polished points, KKT points to round-off, with a
+    tight one)."""
     lam_out, act_out, weak_out = [], [], []
     for term, r, lam in zip(terms, rows, multipliers):
         v = r.value.detach()  # (R,)
@@ -66,22 +74,29 @@ def classify_rows(terms, rows, multipliers, active_tol: float, multiplier_tol: f
             act_out.append(no)
             weak_out.append(no)
             continue
-        near = v.abs() <= active_tol
+        if isinstance(active_tol, Tensor):
+            active_tol_r = active_tol.to(v)[r.batch.to(v.device)]  # (R,)
+        else:
+            active_tol_r = active_tol
+        near = v.abs() <= active_tol_r
         if term.kind == "eq":
             active, weak = near, no
             keep = torch.ones_like(near)  # violated eq rows keep their (fixed) multiplier
         else:
-            active = (lam > multiplier_tol) & (v <= active_tol)
+            active = (lam > multiplier_tol) & (v <= active_tol_r)
             weak = near & ~active
-            keep = active | (v > active_tol)
+            keep = active | (v > active_tol_r)
         lam_out.append(torch.where(keep, lam, torch.zeros_like(lam)))
         act_out.append(active)
         weak_out.append(weak)
     return RowClasses(lam_out, act_out, weak_out)
 
 
-def active_bounds(free: Tensor, lower: Tensor, upper: Tensor, tol: float) -> Tensor:
-    """``(P, F, n)`` bool: free coordinates within ``tol`` of a finite joint limit."""
+def active_bounds(free: Tensor, lower: Tensor, upper: Tensor, tol) -> Tensor:
+    """``(P, F, n)`` bool: free coordinates within ``tol`` (a float or ``(P,)`` per problem) of a
+    finite joint limit."""
+    if isinstance(tol, Tensor):
+        tol = tol.to(free)[:, None, None]  # (P, 1, 1)
     lo = torch.isfinite(lower) & (free - lower <= tol)
     hi = torch.isfinite(upper) & (upper - free <= tol)
     return lo | hi
