@@ -11,6 +11,7 @@ from torchtraj._backward.adjoint import AdjointSettings, GradientStatus, differe
 from torchtraj._backward.gradcheck import check_gradients
 from torchtraj._backward.kkt import band_from_dense, dense_from_band, solve_banded, solve_dense
 from torchtraj.optim.problem import PoseTarget, Problem
+from torchtraj.optim.sco import Status
 from torchtraj.optim.terms import AutogradTerm, JointAcceleration, JointGoalCost, JointVelocity, Rows, Term, UserTerm
 
 T = 8
@@ -182,6 +183,7 @@ def test_batch_isolation_and_failed_problems():
 
 def test_unconverged_problem_gets_zero_gradient():
     pl = make_planner(T, settings=tight_settings(max_iter=2))
+    pl.newton_polish = False  # the polish would finish this feasible point to a KKT point (below)
     start, goal, world = make_inputs()
     start.requires_grad_(True)
     res = pl(start, goal, world)
@@ -194,6 +196,28 @@ def test_unconverged_problem_gets_zero_gradient():
     res = pl(start, goal, world)
     (loss_weights(T) * res.traj[0]).sum().backward()
     assert torch.isfinite(start.grad).all() and start.grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("max_iter", [1, 2])
+def test_polish_finishes_a_feasible_iteration_limited_point(max_iter):
+    """A feasible point stopped by the iteration limit is Newton-polished; where the polish reaches
+    a KKT point (KKT_TOL), that point is returned and differentiated exactly (OK, against finite
+    differences of converged re-solves); PlanResult.status still says ITERATION_LIMIT."""
+    pl = make_planner(T, settings=tight_settings(max_iter=max_iter))
+    start, goal, world = make_inputs()
+    s = start.clone().requires_grad_(True)
+    res = pl(s, goal, world)
+    assert int(res.status[0]) == Status.ITERATION_LIMIT and bool(res.polished[0])
+    assert float(res.kkt_residual[0]) <= 1e-9 and int(res.gradient[0]) == GradientStatus.OK
+    (loss_weights(T) * res.traj[0]).sum().backward()
+    full = make_planner(T)
+    s_full = start.clone().requires_grad_(True)
+    ref = full(s_full, goal, world)
+    (loss_weights(T) * ref.traj[0]).sum().backward()
+    # the same KKT point as the converged solve, so the same gradient (which the finite-difference
+    # tests above check against re-solves)
+    assert torch.allclose(res.traj.detach(), ref.traj.detach(), atol=1e-7)
+    assert torch.allclose(s.grad, s_full.grad, rtol=1e-6, atol=1e-9)
 
 
 class _NaNDerivative(AutogradTerm):
@@ -265,10 +289,15 @@ def test_settings_are_checked():
         AdjointSettings(unconverged="maybe")
 
 
-def test_pose_goal_gradients():
-    """A PoseTarget goal (position and quaternion of the hand; the last waypoint is free)."""
+@pytest.mark.parametrize("offset", [0.0, 0.1])
+def test_pose_goal_gradients(offset):
+    """A PoseTarget goal (position and quaternion of the hand; the last waypoint is free). The SCO
+    alone stops at its iteration limit here (its l1 steps crawl along the arm's self-motion); the
+    Newton polish finishes the feasible point to a KKT point, which the adjoint differentiates
+    (NOT_CONVERGED before the polish took iteration-limited points)."""
     pl = make_planner(T, user_term=False)
     start, goal, world = make_inputs()
+    goal = goal + offset * torch.tensor([1.0, -1, 1, -1, 1, -1, 1], dtype=goal.dtype)[: goal.shape[-1]]
     pose = pl.robot.link_poses(goal)[0, pl.robot.link_index("panda_hand")]  # (4, 4)
     R = pose[:3, :3]
     w = torch.sqrt(1 + R.trace()) / 2

@@ -170,6 +170,14 @@ def _thread_limits():
         yield
 
 
+def _polishable(sco: SCOResult, settings: SCOSettings) -> Tensor:
+    """(B,) bool: the kept solutions the Newton polish may try to finish: converged ones, and
+    feasible ones the iteration limit stopped (a KKT point may lie a few Newton steps away; such
+    a point is kept only if the polish reaches KKT_TOL, and it is never continued by `_refine`)."""
+    limited = (sco.status == int(Status.ITERATION_LIMIT)) & (sco.violation.to(sco.status.device) <= settings.cnt_tolerance)
+    return (sco.status == int(Status.CONVERGED)) | limited
+
+
 def _gather_validation(verdicts: list) -> ValidationResult:
     """One `ValidationResult` from per-problem pieces ``(result, row, _)``."""
     cat = lambda name: torch.stack([getattr(v, name)[j] for v, j, _ in verdicts])  # noqa: E731
@@ -889,8 +897,16 @@ class Planner(nn.Module):
                 # stopped, and its status says the gradient is approximate (measured on box: the
                 # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away)
                 approximate = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
-            sco_b = dataclasses.replace(sco, status=torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)),
-                                                                sco.status))
+            status_b = torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)), sco.status)
+            if kkt_point is not None:
+                # a feasible iteration-limited point the polish took to a KKT point (to KKT_TOL) is
+                # differentiated as converged: the implicit function theorem needs the KKT point,
+                # not the SCO's own stop (measured on a pose goal: TrajOpt's l1 loop crawls along
+                # the redundant arm's self-motion, merit -2e-9 per iteration, 200 iterations; the
+                # polish finishes it); PlanResult.status keeps ITERATION_LIMIT
+                status_b = torch.where(kkt_point & (status_b == int(Status.ITERATION_LIMIT)),
+                                       torch.full_like(status_b, int(Status.CONVERGED)), status_b)
+            sco_b = dataclasses.replace(sco, status=status_b)
             # the backward fills `report`; the returned status tensor is never rewritten
             report = gradient_report()
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
@@ -923,7 +939,8 @@ class Planner(nn.Module):
 
     def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True,
                 settings: SCOSettings | None = None):
-        """The kept solutions Newton-polished on their active sets (converged ones only).
+        """The kept solutions Newton-polished on their active sets (converged ones, and feasible
+        iteration-limited ones: `_polishable`).
 
         Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
         the polish kept the active set, the joint limits and lowered the KKT residual, and the
@@ -939,7 +956,7 @@ class Planner(nn.Module):
         settings = settings or self.settings
         tol = adj.active_tol if adj.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
         dev = sco.traj.device
-        use = (sco.status == int(Status.CONVERGED)).to(dev)
+        use = _polishable(sco, self.settings).to(dev)
         zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
         if not bool(use.any()):
             return sco, torch.zeros_like(use), zeros
@@ -947,6 +964,9 @@ class Planner(nn.Module):
                                      multiplier_tol=adj.multiplier_tol, iterations=4 if polish else 0)
         res0, res1 = out.residual0.to(dev), out.residual.to(dev)
         keep = use & out.consistent.to(dev) & torch.isfinite(res1) & (res1 <= res0) if polish else torch.zeros_like(use)
+        # an iteration-limited point is replaced only by a KKT point (the polish finished it);
+        # one Newton cannot finish stays where the SCO stopped (NOT_CONVERGED)
+        keep &= (sco.status.to(dev) == int(Status.CONVERGED)) | (res1 <= KKT_TOL)
         residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
         return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
 
