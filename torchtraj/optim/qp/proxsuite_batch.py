@@ -28,10 +28,11 @@ How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
 - Infinite bounds go to proxsuite as +-1e20 (``PROXSUITE_INF``).
 - torch's intra-op thread count is restored after each call (proxsuite's ``solve_in_parallel``
   set OpenMP's count process-wide; kept as a guard).
-- Not bitwise reproducible: the same QP solved from two copies of its arrays gave solutions
-  up to 7e-12 apart (Eigen's vectorized paths depend on where proxsuite's internal buffers
-  start in memory; aligning the inputs did not change it, measured). Far below eps_abs; the
-  SCO's decisions were identical in every repeat measured (tests/test_sco.py).
+- Bitwise reproducible in proxsuite's portable (SSE2) build, which torchtraj loads
+  (`torchtraj.optim.qp._proxsuite`): in its AVX2 / AVX-512 builds the same QP solved from two
+  copies of its arrays gave solutions a few 1e-15 apart (Eigen's vectorized loops follow where
+  the buffers lie in memory), which the SCO's decisions grew to 3e-10 rad between two identical
+  planner calls.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from torchtraj.optim.qp._proxsuite import proxqp
 from torchtraj.optim.qp.clarabel_backend import solve_clarabel
 from torchtraj.optim.qp.presolve import Reduction, presolve
 from torchtraj.optim.qp.problem import PROXSUITE_INF, QPProblem, QPResult, QPSettings, QPStatus, unsolved
@@ -184,8 +186,6 @@ class BatchQPSolver:
 
     def _proxsuite(self, q: QPProblem, p: QPProblem, red: Optional[Reduction], slot: _Slot) -> QPResult:
         """Solve the (reduced) problem q of the full problem p in the slot's QP."""
-        from proxsuite import proxqp
-
         s = self.settings
         n, me, mi = q.dims
         if n == 0 and me == 0 and mi == 0:  # everything eliminated by the presolve
