@@ -81,8 +81,9 @@ def verdict(series: list[tuple[int, float, float]], tolerance_mb: float) -> dict
     return out
 
 
-def soak_env(steps: int, num_envs: int, every: int, seed: int, record) -> list[tuple[int, float, float]]:
-    env = gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=num_envs)
+def soak_env(steps: int, num_envs: int, every: int, seed: int, record, collision: str | None = None) -> list:
+    kwargs = {} if collision is None else {"collision": collision}
+    env = gymnasium.make_vec("torchtraj/PandaReach-v0", num_envs=num_envs, **kwargs)
     env.action_space.seed(seed)
     env.reset(seed=seed)
     series = [sample(0)]
@@ -163,6 +164,8 @@ def main(argv=None) -> None:
     parser.add_argument("--tolerance-mb", type=float, default=5.0)
     parser.add_argument("--parts", nargs="+", default=["env", "planner"], choices=["env", "planner"])
     parser.add_argument("--n-steps", type=int, default=None, help="planner waypoints (default: Planner's)")
+    parser.add_argument("--collision", default=None, choices=["spheres", "fcl"],
+                        help="the env's collision backend (default: the env's own default)")
     parser.add_argument("--problem", default="arm", choices=["arm", "mbm"],
                         help="planner soak problems: a 2-link arm and one box (default; 10^4 calls fit in "
                              "about 20 min on 2 busy cores), or the bundled Panda MBM problems")
@@ -178,7 +181,7 @@ def main(argv=None) -> None:
         return record
 
     if "env" in args.parts:
-        series = soak_env(args.steps, args.num_envs, args.every, args.seed, recorder("env"))
+        series = soak_env(args.steps, args.num_envs, args.every, args.seed, recorder("env"), args.collision)
         out["env"] = {"rss_mb": series, "complete": True, **verdict(series, args.tolerance_mb)}
     if "planner" in args.parts:
         series = soak_planner(args.calls, args.every, args.n_steps, args.problem, args.seed, recorder("planner"))

@@ -64,7 +64,7 @@ call; the whole batch's in the vector env; a `Timing`, `float()` gives seconds),
 ## Arguments
 
 `gymnasium.make("envs:torchtraj/PandaReach-v0", render_mode=None, families=None, n_steps=8,
-n_exec=3, max_delta=1.0, collision="fcl", d_safe=0.01, warm_start=True,
+n_exec=3, max_delta=1.0, collision="spheres", d_safe=0.01, warm_start=True,
 validate_resolution=0.02, max_obstacles=24, problems=None, robot=None)`; `problems` (a list
 of `MBMProblem`) and `robot` (a float64 Panda) let several environments share loaded data.
 `gymnasium.make_vec(..., num_envs=N)` gives `PandaReachVectorEnv`: all N plan in one batched
@@ -88,7 +88,7 @@ from envs._checks import (check_action, check_int, check_number, check_render_mo
                           vector_reset_seed, vector_seeds)
 from envs._render import draw_reach, new_figure
 from envs.reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
-from torchtraj import COLLISION_BACKENDS, Planner, Robot, World, make_collision_model, robots
+from torchtraj import COLLISION_BACKENDS, CollisionModel, Planner, Robot, World, robots
 from torchtraj.data import MBMProblem, load_mbm_problems
 
 __all__ = ["PandaReachEnv", "PandaReachVectorEnv"]
@@ -112,13 +112,17 @@ def _build(families, problems, robot, collision, n_steps, n_exec, max_delta, d_s
         if not isinstance(p, MBMProblem):
             raise TypeError(f"problems[{i}]: expected an MBMProblem (torchtraj.data.load_mbm_problems), "
                             f"received {type(p).__name__}")
+    if not isinstance(collision, (str, CollisionModel)):
+        raise TypeError(f"collision: expected one of {sorted(COLLISION_BACKENDS)} or a CollisionModel, "
+                        f"received {type(collision).__name__}")
     if isinstance(collision, str) and collision not in COLLISION_BACKENDS:
         raise ValueError(f"collision: expected one of {sorted(COLLISION_BACKENDS)} or a CollisionModel, "
                          f"received {collision!r}")
-    model = make_collision_model(robot, collision) if isinstance(collision, str) else collision
-    planner = Planner(robot, n_steps=n_steps, collision=model, d_safe=d_safe, backward="none",
+    # the planner builds a named backend itself, so that it gets that backend's defaults (d_self of
+    # the spheres' conservative cover); the env's clearance and target checks use the same model
+    planner = Planner(robot, n_steps=n_steps, collision=collision, d_safe=d_safe, backward="none",
                       validate_resolution=validate_resolution)
-    return config, robot, list(problems), model, planner
+    return config, robot, list(problems), planner.collision.model, planner
 
 
 def _spaces(robot, config):
@@ -140,7 +144,7 @@ class PandaReachEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, render_mode: str | None = None, families=None, n_steps: int = 8, n_exec: int = 3,
-                 max_delta: float = 1.0, collision="fcl", d_safe: float = 0.01, warm_start: bool = True,
+                 max_delta: float = 1.0, collision="spheres", d_safe: float = 0.01, warm_start: bool = True,
                  validate_resolution: float = 0.02, max_obstacles: int = 24, problems=None, robot=None):
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
@@ -194,7 +198,7 @@ class PandaReachVectorEnv(VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, render_mode: str | None = None,
-                 families=None, n_steps: int = 8, n_exec: int = 3, max_delta: float = 1.0, collision="fcl",
+                 families=None, n_steps: int = 8, n_exec: int = 3, max_delta: float = 1.0, collision="spheres",
                  d_safe: float = 0.01, warm_start: bool = True, validate_resolution: float = 0.02,
                  max_obstacles: int = 24, problems=None, robot=None):
         if not isinstance(num_envs, int) or num_envs < 1:
