@@ -65,7 +65,12 @@ call; the whole batch's in the vector env; a `Timing`, `float()` gives seconds),
 
 `gymnasium.make("envs:torchtraj/PandaReach-v0", render_mode=None, families=None, n_steps=8,
 n_exec=3, max_delta=1.0, collision="spheres", d_safe=0.01, warm_start=True,
-validate_resolution=0.02, max_obstacles=24, problems=None, robot=None)`; `problems` (a list
+validate_resolution=0.02, max_obstacles=24, problems=None, robot=None)`; `collision` is the
+planner's collision backend ("spheres", the `Planner`'s default; "fcl"; or a `CollisionModel`),
+while the env's own checks (target pull-in, clearance) are always exact (python-fcl hulls at the
+configurations). With `collision="fcl"` memory grows by about 1.3 MB per 1000 steps: python-fcl
+0.7 leaks 32 bytes for every `fcl.CollisionObject`, and the fcl backend makes one per swept hull
+(about 58 per step). `problems` (a list
 of `MBMProblem`) and `robot` (a float64 Panda) let several environments share loaded data.
 `gymnasium.make_vec(..., num_envs=N)` gives `PandaReachVectorEnv`: all N plan in one batched
 planner call.
@@ -88,7 +93,7 @@ from envs._checks import (check_action, check_int, check_number, check_render_mo
                           vector_reset_seed, vector_seeds)
 from envs._render import draw_reach, new_figure
 from envs.reach_core import ReachConfig, ReachState, obs_bounds, observe, reach_step, sample_scene, status_name
-from torchtraj import COLLISION_BACKENDS, CollisionModel, Planner, Robot, World, robots
+from torchtraj import COLLISION_BACKENDS, CollisionModel, Planner, Robot, World, make_collision_model, robots
 from torchtraj.data import MBMProblem, load_mbm_problems
 
 __all__ = ["PandaReachEnv", "PandaReachVectorEnv"]
@@ -119,10 +124,15 @@ def _build(families, problems, robot, collision, n_steps, n_exec, max_delta, d_s
         raise ValueError(f"collision: expected one of {sorted(COLLISION_BACKENDS)} or a CollisionModel, "
                          f"received {collision!r}")
     # the planner builds a named backend itself, so that it gets that backend's defaults (d_self of
-    # the spheres' conservative cover); the env's clearance and target checks use the same model
+    # the spheres' conservative cover). The env's own checks (target pull-in, clearance reward) are
+    # exact whatever the planner's model: python-fcl hulls at single configurations (pooled
+    # objects, no swept hulls: nothing leaks, see torchtraj/collision/fcl_objects.py); with the
+    # spheres' conservative cover they pulled targets in where the exact check does not
+    # (measured, seeking the goal: mean target scale 0.08 against 0.21, 1 goal reached in 320
+    # steps against 4)
     planner = Planner(robot, n_steps=n_steps, collision=collision, d_safe=d_safe, backward="none",
                       validate_resolution=validate_resolution)
-    return config, robot, list(problems), planner.collision.model, planner
+    return config, robot, list(problems), make_collision_model(robot, "fcl"), planner
 
 
 def _spaces(robot, config):
