@@ -228,3 +228,33 @@ def test_continuous_self_rows_refer_to_segments():
     (g,) = torch.autograd.grad(sd[last].sum(), x)
     assert torch.allclose(g[0, 2], rows.jac[last][0, 1], atol=1e-9)
     assert torch.allclose(rows.jac[last][0, 1], torch.tensor([-1.0, -1.0], dtype=torch.float64), atol=1e-5)
+
+
+def test_swept_hulls_of_the_previous_call_are_reused(monkeypatch):
+    """Continuous rows: a segment asked again in the next call reuses its swept hull (no new
+    fcl.CollisionObject: python-fcl leaks 32 B per object) and gives bitwise the rows of a fresh
+    model; a segment that moved gets a new hull."""
+    from torchtraj.collision import fcl_backend
+    from torchtraj.data.mbm import load_mbm_problems
+    from torchtraj.kinematics.robots import panda
+
+    robot = panda().to(torch.float64)
+    prob = load_mbm_problems("box", joint_names=robot.joint_names, dtype=torch.float64)[0]
+    s = torch.linspace(0, 1, 6, dtype=torch.float64)[:, None]
+    a = (prob.start * (1 - s) + prob.goal * s)[None]  # (1, 6, 7)
+    b = a.clone()
+    b[0, 2:4] += 0.05  # segments 1-3 move, segments 0 and 4 stay
+    made = []
+    real = fcl_backend.fcl.CollisionObject
+    monkeypatch.setattr(fcl_backend.fcl, "CollisionObject", lambda *x: made.append(1) or real(*x))
+    model = FCLCollisionModel(robot)
+    counts = []
+    for traj in (a, a, b, b):
+        before = len(made)
+        rows = model.rows(traj, prob.world, 0.1, continuous=True, self_collision=False)
+        counts.append(len(made) - before)
+        fresh = FCLCollisionModel(robot).rows(traj, prob.world, 0.1, continuous=True, self_collision=False)
+        for name in ("sd", "normal", "jac", "alpha", "time", "batch"):
+            assert torch.equal(getattr(rows, name), getattr(fresh, name)), name
+    assert counts[0] > 0 and counts[1] == 0 and counts[3] == 0  # the same segments as the call before
+    assert 0 < counts[2] < counts[0]  # b after a: only its moved segments are new

@@ -40,6 +40,7 @@ from torchtraj.collision.base import CollisionModel, CollisionRows
 from torchtraj.collision.fcl_objects import (
     ObstacleObjects,
     RobotHulls,
+    SweptHulls,
     convex,
     obb_overlap,
     obstacle_aabbs,
@@ -106,6 +107,7 @@ class FCLCollisionModel(CollisionModel):
             raise ValueError(f"support_tolerance: expected a number >= 0, received {support_tolerance}")
         self.support_tolerance = float(support_tolerance)
         self.hulls = RobotHulls(robot)
+        self.swept = SweptHulls()  # the swept hulls of the last two calls (python-fcl leaks per object)
         if len(self.hulls.link) == 0:
             raise ValueError("robot: expected a robot with collision geometry, received one with none")
 
@@ -118,6 +120,8 @@ class FCLCollisionModel(CollisionModel):
         if not bool(torch.isfinite(traj).all()):
             raise ValueError("traj: expected finite values, received NaN or Inf")
         d_max = float(d_max)
+        if continuous:
+            self.swept.next_call()
         B, T, n = traj.shape
         H = self.hulls
         links = torch.as_tensor(np.unique(H.link))  # (nL,) links with shapes
@@ -171,10 +175,13 @@ class FCLCollisionModel(CollisionModel):
         H = self.hulls
         if not continuous:
             return H.place(s, sp[b, t, s]), None, None
-        v = H.vertices[s]
-        w0 = v @ sp[b, t, s, :3, :3].T + sp[b, t, s, :3, 3]  # (V, 3)
-        w1 = v @ sp[b, t + 1, s, :3, :3].T + sp[b, t + 1, s, :3, 3]  # (V, 3)
-        return fcl.CollisionObject(convex(np.concatenate([w0, w1])), fcl.Transform()), w0, w1
+        def make():
+            v = H.vertices[s]
+            w0 = v @ sp[b, t, s, :3, :3].T + sp[b, t, s, :3, 3]  # (V, 3)
+            w1 = v @ sp[b, t + 1, s, :3, :3].T + sp[b, t + 1, s, :3, 3]  # (V, 3)
+            return fcl.CollisionObject(convex(np.concatenate([w0, w1])), fcl.Transform()), w0, w1
+
+        return self.swept.get((s, sp[b, t, s].tobytes(), sp[b, t + 1, s].tobytes()), make)
 
     def _split(self, sd, pr, po, nrm, w0, w1, pose0, pose1):
         """TrajOpt's split of a swept-hull row between the two poses of the segment."""

@@ -29,7 +29,7 @@ import torch
 
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["convex", "RobotHulls", "ObstacleObjects", "obstacle_aabbs", "obstacle_obbs", "obb_overlap", "numpy_fk_batch",
+__all__ = ["convex", "RobotHulls", "SweptHulls", "ObstacleObjects", "obstacle_aabbs", "obstacle_obbs", "obb_overlap", "numpy_fk_batch",
            "signed_distance"]
 
 _DIST_REQ = dict(enable_nearest_points=True, enable_signed_distance=True)
@@ -104,6 +104,46 @@ def _give_all(pool: _Pool, taken: list) -> None:
 # hull holds its vertices, so at most 256 free ones are kept (a stream of new meshes then costs
 # 32 bytes per mesh object, not the whole hull).
 _POOL = _Pool({"mesh": 256})
+
+
+class SweptHulls:
+    """The swept hulls (``fcl.CollisionObject`` of a shape's vertices at two poses) of an owner's
+    current and previous call, by ``(shape, pose0 bytes, pose1 bytes)``.
+
+    A swept hull's vertices change with every motion, so its object cannot come from a pool
+    (``fcl.Convex`` has no vertex setter) and each new one costs python-fcl's 32 bytes (module
+    doc). But the SCO asks for the same segments in consecutive calls (its final rows at the
+    accepted iterate, the check of a candidate it then accepts): measured in PandaReach with
+    ``collision="fcl"`` (20 vector steps of 8), 4,024 of 9,247 swept hulls were already made in
+    the same or the previous call, and 5,296 in any earlier one. Keeping those two calls' hulls
+    makes each of the 4,024 once; the key holds the exact pose bytes, so a hit is the same hull.
+    """
+
+    def __init__(self) -> None:
+        self._current, self._previous = {}, {}
+
+    def next_call(self) -> None:
+        """Start a call: the previous call's hulls not asked for again in the call that just ended
+        are dropped."""
+        self._previous, self._current = self._current, {}
+
+    def get(self, key, make):
+        """The hull of ``key``, made by ``make()`` (-> (object, w0, w1)) unless this call or the
+        previous one made it."""
+        item = self._current.get(key)
+        if item is None:
+            item = self._previous.pop(key, None)
+            if item is None:
+                item = make()
+            self._current[key] = item
+        return item
+
+    # fcl objects cannot be pickled or deep-copied: a copy starts empty
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state) -> None:
+        self.__init__()
 
 
 class RobotHulls:
