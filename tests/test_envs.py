@@ -217,3 +217,28 @@ def test_train_reach_example_runs(tmp_path, shared):
     curves = mod.main(["--timesteps", "8", "--num-envs", "2", "--eval-episodes", "1", "--episode-steps", "2",
                        "--problems", "2", "--out", str(tmp_path)], shared=shared)
     assert set(curves) == {"random", "agent"} and os.path.exists(tmp_path / "train_reach.png")
+
+
+def test_reach_steps_make_no_fcl_collision_objects(shared, monkeypatch):
+    """python-fcl 0.7 leaks 32 B per fcl.CollisionObject made (torchtraj/collision/fcl_objects.py):
+    PandaReach's default path (spheres planner, exact checks with pooled fcl objects) makes none
+    per step once warm, so its memory stays flat (benchmarks/soak.py). With the former default
+    (collision="fcl": a swept hull per candidate segment) this counted about 58 per step."""
+    from torchtraj.collision import fcl_backend, fcl_objects
+
+    made = []
+    real = fcl_objects.fcl.CollisionObject
+
+    def counting(*args):
+        made.append(1)
+        return real(*args)
+
+    vec = make_vec(REACH, shared, 2)
+    vec.action_space.seed(0)
+    vec.reset(seed=0)
+    vec.step(vec.action_space.sample())  # warm: the pools hold this scene's objects now
+    monkeypatch.setattr(fcl_objects.fcl, "CollisionObject", counting)  # one fcl module: both see it
+    assert fcl_backend.fcl is fcl_objects.fcl
+    for _ in range(4):
+        vec.step(vec.action_space.sample())
+    assert len(made) == 0, f"{len(made)} fcl.CollisionObject made in 4 warm steps"
