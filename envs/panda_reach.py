@@ -77,7 +77,9 @@ planner call.
 
 ## Version History
 
-* v0: initial version (torchtraj 0.1.0).
+* v0: initial version (torchtraj 0.1.0). Later in 0.1: the planner's collision backend defaults to
+  "spheres" (was "fcl", whose swept hulls leak python-fcl objects), and the target and clearance
+  checks are exact fcl checks whatever the planner's backend.
 """
 from __future__ import annotations
 
