@@ -118,13 +118,76 @@ def test_linearize_equals_the_base_term(base_classes):
 
     new = Collision(make_collision_model(robot, "spheres"), d_self=-0.02)
     old = old_term_cls(model_cls(robot), d_self=-0.02)
+    dropped = 0
     for name, traj in trajs.items():
         a, b = new.linearize(traj, _Problem()), old.linearize(traj, _Problem())
-        assert len(a) == len(b) > 100, name
-        for f in ("batch", "time", "key", "end_index"):
-            assert torch.equal(getattr(a, f), getattr(b, f)), (name, f)
+        # deliberate change (issue 11, speed2): self pairs are cut at their own d_self + d_check,
+        # the reference cut them at max(d_safe, d_self) + d_check; every other row is the same
+        keep = _within_own_cutoff(b, d_check=new.d_check, d_self=new.d_self)
+        dropped += int((~keep).sum())
+        assert len(a) == int(keep.sum()) > 100, name
+        for f in ("batch", "time", "end_index"):
+            assert torch.equal(getattr(a, f), getattr(b, f)[keep]), (name, f)
+        assert torch.equal(a.key, torch.arange(len(a)))
         for f in ("value", "jac", "margin"):
-            assert torch.allclose(getattr(a, f), getattr(b, f), rtol=0, atol=1e-12), (name, f)
+            assert torch.allclose(getattr(a, f), getattr(b, f)[keep], rtol=0, atol=1e-12), (name, f)
+    assert dropped > 50  # the change is exercised
+
+
+def _within_own_cutoff(rows, d_check, d_self):
+    """(R,) bool: the rows of a reference `CollisionTermRows` that are not self rows beyond d_self + d_check."""
+    Rd = 0 if rows.discrete is None else len(rows.discrete)
+    parts = [p for p in (rows.discrete, rows.continuous) if p is not None]
+    sd = torch.cat([p.sd for p in parts])
+    other = torch.cat([p.other for p in parts])
+    assert sd.shape[0] == len(rows) and torch.equal(rows.key, torch.arange(len(rows))) and Rd <= len(rows)
+    return ~((other < 0) & (sd >= d_self + d_check))
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_self_cutoff_drops_only_far_self_rows(continuous):
+    """``rows(d_max, d_self_max=x)`` is ``rows(d_max)`` less the self rows with sd >= x (same order,
+    bitwise the same fields)."""
+    robot, world, trajs = _inputs(torch.float64)
+    model = make_collision_model(robot, "spheres")
+    q = _fine(trajs["wiggle"]) if continuous else trajs["wiggle"]
+    full = model.rows(q, world, 0.05, continuous=continuous)
+    cut = model.rows(q, world, 0.05, continuous=continuous, d_self_max=0.02)
+    keep = (full.other >= 0) | (full.sd < 0.02)
+    assert 0 < int((~keep).sum()) and int((full.other < 0)[keep].sum()) > 10
+    sub = full.select(keep)
+    for f in ("batch", "time", "link", "other") + FIELDS:
+        assert torch.equal(getattr(cut, f), getattr(sub, f)), f
+    with pytest.raises(ValueError, match="d_self_max"):
+        model.rows(q, world, 0.05, continuous=continuous, d_self_max=float("nan"))
+
+
+def test_term_filters_a_model_without_its_own_self_cutoff():
+    """A backend whose `rows` has no ``d_self_max`` (the fcl one) gets the larger cut-off and the
+    term filters: the same linearization as the sphere model's own cut-off."""
+    robot, world, trajs = _inputs(torch.float64)
+    model = make_collision_model(robot, "spheres")
+
+    class _Plain:  # the sphere model behind a `rows` without d_self_max
+        def __init__(self):
+            self.robot = robot
+
+        def rows(self, traj, world, d_max, continuous=False, self_collision=True):
+            return model.rows(traj, world, d_max, continuous=continuous, self_collision=self_collision)
+
+        def distance(self, traj, world, rows):
+            return model.distance(traj, world, rows)
+
+    class _Problem:
+        def __init__(self):
+            self.world, self.robot, self.fixed_end = world, robot, True
+
+    native, plain = Collision(model, d_self=-0.02), Collision(_Plain(), d_self=-0.02)
+    assert native._own_self_cutoff and not plain._own_self_cutoff
+    a, b = native.linearize(trajs["wiggle"], _Problem()), plain.linearize(trajs["wiggle"], _Problem())
+    assert len(a) == len(b) > 100
+    for f in ("batch", "time", "key", "end_index", "value", "jac", "margin"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
 
 
 @pytest.mark.parametrize("continuous", [False, True])

@@ -135,7 +135,7 @@ class CollisionModel(nn.Module):
         self.robot = robot
 
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
-             self_collision: bool = True) -> CollisionRows:
+             self_collision: bool = True, d_self_max: float | None = None) -> CollisionRows:
         """All pairs with signed distance below ``d_max``, with their linearization.
 
         Args:
@@ -145,6 +145,8 @@ class CollisionModel(nn.Module):
             continuous: rows for the swept volume of each segment ``(t, t + 1)``
                 (T - 1 segments) instead of the waypoints.
             self_collision: add the robot's self-collision pairs.
+            d_self_max: self-collision rows are kept where ``sd < d_self_max`` instead (pass
+                ``d_self + d_check`` when self pairs have their own margin); default ``d_max``.
 
         Returns:
             `CollisionRows` (values detached from the autograd graph).

@@ -351,11 +351,16 @@ class SphereCollisionModel(CollisionModel):
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
-             self_collision: bool = True) -> CollisionRows:
+             self_collision: bool = True, d_self_max: float | None = None) -> CollisionRows:
         """See `CollisionModel.rows`; values are detached."""
         world = self.check_inputs(traj, world, d_max)
         B, T, n = traj.shape
         d_max = float(d_max)
+        if d_self_max is None:
+            d_self_max = d_max
+        elif not float(d_self_max) == float(d_self_max):
+            raise ValueError(f"d_self_max: expected a number or None, received {d_self_max}")
+        d_self_max = float(d_self_max)
         if continuous and T < 2:
             return CollisionRows.empty(n, traj.dtype, traj.device, True)
         with torch.no_grad():
@@ -370,9 +375,9 @@ class SphereCollisionModel(CollisionModel):
                     floor = self.self_pair_floor if self.cull_self_pairs and bool(
                         self.self_pair_floor.isfinite().any()) else None
                 else:
-                    pairs, floor = self.active_self_pairs(d_max), None
+                    pairs, floor = self.active_self_pairs(d_self_max), None
                 if pairs.shape[0] > 0:
-                    parts.append(self_collision_rows(self, kin, pairs, B, T, d_max, continuous, floor))
+                    parts.append(self_collision_rows(self, kin, pairs, B, T, d_self_max, continuous, floor))
         parts = [p for p in parts if p is not None]
         if not parts:
             return CollisionRows.empty(n, traj.dtype, traj.device, continuous)

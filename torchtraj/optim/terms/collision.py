@@ -1,6 +1,7 @@
 """TrajOpt's collision term on top of a `CollisionModel` (torchtraj.collision)."""
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import torch
@@ -54,6 +55,33 @@ class Collision(Term):
         if not tie >= 0:
             raise ValueError(f"tie: expected >= 0, got {tie!r}")
         self.tie = float(tie)
+        # whether the model takes self pairs' own cut-off (`CollisionModel.rows(d_self_max=...)`);
+        # a model that does not gets the larger of the two cut-offs and its rows are filtered here
+        try:
+            self._own_self_cutoff = "d_self_max" in inspect.signature(model.rows).parameters
+        except (TypeError, ValueError):
+            self._own_self_cutoff = False
+
+    def _rows(self, traj: Tensor, world, continuous: bool):
+        """The model's rows within each pair's own "margin + d_check": obstacle pairs below
+        ``d_safe + d_check``, self pairs below ``d_self + d_check``.
+
+        A row is a hinge ``margin - sd <= 0``; d_check is how far beyond its margin a pair is kept
+        in the linearized problem. One cut-off ``max(d_safe, d_self) + d_check`` for both (the
+        formulation before) kept self pairs up to ``d_safe - d_self`` (3 cm with the planner's
+        defaults) beyond their d_check: inactive hinges that only add QP rows and the work of
+        measuring them (about 40% of the self rows on perturbed MotionBenchMaker trajectories).
+        """
+        d_obst, d_selfm = self.d_safe + self.d_check, self.d_self + self.d_check
+        if not self.self_collision or d_obst == d_selfm:
+            return self.model.rows(traj, world, d_obst, continuous=continuous, self_collision=self.self_collision)
+        if self._own_self_cutoff:
+            return self.model.rows(traj, world, d_obst, continuous=continuous, self_collision=True,
+                                   d_self_max=d_selfm)
+        part = self.model.rows(traj, world, max(d_obst, d_selfm), continuous=continuous, self_collision=True)
+        cut = torch.where(part.other < 0, d_selfm, d_obst)  # (R,)
+        keep = torch.nonzero(part.sd < cut).flatten()
+        return part if keep.shape[0] == len(part) else part.select(keep)
 
     def _margin(self, part) -> Tensor:
         """(R,) the safety distance of each row: d_safe for obstacles, d_self for self pairs."""
@@ -88,8 +116,7 @@ class Collision(Term):
         """
         k = self.substeps
         fine = self._fine(traj)
-        part = self.model.rows(fine, world, max(self.d_safe, self.d_self) + self.d_check, continuous=True,
-                               self_collision=self.self_collision)
+        part = self._rows(fine, world, continuous=True)
         if k == 1 or len(part) == 0:
             return part, part.time, part.jac
         j = part.time  # fine segment index (R,)
@@ -189,12 +216,11 @@ class Collision(Term):
             zl = z.long()
             return CollisionTermRows(zl, z, zl.reshape(0, 2), traj.new_zeros(0, 2, n), zl, margin=z, end_index=zl)
         traj = traj.detach()
-        d_max = max(self.d_safe, self.d_self) + self.d_check
         batches, times, jacs, values, margins, ends_idx = [], [], [], [], [], []
         disc = cont = end_rows = None
         end_times = ()
         if self.discrete:
-            disc = self.model.rows(traj, problem.world, d_max, continuous=False, self_collision=self.self_collision)
+            disc = self._rows(traj, problem.world, continuous=False)
             m = self._margin(disc)
             batches.append(disc.batch)
             times.append(torch.stack([disc.time, disc.time], -1))  # the second block is zero
