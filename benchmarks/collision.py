@@ -12,7 +12,12 @@ initialization, so many pairs are near or in contact); rows for every pair withi
   of the trajectory cut into 4 substeps per segment (``(T - 1) * 4 + 1`` waypoints) plus the
   discrete rows of its two end poses (one linearization);
 - ``obstacles`` / ``self``: the ``planner`` calls with only the obstacle rows (no self pairs) /
-  only the self pairs (an empty world): the two shares of a linearization.
+  only the self pairs (an empty world): the two shares of a linearization;
+- ``term``: ``Collision.linearize`` itself with the Planner's defaults (d_safe 0.01, d_check
+  0.04, d_self -0.02, 4 substeps; a joint goal), this tree's term and backend against the term
+  and backend of ``--baseline``: what one SCO linearization costs, with the term's own choices
+  of cut-offs (this tree cuts self pairs at d_self + d_check, the baseline at
+  max(d_safe, d_self) + d_check: the row counts differ by design, "rows" is this tree's).
 
 The baseline is the sphere backend of another commit (files
 ``torchtraj/collision/{shapes,sphere_self,spheres}.py`` of ``--baseline``, read with
@@ -47,6 +52,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torchtraj.collision import World, make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
+from torchtraj.optim.terms.collision import Collision
 
 # the backend before the group level of the broad phase (sphere groups, per-link centre products,
 # the obstacle-table cache, the pruned dip search; issue 11, third pass);
@@ -116,6 +122,25 @@ def _call(model, mode: str, traj, world, d_max: float):
             model.rows(traj[:, [0, -1]], world, d_max, self_collision=sc)]
 
 
+def load_baseline_term(ref: str):
+    """The baseline ``Collision`` term class from commit ``ref`` (after `load_baseline`)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    src = subprocess.run(["git", "-C", root, "show", f"{ref}:torchtraj/optim/terms/collision.py"], check=True,
+                         capture_output=True, text=True).stdout
+    mod = types.ModuleType("_baseline_term_collision")
+    mod.__file__ = f"<{ref[:10]}:torchtraj/optim/terms/collision.py>"
+    sys.modules[mod.__name__] = mod
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod.Collision
+
+
+class _JointGoalProblem:
+    """What `Collision.linearize` reads of a `Problem` with a joint goal."""
+
+    def __init__(self, world, robot):
+        self.world, self.robot, self.fixed_end, self.pose_goal = world, robot, True, None
+
+
 def _compare(a, b) -> str:
     """Largest output difference of two row sets, or how many rows differ."""
     out = []
@@ -151,8 +176,8 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 10, 100])
     ap.add_argument("--waypoints", type=int, nargs="+", default=[12])
-    ap.add_argument("--modes", nargs="+", default=["discrete", "continuous", "planner", "obstacles", "self"],
-                    choices=["discrete", "continuous", "planner", "obstacles", "self"])
+    ap.add_argument("--modes", nargs="+", default=["discrete", "continuous", "planner", "obstacles", "self", "term"],
+                    choices=["discrete", "continuous", "planner", "obstacles", "self", "term"])
     ap.add_argument("--d-max", type=float, default=0.05)
     ap.add_argument("--baseline", default=BASELINE, help="git ref of the baseline backend files")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "collision.json"))
@@ -160,6 +185,7 @@ def main() -> None:
     if args.quick:
         args.batches, args.waypoints, args.dtypes, args.threads, args.repeats = [1, 10], [12], ["float32"], [1], 3
     Old = load_baseline(args.baseline)
+    OldTerm = load_baseline_term(args.baseline) if "term" in args.modes else None
     print(f"baseline {args.baseline[:10]} vs this tree; d_max={args.d_max}; load={os.getloadavg()[0]:.1f}; "
           f"torch {torch.__version__}; {os.cpu_count()} cores")
     print(f"{'thr':>3s} {'dtype':7s} {'B':>3s} {'T':>3s} {'mode':10s} {'rows':>6s} {'old ms':>8s} {'new ms':>8s} "
@@ -175,6 +201,7 @@ def main() -> None:
         t0 = time.perf_counter()
         old = Old(robot)
         init[dname]["old_init_s"] = time.perf_counter() - t0
+        terms = {"new": Collision(new, d_self=-0.02), "old": OldTerm(old, d_self=-0.02)} if OldTerm else {}
         for B in args.batches:
             world, start, goal = stack_problems(_problems(B, dtype))
             for T in args.waypoints:
@@ -183,8 +210,13 @@ def main() -> None:
                 for mode in args.modes:
                     for th in args.threads:
                         torch.set_num_threads(th)
-                        fo = (lambda: _call(old, mode, traj, world, args.d_max))
-                        fn = (lambda: _call(new, mode, traj, world, args.d_max))
+                        if mode == "term":
+                            prob = _JointGoalProblem(world, robot)
+                            fo = (lambda: terms["old"].linearize(traj, prob))
+                            fn = (lambda: terms["new"].linearize(traj, prob))
+                        else:
+                            fo = (lambda: _call(old, mode, traj, world, args.d_max))
+                            fn = (lambda: _call(new, mode, traj, world, args.d_max))
                         t_old, t_new = _time_pair([fo, fn], args.repeats)
                         ops = []
                         for f in (fo, fn):
@@ -192,8 +224,12 @@ def main() -> None:
                                 f()
                             ops.append(c.ops)
                         rows = fn()
-                        diff = _compare(rows, fo())
-                        nrows = sum(r.num_rows for r in rows)
+                        if mode == "term":
+                            nrows, ro = len(rows), len(fo())
+                            diff = "same row count" if nrows == ro else f"rows {ro} -> {nrows} (by design)"
+                        else:
+                            diff = _compare(rows, fo())
+                            nrows = sum(r.num_rows for r in rows)
                         print(f"{th:3d} {dname:7s} {B:3d} {T:3d} {mode:10s} {nrows:6d} {t_old * 1e3:8.1f} "
                               f"{t_new * 1e3:8.1f} {t_old / t_new:6.2f}x {ops[0]:7d} {ops[1]:7d}  {diff}", flush=True)
                         results.append({"threads": th, "dtype": dname, "B": B, "T": T, "mode": mode, "rows": nrows,

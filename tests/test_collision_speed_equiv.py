@@ -126,8 +126,14 @@ def test_linearize_equals_the_base_term(base_classes):
         keep = _within_own_cutoff(b, d_check=new.d_check, d_self=new.d_self)
         dropped += int((~keep).sum())
         assert len(a) == int(keep.sum()) > 100, name
-        for f in ("batch", "time", "end_index"):
+        for f in ("batch", "time"):
             assert torch.equal(getattr(a, f), getattr(b, f)[keep]), (name, f)
+        # the end-pose tables differ (self end pairs beyond d_self are no longer asked for): the
+        # same rows relaxed, each to the same end pair
+        ea, eb = a.end_index, b.end_index[keep]
+        assert torch.equal(ea >= 0, eb >= 0) and int((ea >= 0).sum()) > 0, name
+        for f in ("batch", "time", "link", "other", "sd"):
+            assert torch.equal(getattr(a.end_rows, f)[ea[ea >= 0]], getattr(b.end_rows, f)[eb[eb >= 0]]), (name, f)
         assert torch.equal(a.key, torch.arange(len(a)))
         for f in ("value", "jac", "margin"):
             assert torch.allclose(getattr(a, f), getattr(b, f)[keep], rtol=0, atol=1e-12), (name, f)

@@ -196,8 +196,10 @@ class Collision(Term):
         if not any(bool(((t == seg) & rows).any()) for _, seg, rows in fixed):
             return None, end_index, end_times
         # one query for both end poses: waypoint index 0 = start, 1 = the last waypoint
+        # (a self pair's end row relaxes only below its own margin d_self: none beyond it is asked for)
+        own = {"d_self_max": self.d_self + 1e-9} if self._own_self_cutoff and self.self_collision else {}
         ends = self.model.rows(traj[:, list(end_times)], problem.world, float(margin.max()) + 1e-9,
-                               continuous=False, self_collision=self.self_collision)
+                               continuous=False, self_collision=self.self_collision, **own)
         if len(ends) == 0:
             return None, end_index, end_times
         K = int(problem.world.num_slots)
