@@ -401,6 +401,17 @@ class SphereCollisionModel(CollisionModel):
         return table
 
     @staticmethod
+    def _distinct(key: Tensor, size: int) -> tuple[Tensor, Tensor]:
+        """The distinct values ``u (U,)`` (increasing) of ``key`` (long, values in ``[0, size)``) and
+        ``inv`` (key's shape) with ``u[inv] == key``: a mark table and its running count instead of
+        `torch.unique`'s sort (a few operations whatever the number of keys)."""
+        flat = key.reshape(-1)
+        mark = torch.zeros(size, dtype=torch.bool, device=key.device).index_fill_(0, flat, True)
+        u = mark.nonzero().squeeze(1)
+        pos = mark.cumsum(0) - 1  # (size,) index in u of each marked value
+        return u, pos.index_select(0, flat).reshape(key.shape)
+
+    @staticmethod
     def _best_first_bound(W, lg, jg, gn, N, ca, ce, r, slot_g, lim) -> Tensor:
         """``(N,)`` upper bound of each candidate's smallest sphere sd (``inf`` where no sphere's
         bound is below ``lim``): the end values of its sphere of lowest bound (``lg, jg``: each
@@ -444,8 +455,20 @@ class SphereCollisionModel(CollisionModel):
         # stage 2: exact sd of the enclosing ball(s), both ends of a sweep in one call
         bf = ball.reshape(-1, 3)
         ends = torch.stack([bt, bt + 1], 1) if continuous else bt.unsqueeze(1)  # (N, E)
-        pb = bf.index_select(0, (ends * Lc + l.unsqueeze(1)).reshape(-1)).reshape(ends.shape + (3,))  # (N, E, 3)
-        sd_b, _ = W.sd(pb, slot, normal=False)  # (N, E)
+        if continuous:
+            # waypoint t + 1 ends segment t and starts segment t + 1: the ball of each (waypoint,
+            # link, obstacle) is measured once, u (U,) these entries, inv (N, 2) each end's one
+            # (entry u = (bt * Lc + l) * K + k: u // K indexes the ball, the batch gives the slot)
+            u, inv = self._distinct((ends * Lc + l.unsqueeze(1)) * K + k.unsqueeze(1), B * T * Lc * K)
+            ue = torch.div(u, K, rounding_mode="floor")  # (U,) the ball, in bf
+            uslot = torch.div(ue, Lc * T, rounding_mode="floor") * K + (u - ue * K)  # (U,)
+            pu = bf.index_select(0, ue)  # (U, 3)
+            sd_u = W.sd(pu.unsqueeze(1), uslot, normal=False)[0][:, 0]  # (U,)
+            fi = inv.reshape(-1)
+            pb, sd_b = pu.index_select(0, fi).reshape(-1, 2, 3), sd_u.index_select(0, fi).reshape(-1, 2)  # (N, 2, .)
+        else:
+            pb = bf.index_select(0, (ends * Lc + l.unsqueeze(1)).reshape(-1)).reshape(ends.shape + (3,))  # (N, 1, 3)
+            sd_b, _ = W.sd(pb, slot, normal=False)  # (N, 1)
         lb = sd_b - br[l].unsqueeze(1)
         if continuous:
             lb = lb.min(1).values - (pb[:, 1] - pb[:, 0]).norm(dim=-1) / 2
@@ -463,7 +486,17 @@ class SphereCollisionModel(CollisionModel):
         gl = l.unsqueeze(1) * G + torch.arange(G, device=l.device)  # (N, G) group ids (l*G + g)
         gid = (ends.unsqueeze(1) * (Lc * G) + gl.unsqueeze(2)).reshape(-1)  # (N*G*E,) group g at end e
         pg = kin.groups.reshape(-1, 3).index_select(0, gid).reshape(N, G * E, 3)  # (N, G*E, 3)
-        sd_g, _ = W.sd(pg, slot, normal=False)  # (N, G*E)
+        if continuous:
+            # the group balls of each (waypoint, link, obstacle) entry that a kept sweep ends at, once:
+            # u2 (U2,) of the stage 2 entries, inv2 (N, 2); group g of entry u at (u // K) * G + g
+            u2, inv2 = self._distinct(inv.index_select(0, keep), u.shape[0])
+            slot2 = uslot.index_select(0, u2)  # (U2,)
+            pg2 = kin.groups.reshape(-1, 3).index_select(
+                0, (ue.index_select(0, u2).unsqueeze(1) * G + torch.arange(G, device=l.device)).reshape(-1))
+            sd2 = W.sd(pg2.reshape(-1, G, 3), slot2, normal=False)[0]  # (U2, G)
+            sd_g = sd2.index_select(0, inv2.reshape(-1)).reshape(N, E, G).transpose(1, 2).reshape(N, G * E)
+        else:
+            sd_g, _ = W.sd(pg, slot, normal=False)  # (N, G*E)
         lbg = sd_g.reshape(N, G, E) - self.group_radius.index_select(0, l).unsqueeze(-1)  # (N, G, E)
         pg = pg.reshape(N * G, E, 3)
         if continuous:
@@ -477,7 +510,13 @@ class SphereCollisionModel(CollisionModel):
         pgk = pg.index_select(0, kg)  # (Ng, E, 3)
         slot_g = slot.index_select(0, gn)  # (Ng,)
         sd_gk = sd_g.reshape(N * G, E).index_select(0, kg)  # (Ng, E)
-        n_gk = W.sd(pgk, slot_g)[1]  # (Ng, E, 3) the group balls' normals, for the kept groups only
+        if continuous:  # the normals of the kept groups' balls, once per (entry, group) as above
+            u3, inv3 = self._distinct(inv2.index_select(0, gn) * G + (kg - gn * G).unsqueeze(1), u2.shape[0] * G)
+            n3 = W.sd(pg2.index_select(0, u3).unsqueeze(1),
+                      slot2.index_select(0, torch.div(u3, G, rounding_mode="floor")))[1][:, 0]  # (U3, 3)
+            n_gk = n3.index_select(0, inv3.reshape(-1)).reshape(-1, E, 3)  # (Ng, E, 3)
+        else:
+            n_gk = W.sd(pgk, slot_g)[1]  # (Ng, E, 3) the group balls' normals, for the kept groups only
         # stage 3: the group's spheres (Ng, Mg); both ends of a sweep gathered at once
         idx = self.pad_index.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg)
         valid = self.pad_valid.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))
