@@ -117,7 +117,7 @@ def main():
     pol_zero = lambda o, rng, sp: np.zeros(sp.shape, np.float32)  # noqa: E731
     result = {"machine": machine_info(),
               "setup": {"family": args.family, "problems": len(problems), "episodes": args.episodes,
-                        "steps": args.steps, "reach": "n_steps=8, n_exec=3, collision=fcl",
+                        "steps": args.steps, "reach": "n_steps=8, n_exec=3, collision=spheres (the env default), exact fcl target checks",
                         "pendulum": "horizon=25, n_exec=2, mpc_iters=10"}}
     if os.path.exists(args.out):
         with open(args.out) as f:
