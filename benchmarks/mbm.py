@@ -58,6 +58,9 @@ def _summary(rows: list) -> dict:
         "median_time_s": float(np.median(times)) if times.size else float("nan"),
         "p95_time_s": float(np.percentile(times, 95)) if times.size else float("nan"),
         "median_path_length": float(np.median([r["path_length"] for r in ok])) if ok else float("nan"),
+        # mean over the problems of their call's global SCO steps (one call per family when batched)
+        "sco_steps_per_call": float(np.mean([r["sco_steps_call"] for r in rows])) if rows and "sco_steps_call" in rows[0]
+        else float("nan"),
     }
 
 
@@ -154,7 +157,7 @@ def _planner_kwargs(args) -> dict:
         over = {}
         for item in args.sco:
             key, _, value = item.partition("=")
-            cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after") else float
+            cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after") else float
             over[key] = None if value == "None" else cast(value)
         kw["settings"] = dataclasses.replace(torchtraj.SCOSettings(), **over)
     return kw
@@ -194,6 +197,9 @@ def run_torchtraj(robot, problems, args, solo: bool, planner=None, comp=None) ->
                 "breakdown_s": {k: v / len(group) for k, v in res.timings.items()},
                 "components_s": {k: v / len(group) for k, v in parts.items()},
                 "work": {k: int(v[i]) for k, v in (res.sco.work or {}).items()},
+                # global SCO steps of the whole call (each linearizes the call's running starts):
+                # the batch's chain, set by its slowest problem
+                "sco_steps_call": int(res.timings.get("sco_steps", 0)),
             })
     return out
 
@@ -388,13 +394,13 @@ def main(argv=None) -> dict:
     results["summary"] = table
     results["work_per_problem"] = {name: _work_table(rows) for name, rows in results["planners"].items()
                                    if not isinstance(rows, dict)}
-    lines = ["| planner | family | problems | invalid | success (valid) | refuted | median s | p95 s | median path (rad) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| planner | family | problems | invalid | success (valid) | refuted | median s | p95 s | median path (rad) "
+             "| SCO steps per call |", "|---|---|---|---|---|---|---|---|---|---|"]
     for planner_name, fams in table.items():
         for fam, s in fams.items():
             lines.append(f"| {planner_name} | {fam} | {s['problems']} | {s['invalid_problems']} | "
                          f"{100 * s['success_rate']:.1f}% | {s['refuted_claims']} | {s['median_time_s']:.3f} "
-                         f"| {s['p95_time_s']:.3f} | {s['median_path_length']:.2f} |")
+                         f"| {s['p95_time_s']:.3f} | {s['median_path_length']:.2f} | {s['sco_steps_per_call']:.1f} |")
     lines += ["", "| component (batched) | ms per problem |", "|---|---|"]
     comps = results["components_ms_per_problem"]
     for k in ("kinematics", "collision", "qp_build", "qp_solve", "validation", "seeds", "roadmap", "python"):

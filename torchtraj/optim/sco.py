@@ -33,7 +33,8 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   `Status.CANCELLED` as soon as one of them passes the check.
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
-  of all QPs went to starts that never became feasible).
+  of all QPs went to starts that never became feasible); so does one whose violation made no
+  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs.
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
@@ -76,6 +77,10 @@ from torchtraj.optim.terms import Term
 __all__ = ["Status", "SCOSettings", "SCOResult", "SCOSolver"]
 
 
+# the relative decrease of a start's lowest violation that counts as progress for `stall_after`
+STALL_GAIN = 0.01
+
+
 class Status(enum.IntEnum):
     """Outcome of one problem (or one start of a multi-start problem)."""
 
@@ -111,7 +116,10 @@ class SCOSettings:
             polishes to convergence, within max_iter). `Planner` uses 10 for None with
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
-            constraint violation has not halved within its last `abandon_after` QPs; 0: never.
+            constraint violation has not halved within its last `abandon_after` QPs; 0: never
+            (and then no stall rule either).
+        stall_after: ... and also when its violation has made no progress at all within its last
+            `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         check_violation: a searching start's point is a candidate for `check` when the model's
@@ -137,6 +145,13 @@ class SCOSettings:
     cnt_tolerance: float = 1e-4
     polish_iters: Optional[int] = None
     abandon_after: int = 10
+    # measured by the previous search engineer on the first half of MBM (numbers 1..49): the
+    # longest stretch without a halving of the violation within a start that became valid was 0
+    # QPs in 137 of 184 such starts and at most 5 in all but 6; a stretch without *any* progress
+    # is rarer still (a point stuck in the sphere model's penetration of a thin wall: the trust
+    # box shrinks, the penalty rises, the violation stays), and an unsolved problem's 8 attempts
+    # of 11 QPs each set the batch's chain of global steps
+    stall_after: int = 5
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
@@ -148,7 +163,7 @@ class SCOSettings:
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
 
     def __post_init__(self):
-        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after"):
+        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -416,12 +431,17 @@ class SCOSolver:
         return v <= limit and v <= 0.5 * p.refused
 
     def _hopeless(self, p: _Start) -> bool:
-        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs."""
-        k = self.settings.abandon_after
+        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
+        or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
+        k, j = self.settings.abandon_after, self.settings.stall_after
         v = p.violations
-        if k <= 0 or p.kept is not None or len(v) <= k:
+        if k <= 0 or p.kept is not None:
             return False
-        return min(v[-k:]) > 0.5 * min(v[:-k])
+        if len(v) > k and min(v[-k:]) > 0.5 * min(v[:-k]):
+            return True
+        # no progress at all: a rejected step leaves the point (and its violation) as it was, an
+        # accepted one that lowers the violation by less than STALL_GAIN is noise, not a direction
+        return 0 < j < len(v) and min(v[-j:]) > (1.0 - STALL_GAIN) * min(v[:-j])
 
     # ------------------------------------------------------------------ at the solution
     def _at_solution(self, problem, terms, X, mus, trust, final_of, caps, timings, solver):
