@@ -128,6 +128,40 @@ def test_hopeless_start_is_abandoned():
     assert full.status[0] == Status.PENALTY_LIMIT and full.qp_solves[0] > res.qp_solves[0]
 
 
+def test_stalled_start_is_abandoned_before_the_halving_rule():
+    """stall_after: a start whose violation makes no progress at all (the impossible equality's
+    violation stalls at its floor 1) stops after stall_after QPs without a new lowest value, long
+    before the halving rule (abandon_after=20) would stop it; stall_after=0 leaves that rule alone."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    init = problem.straight_line().clone()
+    init[:, 1, 0] = 1.0  # violation 2 at the start: it falls toward 1, never halves again
+    never = _Recorder(lambda call, i: False)
+    res = SCOSolver(SCOSettings(abandon_after=20, stall_after=3)).solve(problem, terms, init, check=never)
+    old = SCOSolver(SCOSettings(abandon_after=20, stall_after=0)).solve(problem, terms, init, check=never)
+    assert res.status[0] == Status.ABANDONED and old.status[0] == Status.ABANDONED
+    assert int(old.qp_solves[0]) > 20 and 3 < int(res.qp_solves[0]) < int(old.qp_solves[0])
+    # off with abandonment (a converging call): TrajOpt's loop runs to its own limit
+    off = SCOSolver(SCOSettings(abandon_after=0, stall_after=3)).solve(problem, terms, init)
+    assert off.status[0] == Status.PENALTY_LIMIT
+
+
+@pytest.mark.parametrize("violations, hopeless", [
+    ([1.0] * 6, True),  # flat for 5 QPs: no progress at all
+    ([1.0, 0.999, 0.998, 0.997, 0.996, 0.995], True),  # less than STALL_GAIN in all: noise
+    ([0.9 ** i for i in range(10)], False),  # 10% per QP: progress, though not halving within 5
+    ([1.0, 1.0, 1.0, 1.0, 1.0, 0.98], False),  # a new lowest value in the last 5
+    ([1.0] * 5, False),  # not yet stall_after + 1 QPs
+])
+def test_stall_rule(violations, hopeless):
+    from torchtraj.optim.sco import _Start
+
+    p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=list(violations))
+    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=5))._hopeless(p) is hopeless
+    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0))._hopeless(p) is False
+
+
 def test_refill_restarts_an_abandoned_start():
     robot = make_robot("panda")
     problem = _problem(robot, batch=2)

@@ -65,6 +65,14 @@ ROADMAP_SEED = 2
 # plain roadmap attempt found no path): with another salt, the default budget found paths for 2 of
 # 5, 1024 samples and 64 tree rounds for 3 of 5, and the SCO made each found path valid.
 ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
+# rows of a racing call per problem (at most max_starts): its n_starts first starts run alone, and
+# its first refill (one of them stopped without a valid point) fills the spare rows too, so the few
+# problems the cheap seeds do not solve run this many seeds at once. Every global step of the SCO
+# linearizes the whole batch's running starts, and an unsolved problem's chain of seeds (max_starts
+# of them, 11 QPs each before abandonment) sets the call's number of steps: run 2 at a time, 8 seeds
+# are 44 steps for every problem of the batch. Once the batch's easy problems are done, a few more
+# rows of the hard ones cost little (eager dispatch, not arithmetic, sets a linearization's cost).
+REFILL_WIDTH = 4
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -706,7 +714,11 @@ class Planner(nn.Module):
         solver = SCOSolver(settings)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K, max_starts = self.starts(racing)
-        rep = torch.arange(B, device=dev).repeat_interleave(K)  # (B*K,) the problem of each row
+        # R rows per problem: its K first starts, then R - K spare rows (Status.WAITING) that its
+        # first refill fills all at once (`REFILL_WIDTH`); a problem's width is its own, whatever
+        # its batch-mates do
+        R = min(max(K, REFILL_WIDTH), max_starts) if racing else K
+        rep = torch.arange(B, device=dev).repeat_interleave(R)  # (B*R,) the problem of each row
         big = problem.select(rep)
         # seeds of a pose goal run to its collision-free IK solutions in turn (seed j of a problem
         # to candidate j mod count; the last waypoint stays free in the SCO); seed_paths(rows, js)
@@ -714,34 +726,44 @@ class Planner(nn.Module):
         t0 = time.perf_counter()
         if pose is not None and init is None:
             ik_paths = self._ik_seed_problem(robot, problem, pose, max_starts, coll)
-            seed_paths = lambda rows, js: ik_paths([i // K for i in rows], js)  # noqa: E731
-            inits = seed_paths(list(range(B * K)), list(range(K)) * B)  # (B*K, T, n)
+            seed_paths = lambda rows, js: ik_paths([i // R for i in rows], js)  # noqa: E731
+            first = seed_paths([b * R + k for b in range(B) for k in range(K)], list(range(K)) * B)  # (B*K, T, n)
         else:
             seed_paths = lambda rows, js: self._seed_paths(big.select(torch.tensor(rows, device=dev)), js, coll, timings)  # noqa: E731
-            inits = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+            first = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
+        first = first.reshape(B, K, self.n_steps, robot.n)
+        # the spare rows hold a copy of the first start until a refill replaces it (never run before)
+        inits = torch.cat([first, first[:, :1].expand(B, R - K, -1, -1)], 1).reshape(B * R, self.n_steps, robot.n)
         timings["seeds"] += time.perf_counter() - t0
-        seed_of = list(range(K)) * B  # which seed of its problem each row runs
-        attempt = [0] * (B * K)
+        seed_of = [k if k < K else -1 for k in range(R)] * B  # which seed of its problem each row runs
+        attempt = [0] * (B * R)
         used = [K] * B  # seeds used per problem
         check_rows = self._check_fn(robot, big, cache, attempt)
+        status_rows = status0[rep.cpu()]
+        spare = torch.tensor([k >= K for k in range(R)] * B) & (status_rows == int(Status.RUNNING))
+        status_rows[spare] = int(Status.WAITING)
 
         def refill(rows: list) -> dict:
             """New seeds (`_seed_paths`: the roadmap's path, then via points) for the stopped starts
-            of unsolved problems, within max_starts."""
-            give = [i for i in rows if used[i // K] < max_starts]
+            of unsolved problems, within max_starts. A problem's spare rows are filled at its first
+            refill (the first time one of its starts stopped without a valid point), all at once."""
+            need = {i // R for i in rows if seed_of[i] >= 0}  # problems with a stopped start
+            give = []
+            for i in rows:  # the j-th seed of a problem is drawn with salt j: independent of the batch
+                if (seed_of[i] >= 0 or i // R in need) and used[i // R] < max_starts:
+                    used[i // R] += 1
+                    seed_of[i] = used[i // R] - 1
+                    attempt[i] += 1
+                    give.append(i)
             if not give:
                 return {}
             t0 = time.perf_counter()
-            for i in give:  # the j-th seed of a problem is drawn with salt j: independent of the batch
-                used[i // K] += 1
-                seed_of[i] = used[i // K] - 1
-                attempt[i] += 1
             trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
             timings["seeds"] += time.perf_counter() - t0
             return {i: trajs[j] for j, i in enumerate(give)}
 
         t0 = time.perf_counter()
-        res = solver.solve(big, terms, inits, status=status0[rep.cpu()], group=rep, check=check_rows if racing else None,
+        res = solver.solve(big, terms, inits, status=status_rows, group=rep, check=check_rows if racing else None,
                            final=False,
                            refill=refill if max_starts > K else None, check_stopped=racing)
         t_sco = time.perf_counter() - t0
@@ -750,8 +772,10 @@ class Planner(nn.Module):
         timings["sco_steps"] = res.timings["steps"]
         # keep, per problem, its best start: valid first, then converged, then lowest merit
         valid, status, merit = res.valid.cpu(), res.status.cpu(), res.merit.cpu()
-        keys = [(not bool(valid[i]), int(status[i]) != int(Status.CONVERGED), float(merit[i])) for i in range(B * K)]
-        best = [min(range(b * K, (b + 1) * K), key=keys.__getitem__) for b in range(B)]
+        # (a spare row no refill used holds no start of its own)
+        keys = [(seed_of[i] < 0, not bool(valid[i]), int(status[i]) != int(Status.CONVERGED), float(merit[i]))
+                for i in range(B * R)]
+        best = [min(range(b * R, (b + 1) * R), key=keys.__getitem__) for b in range(B)]
         # an unsolved problem's best start may still be valid exactly although the sphere model
         # says otherwise (the model is conservative): one exact check of it
         late = [b for b in range(B) if not bool(valid[best[b]]) and (best[b], attempt[best[b]]) not in cache
@@ -788,12 +812,12 @@ class Planner(nn.Module):
         validation = _gather_validation(verdicts)
         sco = SCOResult(
             traj=traj, status=take("status"), iterations=take("iterations"), qp_solves=take("qp_solves"),
-            qp_solves_all=res.qp_solves_all.reshape(B, K).sum(1), attempts=res.attempts.reshape(B, K).sum(1),
+            qp_solves_all=res.qp_solves_all.reshape(B, R).sum(1), attempts=res.attempts.reshape(B, R).sum(1),
             merit=merit, violation=violation, mu=mu, trust=trust, valid=success.clone(), checks=take("checks"),
             history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
             init=take("init"), rows=rows, multipliers=multipliers,
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
-            work={k: v.reshape(B, K).sum(1) for k, v in res.work.items()})
+            work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
         gradient, report, polished, kkt_res = None, None, None, None
         if not racing and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
                 and not (wants_grad and self.backward == "unroll"):

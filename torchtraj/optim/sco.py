@@ -94,6 +94,9 @@ class Status(enum.IntEnum):
     FEASIBLE = 7  # stopped at a point that passed `check`, before convergence (polish budget spent)
     ABANDONED = 8  # no progress toward feasibility within `abandon_after` QPs
     CANCELLED = 9  # another start of the same group passed `check` first
+    # a spare row, held for `solve`'s refill (input only): it runs no QP until a refill gives it an
+    # initial trajectory; returned only for a spare row that no refill used
+    WAITING = 10
 
 
 # TrajOpt's constants, from joschu/trajopt src/sco/optimizers.cpp (BasicTrustRegionSQP's
@@ -514,6 +517,8 @@ class SCOSolver:
                 problems that stopped without passing `check` (abandoned, limits, failed QP, or
                 converged and refused) while no start of their group has passed; a problem given
                 a new initial trajectory starts over from it (fresh trust box, penalty, history).
+                Rows given as `Status.WAITING` are offered too (never checked, never run before a
+                refill gives them a trajectory; their `attempts` count from 0).
             check_stopped: also give `check` the last point of a start that stopped without a
                 model-feasible point (abandoned, limits), once, while its group is unsolved
                 (before a refill replaces it). For a check that is the whole acceptance test (the
@@ -534,7 +539,7 @@ class SCOSolver:
         P = [_Start(status=stat0[b], s=st.trust_box_size, mu=st.initial_merit_coeff) for b in range(B)]
         inits = init.detach().clone()
         qp_all = [0] * B  # QPs of all initial trajectories of a problem (refills included)
-        attempts = [1] * B
+        attempts = [0 if s0 == Status.WAITING else 1 for s0 in stat0]
 
         t0 = time.perf_counter()
         lins, _ = self._linearize(problem, terms, X)
@@ -556,7 +561,7 @@ class SCOSolver:
             cand = []
             solved = {grp[b] for b in range(B) if P[b].kept is not None}
             for b, p in enumerate(P):
-                if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED):
+                if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED, Status.WAITING):
                     continue
                 if p.kept is None and p.status != Status.CANCELLED and self._candidate(p):
                     cand.append(b)
@@ -659,7 +664,8 @@ class SCOSolver:
                 solved = {grp[b] for b in range(B) if P[b].kept is not None}
                 done = [b for b in range(B) if not P[b].running and P[b].kept is None and grp[b] not in solved
                         and P[b].status not in (Status.INVALID_START, Status.INVALID_GOAL, Status.CANCELLED)
-                        and (check is None or P[b].checked or not self._candidate(P[b]))]
+                        and (check is None or P[b].status == Status.WAITING or P[b].checked
+                             or not self._candidate(P[b]))]
                 new = refill(done) if done else {}
                 if new:
                     rows_new = sorted(new)
