@@ -254,3 +254,36 @@ def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminis
     assert seen[-1].check_violation == 0.0 and seen[-1].polish_iters == 3 and seen[-1].polish_tol == 0.0
     Planner(robot, search="converge", backward="none")(start, goal, world)
     assert seen[-1].check_violation is None and seen[-1].polish_tol == 0.0
+
+
+def test_a_problem_that_needs_refills_runs_its_spare_rows_at_once(monkeypatch):
+    """REFILL_WIDTH: a problem whose first start stopped without a valid point gets its spare rows
+    at its first refill, so its max_starts seeds take fewer global SCO steps than 2 at a time; its
+    seeds and work are its own (the same alone and beside a problem solved at once)."""
+    import torchtraj.planner as plan_mod
+
+    robot = make_robot("panda")
+    start, goal = free_space_problem(robot, batch=2, seed=3)
+    hand = robot.link_index("panda_hand")
+    s0 = start[0].clone()
+
+    def unreachable_for_the_first(traj, problem):
+        z = problem.robot.link_poses(traj[:, 1:-1])[..., hand, 2, 3]  # (B, T-2)
+        first = (problem.start - s0).abs().amax(-1) == 0  # (B,) rows of problem 0
+        return torch.where(first, 5.0, -5.0)[:, None] - z  # <= 0: problem 0's hand 5 m up
+
+    def run(width, rows):
+        monkeypatch.setattr(plan_mod, "REFILL_WIDTH", width)
+        planner = _planner(robot, collision=None, terms=[UserTerm(unreachable_for_the_first, kind="ineq")],
+                           n_steps=8, search="race", n_starts=2, max_starts=8)
+        return planner(start[rows], goal[rows])
+
+    wide, narrow = run(4, [0]), run(2, [0])
+    assert not wide.success[0] and not narrow.success[0]
+    assert int(wide.sco.attempts[0]) == 8 and int(narrow.sco.attempts[0]) == 8  # all seeds, none twice
+    assert wide.timings["sco_steps"] < narrow.timings["sco_steps"]
+    both = run(4, [0, 1])
+    assert bool(both.success[1]) and not bool(both.success[0])
+    assert int(both.sco.attempts[0]) == 8 and int(both.sco.attempts[1]) == 2  # its 2 first starts: no spare row used
+    assert both.qp_solves_all[0] == wide.qp_solves_all[0] and both.start_index[0] == wide.start_index[0]
+    assert both.status[1] != Status.WAITING and both.start_index[1] < 2

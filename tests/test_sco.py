@@ -178,6 +178,28 @@ def test_refill_restarts_an_abandoned_start():
     assert (res.qp_solves_all > res.qp_solves).all() and (res.status == Status.ABANDONED).all()
 
 
+def test_waiting_rows_run_only_once_refilled():
+    """Status.WAITING: a spare row is offered to refill, never checked nor run before; one no
+    refill fills stays WAITING with 0 attempts and 0 QPs."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=3)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    status = torch.tensor([int(Status.RUNNING), int(Status.WAITING), int(Status.WAITING)])
+    offered = []
+
+    def refill(rows):  # fills row 1 when row 0 stopped, never row 2
+        offered.append(list(rows))
+        first = len([r for r in offered if 0 in r]) == 1
+        return {1: problem.straight_line()[1]} if first and 1 in rows else {}
+
+    rec = _Recorder(lambda c, i: False)
+    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), status=status,
+                                                         group=torch.zeros(3, dtype=torch.long), check=rec, refill=refill)
+    assert all(1 in rows and 2 in rows for rows in offered[:1])
+    assert res.attempts.tolist() == [1, 1, 0] and res.status[2] == Status.WAITING and res.qp_solves[2] == 0
+    assert res.qp_solves[1] > 0 and all(2 not in idx for idx, _ in rec.calls)
+
+
 def _solve_mbm_like(robot, batch_idx):
     start, goal, world = sphere_obstacle_problem(robot)
     starts = torch.cat([start, start + 0.05, start - 0.05])[batch_idx]
