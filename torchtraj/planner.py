@@ -64,7 +64,10 @@ ROADMAP_SEED = 2
 # failed (all 8 starts abandoned in the sphere model's penetration of a thin wall or leg; every
 # plain roadmap attempt found no path): with another salt, the default budget found paths for 2 of
 # 5, 1024 samples and 64 tree rounds for 3 of 5, and the SCO made each found path valid.
-ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
+# Seed 5, not 4: the first refill (`REFILL_WIDTH`) draws seeds 2, 3, 4 at once, and a retry among
+# them was paid by every problem that needed a refill (first half of MBM box: roadmap calls 7 -> 12,
+# roadmap time +50%), while at 5 it comes with the next stopped start, for the problems still unsolved.
+ROADMAP_RETRY = (5, {"samples": 1024, "tree_rounds": 64})
 # rows of a racing call per problem (at most max_starts): its n_starts first starts run alone, and
 # its first refill (one of them stopped without a valid point) fills the spare rows too, so the few
 # problems the cheap seeds do not solve run this many seeds at once. Every global step of the SCO
@@ -310,8 +313,9 @@ class Planner(nn.Module):
             defaults) is a lazy-PRM path on the sphere model of the problem's own scene
             (`torchtraj.optim.roadmap`, with RRT-Connect trees grown from start and goal where
             the plain roadmap finds no path; a via-point seed where it finds none), seed
-            ``ROADMAP_RETRY[0]`` (4) a second roadmap with fresh samples and a larger budget, the
-            others via-point seeds. Every seed only initializes the SCO: its result is judged by the
+            ``ROADMAP_RETRY[0]`` (5) a second roadmap with fresh samples and a larger budget, the
+            others via-point seeds. A problem's first refill gives it `REFILL_WIDTH` (4) starts at
+            once (seeds 2, 3, 4 beside its running one), each later one the next seed. Every seed only initializes the SCO: its result is judged by the
             exact validator. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).
