@@ -64,10 +64,10 @@ ROADMAP_SEED = 2
 # failed (all 8 starts abandoned in the sphere model's penetration of a thin wall or leg; every
 # plain roadmap attempt found no path): with another salt, the default budget found paths for 2 of
 # 5, 1024 samples and 64 tree rounds for 3 of 5, and the SCO made each found path valid.
-# Seed 5, not 4: the first refill (`REFILL_WIDTH`) draws seeds 2, 3, 4 at once, and a retry among
-# them was paid by every problem that needed a refill (first half of MBM box: roadmap calls 7 -> 12,
-# roadmap time +50%), while at 5 it comes with the next stopped start, for the problems still unsolved.
-ROADMAP_RETRY = (5, {"samples": 1024, "tree_rounds": 64})
+# With REFILL_WIDTH = 4 the first refill draws seeds 2, 3, 4 at once, and a retry at 4 was paid by
+# every problem that needed a refill (first half of MBM box: roadmap calls 7 -> 12, roadmap time
+# +50%); at 5 it came with the next stopped start (9 calls). With the default width it stays at 4.
+ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # rows of a racing call per problem (at most max_starts): its n_starts first starts run alone, and
 # its first refill (one of them stopped without a valid point) fills the spare rows too, so the few
 # problems the cheap seeds do not solve run this many seeds at once. Every global step of the SCO
@@ -75,7 +75,16 @@ ROADMAP_RETRY = (5, {"samples": 1024, "tree_rounds": 64})
 # of them, 11 QPs each before abandonment) sets the call's number of steps: run 2 at a time, 8 seeds
 # are 44 steps for every problem of the batch. Once the batch's easy problems are done, a few more
 # rows of the hard ones cost little (eager dispatch, not arithmetic, sets a linearization's cost).
-REFILL_WIDTH = 4
+# Measured side by side with main (30e5d20), 25 problems per family, all 7 families, width 4 with
+# SCOSettings.stall_after=5 and ROADMAP_RETRY at seed 5: global SCO steps per call 32.6 -> 20.1
+# (numbers 1..49) and 28.7 -> 21.4 (51..99), QPs per problem 16.8 -> 15.1 and 20.4 -> 17.7, valid
+# 172 -> 172 and 172 -> 171 of 175, but the calls were SLOWER: box 51..99 8.7 -> 13.8 s, table_under_
+# pick 10.5 -> 18.7 s per call (quiet machine, alternating): the roadmap, not the SCO's steps, set
+# the time (box: 9 -> 15 roadmap calls, 2.8 -> 9.8 s of the call's 8.6 -> 17.0 s), and every
+# problem that reaches its first refill sooner and wider pays for more of them. So the default
+# width is n_starts (no spare rows): 4 is worth it only with a roadmap that costs no more than a
+# few SCO steps per call.
+REFILL_WIDTH = 2
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -314,8 +323,8 @@ class Planner(nn.Module):
             (`torchtraj.optim.roadmap`, with RRT-Connect trees grown from start and goal where
             the plain roadmap finds no path; a via-point seed where it finds none), seed
             ``ROADMAP_RETRY[0]`` (5) a second roadmap with fresh samples and a larger budget, the
-            others via-point seeds. A problem's first refill gives it `REFILL_WIDTH` (4) starts at
-            once (seeds 2, 3, 4 beside its running one), each later one the next seed. Every seed only initializes the SCO: its result is judged by the
+            others via-point seeds. A problem's first refill gives it `REFILL_WIDTH` starts at once
+            (2 by default: none beyond its n_starts; with 4, seeds 2, 3, 4 beside its running one). Every seed only initializes the SCO: its result is judged by the
             exact validator. Default (None): 8 when racing, else n_starts.
         seed: seed of the via-point draws (each problem's draw also depends on its own start and
             goal only, never on its batch-mates).

@@ -34,7 +34,7 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
-  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs.
+  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
@@ -148,13 +148,13 @@ class SCOSettings:
     cnt_tolerance: float = 1e-4
     polish_iters: Optional[int] = None
     abandon_after: int = 10
-    # measured by the previous search engineer on the first half of MBM (numbers 1..49): the
-    # longest stretch without a halving of the violation within a start that became valid was 0
-    # QPs in 137 of 184 such starts and at most 5 in all but 6; a stretch without *any* progress
-    # is rarer still (a point stuck in the sphere model's penetration of a thin wall: the trust
-    # box shrinks, the penalty rises, the violation stays), and an unsolved problem's 8 attempts
-    # of 11 QPs each set the batch's chain of global steps
-    stall_after: int = 5
+    # off by default. Measured with the planner's defaults on MBM, 25 problems per family, side by
+    # side with main: stall_after=5 cut the global SCO steps per call (box 44 -> 27, cage 44 -> 32,
+    # numbers 1..49) and the QPs per problem (cage 28.6 -> 24.6) at the same successes, but the
+    # first pair of more problems stopped unsolved, so more of them paid for the roadmap seed
+    # (box 51..99: a call 8.7 -> 10.7 s; table_under_pick 10.4 -> 10.0 s): a time gain only where the
+    # roadmap is cheap. See planner.REFILL_WIDTH.
+    stall_after: int = 0
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
