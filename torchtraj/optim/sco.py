@@ -33,7 +33,8 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   `Status.CANCELLED` as soon as one of them passes the check.
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
-  of all QPs went to starts that never became feasible).
+  of all QPs went to starts that never became feasible); so does one whose violation made no
+  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
@@ -76,6 +77,10 @@ from torchtraj.optim.terms import Term
 __all__ = ["Status", "SCOSettings", "SCOResult", "SCOSolver"]
 
 
+# the relative decrease of a start's lowest violation that counts as progress for `stall_after`
+STALL_GAIN = 0.01
+
+
 class Status(enum.IntEnum):
     """Outcome of one problem (or one start of a multi-start problem)."""
 
@@ -89,6 +94,9 @@ class Status(enum.IntEnum):
     FEASIBLE = 7  # stopped at a point that passed `check`, before convergence (polish budget spent)
     ABANDONED = 8  # no progress toward feasibility within `abandon_after` QPs
     CANCELLED = 9  # another start of the same group passed `check` first
+    # a spare row, held for `solve`'s refill (input only): it runs no QP until a refill gives it an
+    # initial trajectory; returned only for a spare row that no refill used
+    WAITING = 10
 
 
 # TrajOpt's constants, from joschu/trajopt src/sco/optimizers.cpp (BasicTrustRegionSQP's
@@ -111,7 +119,10 @@ class SCOSettings:
             polishes to convergence, within max_iter). `Planner` uses 10 for None with
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
-            constraint violation has not halved within its last `abandon_after` QPs; 0: never.
+            constraint violation has not halved within its last `abandon_after` QPs; 0: never
+            (and then no stall rule either).
+        stall_after: ... and also when its violation has made no progress at all within its last
+            `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         check_violation: a searching start's point is a candidate for `check` when the model's
@@ -137,6 +148,13 @@ class SCOSettings:
     cnt_tolerance: float = 1e-4
     polish_iters: Optional[int] = None
     abandon_after: int = 10
+    # off by default. Measured with the planner's defaults on MBM, 25 problems per family, side by
+    # side with main: stall_after=5 cut the global SCO steps per call (box 44 -> 27, cage 44 -> 32,
+    # numbers 1..49) and the QPs per problem (cage 28.6 -> 24.6) at the same successes, but the
+    # first pair of more problems stopped unsolved, so more of them paid for the roadmap seed
+    # (box 51..99: a call 8.7 -> 10.7 s; table_under_pick 10.4 -> 10.0 s): a time gain only where the
+    # roadmap is cheap. See planner.REFILL_WIDTH.
+    stall_after: int = 0
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
@@ -148,7 +166,7 @@ class SCOSettings:
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
 
     def __post_init__(self):
-        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after"):
+        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -416,12 +434,17 @@ class SCOSolver:
         return v <= limit and v <= 0.5 * p.refused
 
     def _hopeless(self, p: _Start) -> bool:
-        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs."""
-        k = self.settings.abandon_after
+        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
+        or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
+        k, j = self.settings.abandon_after, self.settings.stall_after
         v = p.violations
-        if k <= 0 or p.kept is not None or len(v) <= k:
+        if k <= 0 or p.kept is not None:
             return False
-        return min(v[-k:]) > 0.5 * min(v[:-k])
+        if len(v) > k and min(v[-k:]) > 0.5 * min(v[:-k]):
+            return True
+        # no progress at all: a rejected step leaves the point (and its violation) as it was, an
+        # accepted one that lowers the violation by less than STALL_GAIN is noise, not a direction
+        return 0 < j < len(v) and min(v[-j:]) > (1.0 - STALL_GAIN) * min(v[:-j])
 
     # ------------------------------------------------------------------ at the solution
     def _at_solution(self, problem, terms, X, mus, trust, final_of, caps, timings, solver):
@@ -494,6 +517,8 @@ class SCOSolver:
                 problems that stopped without passing `check` (abandoned, limits, failed QP, or
                 converged and refused) while no start of their group has passed; a problem given
                 a new initial trajectory starts over from it (fresh trust box, penalty, history).
+                Rows given as `Status.WAITING` are offered too (never checked, never run before a
+                refill gives them a trajectory; their `attempts` count from 0).
             check_stopped: also give `check` the last point of a start that stopped without a
                 model-feasible point (abandoned, limits), once, while its group is unsolved
                 (before a refill replaces it). For a check that is the whole acceptance test (the
@@ -514,7 +539,7 @@ class SCOSolver:
         P = [_Start(status=stat0[b], s=st.trust_box_size, mu=st.initial_merit_coeff) for b in range(B)]
         inits = init.detach().clone()
         qp_all = [0] * B  # QPs of all initial trajectories of a problem (refills included)
-        attempts = [1] * B
+        attempts = [0 if s0 == Status.WAITING else 1 for s0 in stat0]
 
         t0 = time.perf_counter()
         lins, _ = self._linearize(problem, terms, X)
@@ -536,7 +561,7 @@ class SCOSolver:
             cand = []
             solved = {grp[b] for b in range(B) if P[b].kept is not None}
             for b, p in enumerate(P):
-                if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED):
+                if p.checked or p.status in (Status.INVALID_START, Status.INVALID_GOAL, Status.QP_FAILED, Status.WAITING):
                     continue
                 if p.kept is None and p.status != Status.CANCELLED and self._candidate(p):
                     cand.append(b)
@@ -639,7 +664,8 @@ class SCOSolver:
                 solved = {grp[b] for b in range(B) if P[b].kept is not None}
                 done = [b for b in range(B) if not P[b].running and P[b].kept is None and grp[b] not in solved
                         and P[b].status not in (Status.INVALID_START, Status.INVALID_GOAL, Status.CANCELLED)
-                        and (check is None or P[b].checked or not self._candidate(P[b]))]
+                        and (check is None or P[b].status == Status.WAITING or P[b].checked
+                             or not self._candidate(P[b]))]
                 new = refill(done) if done else {}
                 if new:
                     rows_new = sorted(new)
