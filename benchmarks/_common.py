@@ -11,6 +11,8 @@ import os
 import platform
 import time
 
+from torch.utils._python_dispatch import TorchDispatchMode
+
 from torchtraj.distributed import versions
 
 
@@ -60,3 +62,15 @@ def write_json(data: dict, path_or_args) -> str:
         json.dump(data, f, indent=1, default=str)
     print(f"wrote {path}")
     return path
+
+
+class OpCounter(TorchDispatchMode):
+    """Counts the aten operations dispatched inside the context (``with OpCounter() as c: ...; c.ops``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops += 1
+        return func(*args, **(kwargs or {}))

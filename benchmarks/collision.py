@@ -47,8 +47,8 @@ import time
 import types
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
+from benchmarks._common import OpCounter
 from torchtraj.collision import World, make_collision_model
 from torchtraj.data import load_mbm_problems, stack_problems
 from torchtraj.kinematics.robots import panda
@@ -77,18 +77,6 @@ def load_baseline(ref: str):
         exec(compile(src, mod.__file__, "exec"), mod.__dict__)
         mods[name] = mod
     return mods["spheres"].SphereCollisionModel
-
-
-class _Count(TorchDispatchMode):
-    """Counts the aten operations dispatched inside the context."""
-
-    def __init__(self):
-        super().__init__()
-        self.ops = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.ops += 1
-        return func(*args, **(kwargs or {}))
 
 
 def _problems(count: int, dtype):
@@ -220,7 +208,7 @@ def main() -> None:
                         t_old, t_new = _time_pair([fo, fn], args.repeats)
                         ops = []
                         for f in (fo, fn):
-                            with _Count() as c:
+                            with OpCounter() as c:
                                 f()
                             ops.append(c.ops)
                         rows = fn()

@@ -24,6 +24,7 @@ import time
 import torch
 
 import torchtraj
+from benchmarks._common import OpCounter
 from benchmarks.mbm import _instrument
 from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
 from torchtraj.optim.terms.collision import Collision
@@ -48,22 +49,11 @@ def _components(planner, args_call, B: int) -> dict:
 
 def _linearize_counter():
     """Wraps `Collision.linearize` to count its calls and the aten ops each dispatches."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class Count(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.ops = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            self.ops += 1
-            return func(*args, **(kwargs or {}))
-
     stats = {"calls": 0, "ops": 0, "time_s": 0.0}
     orig = Collision.linearize
 
     def counted(self, traj, problem):
-        with Count() as c:
+        with OpCounter() as c:
             t0 = time.perf_counter()
             out = orig(self, traj, problem)
             stats["time_s"] += time.perf_counter() - t0

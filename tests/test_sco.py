@@ -162,8 +162,9 @@ def test_stall_rule(violations, hopeless):
     assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0))._hopeless(p) is False
 
 
-def test_refill_restarts_an_abandoned_start():
-    robot = make_robot("panda")
+def _abandoned_and_refilled_once(robot):
+    """Two starts of an impossible problem (abandoned after 5 QPs), refilled once with the
+    straight line: (SCOResult, the rows each refill call was offered)."""
     problem = _problem(robot, batch=2)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
     given = []
@@ -173,7 +174,13 @@ def test_refill_restarts_an_abandoned_start():
         return {r: problem.straight_line()[r] for r in rows} if len(given) == 1 else {}
 
     res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(),
-                                                         check=_Recorder(lambda c, i: False), refill=refill)
+                                                        check=_Recorder(lambda c, i: False), refill=refill)
+    return res, given
+
+
+def test_refill_restarts_an_abandoned_start():
+    robot = make_robot("panda")
+    res, given = _abandoned_and_refilled_once(robot)
     assert given[0] == [0, 1] and res.attempts.tolist() == [2, 2]
     assert (res.qp_solves_all > res.qp_solves).all() and (res.status == Status.ABANDONED).all()
 
@@ -324,16 +331,8 @@ def test_work_counts_add_up():
     """SCOResult.work splits every QP, convexification and check of a problem's starts into the
     search to its first valid point, the polish after it, and the attempts that failed."""
     robot = make_robot("panda")
+    res, given = _abandoned_and_refilled_once(robot)
     problem = _problem(robot, batch=2)
-    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
-    given = []
-
-    def refill(rows):
-        given.append(list(rows))
-        return {r: problem.straight_line()[r] for r in rows} if len(given) == 1 else {}
-
-    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(),
-                                                        check=_Recorder(lambda c, i: False), refill=refill)
     w = res.work
     assert w["qps_failed"].equal(res.qp_solves_all) and (w["qps_search"] == 0).all() and (w["qps_polish"] == 0).all()
     assert (w["lins_failed"] >= res.qp_solves_all).all()  # one per initial point and per candidate step

@@ -111,26 +111,16 @@ class RoadmapSettings:
     tree_step: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("exit_steps", "tree_rounds", "tree_kids"):
+        least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
+                 "tree_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
+        for name, low in least.items():
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
-        if not (np.isfinite(self.tree_step) and self.tree_step > 0):
-            raise ValueError(f"tree_step: expected a finite number > 0, got {self.tree_step!r}")
-        if not (np.isfinite(self.exit_step) and self.exit_step > 0):
-            raise ValueError(f"exit_step: expected a finite number > 0, got {self.exit_step!r}")
-        for name in ("samples", "k", "rounds", "paths_per_round"):
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
+        for name in ("step", "local_std", "exit_step", "tree_step"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
-        for name in ("shortcut_rounds", "shortcut_tries"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
-        if not (np.isfinite(self.step) and self.step > 0):
-            raise ValueError(f"step: expected a finite number > 0, got {self.step!r}")
-        if not (np.isfinite(self.local_std) and self.local_std > 0):
-            raise ValueError(f"local_std: expected a finite number > 0, got {self.local_std!r}")
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
 
 
 @dataclass
