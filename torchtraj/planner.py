@@ -322,7 +322,7 @@ class Planner(nn.Module):
             defaults) is a lazy-PRM path on the sphere model of the problem's own scene
             (`torchtraj.optim.roadmap`, with RRT-Connect trees grown from start and goal where
             the plain roadmap finds no path; a via-point seed where it finds none), seed
-            ``ROADMAP_RETRY[0]`` (5) a second roadmap with fresh samples and a larger budget, the
+            ``ROADMAP_RETRY[0]`` (4) a second roadmap with fresh samples and a larger budget, the
             others via-point seeds. A problem's first refill gives it `REFILL_WIDTH` starts at once
             (2 by default: none beyond its n_starts; with 4, seeds 2, 3, 4 beside its running one). Every seed only initializes the SCO: its result is judged by the
             exact validator. Default (None): 8 when racing, else n_starts.
