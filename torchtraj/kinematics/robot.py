@@ -312,37 +312,71 @@ class Robot(nn.Module):
         return q
 
     # ------------------------------------------------------------------ kinematics
-    def _local(self, q: torch.Tensor) -> torch.Tensor:
-        """Local transforms of all frames `(..., L, 4, 4)`: joint origin times joint motion."""
-        batch = q.shape[:-1]
-        L = self._offset.shape[0]
-        qidx = self._qidx
-        kind = self._kind
-        theta = torch.where(qidx >= 0, q[..., qidx.clamp(min=0)], self._hold)  # (..., L)
-        ax = self._axis  # (L, 3)
-        rev = (kind == 1).to(q.dtype)  # (L,)
-        pri = (kind == 2).to(q.dtype)
-        th = theta * rev
-        c, s = torch.cos(th), torch.sin(th)  # (..., L)
-        K = torch.zeros(L, 3, 3, dtype=q.dtype, device=q.device)
+    def _fk_tables(self) -> dict:
+        """Constants of the FK program in the robot's current dtype and device, built once per buffer
+        state (a `.to()` or an in-place edit of `_axis`, `_offset`, `_hold` builds them again).
+
+        The key holds the buffers themselves (identity, so no id is reused while cached) and their
+        in-place version counters.
+        """
+        bufs = (self._axis, self._offset, self._hold, self._qidx, self._kind, self._perm, self._fq)
+        key = (bufs, tuple(b._version for b in bufs))
+        hit = self.__dict__.get("_fk_cache")
+        if hit is not None and all(a is b for a, b in zip(hit[0][0], bufs)) and hit[0][1] == key[1]:
+            return hit[1]
+        dt, dev = self._offset.dtype, self._offset.device
+        ax, kind, qidx = self._axis, self._kind, self._qidx
+        L = ax.shape[0]
+        K = torch.zeros(L, 3, 3, dtype=dt, device=dev)
         K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -ax[:, 2], ax[:, 1], -ax[:, 0]
         K = K - K.transpose(-1, -2)  # (L, 3, 3) skew(axis)
-        KK = K @ K
-        R = torch.eye(3, dtype=q.dtype, device=q.device) + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (..., L, 3, 3)
-        t = (theta * pri)[..., None] * ax  # (..., L, 3)
-        motion = torch.cat([R, t[..., None]], dim=-1)  # (..., L, 3, 4)
-        bottom = torch.zeros(*batch, L, 1, 4, dtype=q.dtype, device=q.device)
+        bottom = torch.zeros(L, 1, 4, dtype=dt, device=dev)
         bottom[..., 3] = 1
-        motion = torch.cat([motion, bottom], dim=-2)  # (..., L, 4, 4)
+        fq = self._fq
+        tab = {
+            "moving": qidx >= 0,  # (L,) frames of planned joints
+            "qsel": qidx.clamp(min=0),  # (L,) their joint (0 elsewhere, masked)
+            "rev": (kind == 1).to(dt),  # (L,)
+            "pri": (kind == 2).to(dt),
+            "K": K,
+            "KK": K @ K,  # (L, 3, 3)
+            "eye": torch.eye(3, dtype=dt, device=dev),
+            "bottom": bottom,  # (L, 1, 4) the rows [0, 0, 0, 1]
+            "axis_q": self._axis[fq][..., None],  # (n, 3, 1) joint axes of the planned joints (local)
+            "perm": None if self._perm.tolist() == list(range(L)) else self._perm,
+        }
+        self.__dict__["_fk_cache"] = (key, tab)
+        return tab
+
+    def _local(self, q: torch.Tensor, tab: dict | None = None) -> torch.Tensor:
+        """Local transforms of all frames `(Bf, L, 4, 4)` of `q (Bf, n)`: joint origin times joint motion.
+
+        The rotation about each joint axis in closed form (Rodrigues, ``I + s K + (1 - c) K^2`` with
+        the skew matrices K of all axes from `_fk_tables`), all frames in one pass.
+        """
+        tab = tab or self._fk_tables()
+        theta = torch.where(tab["moving"], q.index_select(-1, tab["qsel"]), self._hold)  # (Bf, L)
+        th = theta * tab["rev"]
+        c, s = torch.cos(th), torch.sin(th)  # (Bf, L)
+        R = tab["eye"] + s[..., None, None] * tab["K"] + (1 - c)[..., None, None] * tab["KK"]  # (Bf, L, 3, 3)
+        t = (theta * tab["pri"])[..., None] * self._axis  # (Bf, L, 3)
+        bottom = tab["bottom"].expand(q.shape[0], -1, -1, -1)  # (Bf, L, 1, 4)
+        motion = torch.cat([torch.cat([R, t[..., None]], dim=-1), bottom], dim=-2)  # (Bf, L, 4, 4)
         return self._offset @ motion
 
     def _frame_poses(self, q: torch.Tensor) -> torch.Tensor:
-        """World poses of all frames in topological order `(..., L, 4, 4)`."""
-        local = self._local(q)
+        """World poses of all frames in topological order `(..., L, 4, 4)`.
+
+        pose_i = pose_parent(i) @ local_i, one batched 3-D product per frame over all
+        configurations (bitwise the values of the 4x4 products of any batch layout).
+        """
+        batch = q.shape[:-1]
+        local = self._local(q.reshape(-1, q.shape[-1]))  # (Bf, L, 4, 4)
         out = []
-        for i, p in enumerate(self._parent):
-            out.append(local[..., i, :, :] if p < 0 else out[p] @ local[..., i, :, :])
-        return torch.stack(out, dim=-3)
+        for loc, p in zip(local.unbind(1), self._parent):  # (Bf, 4, 4) views
+            out.append(loc if p < 0 else torch.bmm(out[p], loc))
+        frames = torch.stack(out, 1)  # (Bf, L, 4, 4)
+        return frames.reshape(batch + frames.shape[1:])
 
     def link_poses(self, q: torch.Tensor) -> torch.Tensor:
         """World poses of all links.
@@ -354,13 +388,17 @@ class Robot(nn.Module):
             (..., L, 4, 4) homogeneous transforms in `link_names` order.
         """
         q = self.check_q(q)
-        return self._frame_poses(q)[..., self._perm, :, :]
+        return self._link_order(self._frame_poses(q))
+
+    def _link_order(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frame poses `(..., L, 4, 4)` from topological into `link_names` order (no copy where they agree)."""
+        perm = self._fk_tables()["perm"]
+        return frames if perm is None else frames[..., perm, :, :]
 
     def _joint_axes(self, frames: torch.Tensor):
         """World axis z_k and origin o_k of each planned joint `(..., n, 3)` from frame poses."""
-        fq = self._fq
-        Tj = frames[..., fq, :, :]  # (..., n, 4, 4)
-        z = (Tj[..., :3, :3] @ self._axis[fq][..., None])[..., 0]  # (..., n, 3)
+        Tj = frames[..., self._fq, :, :]  # (..., n, 4, 4)
+        z = (Tj[..., :3, :3] @ self._fk_tables()["axis_q"])[..., 0]  # (..., n, 3)
         o = Tj[..., :3, 3]  # (..., n, 3)
         return z, o
 
@@ -379,7 +417,7 @@ class Robot(nn.Module):
         q = self.check_q(q)
         frames = self._frame_poses(q)
         z, o = self._joint_axes(frames)
-        return frames[..., self._perm, :, :], z, o
+        return self._link_order(frames), z, o
 
     @property
     def revolute(self) -> torch.Tensor:
@@ -415,7 +453,7 @@ class Robot(nn.Module):
         """
         q = self.check_q(q)
         frames = self._frame_poses(q)  # (..., L, 4, 4) topological
-        poses = frames[..., self._perm, :, :]  # (..., L, 4, 4)
+        poses = self._link_order(frames)  # (..., L, 4, 4)
         if points is None:
             return poses
         links = self.link_indices(links).to(q.device)
