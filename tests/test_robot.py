@@ -226,3 +226,77 @@ def test_limit_tolerance_accepts_mbm_goals(dtype):
     c = ur5.clamp_to_limits(q)
     assert ur5.within_limits(c, tol=0.0).all()  # inside the float64 limits, even from float32
     assert c.dtype == dtype and (c[:, 1:] == 0).all()
+
+
+def _reference_frame_poses(robot: Robot, q: torch.Tensor) -> torch.Tensor:
+    """The frame-by-frame FK program (one 4x4 product per frame, every frame's motion computed): the
+    formulation `Robot._frame_poses` replaced (issue 11), kept here as the reference."""
+    L = robot._offset.shape[0]
+    qidx, kind, ax = robot._qidx, robot._kind, robot._axis
+    theta = torch.where(qidx >= 0, q[..., qidx.clamp(min=0)], robot._hold)  # (..., L)
+    th = theta * (kind == 1).to(q.dtype)
+    c, s = torch.cos(th), torch.sin(th)
+    K = torch.zeros(L, 3, 3, dtype=q.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -ax[:, 2], ax[:, 1], -ax[:, 0]
+    K = K - K.transpose(-1, -2)
+    R = torch.eye(3, dtype=q.dtype) + s[..., None, None] * K + (1 - c)[..., None, None] * (K @ K)
+    t = (theta * (kind == 2).to(q.dtype))[..., None] * ax
+    bottom = torch.zeros(*q.shape[:-1], L, 1, 4, dtype=q.dtype)
+    bottom[..., 3] = 1
+    local = robot._offset @ torch.cat([torch.cat([R, t[..., None]], -1), bottom], -2)
+    out = []
+    for i, p in enumerate(robot._parent):
+        out.append(local[..., i, :, :] if p < 0 else out[p] @ local[..., i, :, :])
+    return torch.stack(out, dim=-3)[..., robot._perm, :, :]
+
+
+def _bits(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Bitwise equal, signed zeros included."""
+    return a.shape == b.shape and torch.equal(a, b) and torch.equal(a.signbit(), b.signbit())
+
+
+@pytest.mark.parametrize("name", ["panda", "tree", "panda_held"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("batch", [(), (1,), (37,), (3, 5)])
+def test_fk_bitwise_equals_the_frame_by_frame_program(name, dtype, batch):
+    """The FK (constant frames cached, one product per moving frame) gives bitwise the poses, joint
+    axes and origins of the frame-by-frame program, at any batch shape (so a configuration's FK does
+    not depend on its batch-mates)."""
+    if name == "panda_held":  # two planned joints held at values: their frames are constants
+        robot = Robot.from_urdf(PANDA_URDF, load_geometry=False, joint_names=[f"panda_joint{i}" for i in (1, 2, 4, 6, 7)],
+                                fixed_positions={"panda_joint3": 0.3, "panda_joint5": -0.2}).to(dtype)
+    else:
+        robot = make_robot(name, dtype)
+    count = int(torch.tensor(batch).prod()) if batch else 1
+    q = random_q(robot, count, seed=4).reshape(*batch, robot.n)
+    ref = _reference_frame_poses(robot, q)
+    assert _bits(robot.link_poses(q), ref)
+    poses, z, o = robot.joint_frames(q)
+    assert _bits(poses, ref)
+    frames = ref[..., torch.argsort(robot._perm), :, :]  # topological order
+    Tj = frames[..., robot._fq, :, :]
+    assert _bits(o, Tj[..., :3, 3])
+    assert _bits(z, (Tj[..., :3, :3] @ robot._axis[robot._fq][..., None])[..., 0])
+    one = q.reshape(-1, robot.n)[-1:]
+    assert _bits(robot.link_poses(one)[0], ref.reshape(-1, *ref.shape[-3:])[-1])
+
+
+def test_fk_constants_follow_edits_and_to():
+    """The cached FK constants are rebuilt after an in-place edit of a buffer and after `.to()`."""
+    robot = make_robot("panda", torch.float64)
+    q = random_q(robot, 3, seed=5)
+    robot.link_poses(q)  # builds the cache
+    robot._offset[0, 2, 3] += 0.25  # the base raised by 25 cm
+    assert _bits(robot.link_poses(q), _reference_frame_poses(robot, q))
+    robot._hold[-1] += 0.0  # a version bump without a change
+    robot.to(torch.float32)
+    q32 = q.float()
+    assert _bits(robot.link_poses(q32), _reference_frame_poses(robot, q32))
+    assert robot.link_poses(q32).dtype == torch.float32
+
+
+def test_fk_keeps_autograd():
+    """Gradients flow through the FK to q (float64, against finite differences)."""
+    robot = make_robot("tree", torch.float64)
+    q = random_q(robot, 2, seed=6).requires_grad_(True)
+    torch.autograd.gradcheck(lambda x: robot.link_poses(x)[..., :3, :].sum(-1), (q,))

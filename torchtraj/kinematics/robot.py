@@ -345,35 +345,61 @@ class Robot(nn.Module):
             "axis_q": self._axis[fq][..., None],  # (n, 3, 1) joint axes of the planned joints (local)
             "perm": None if self._perm.tolist() == list(range(L)) else self._perm,
         }
+        # frames that no planned joint moves (fixed and held joints) have constant local transforms,
+        # and those whose ancestors are all such frames constant poses: both computed here once,
+        # with the same products as the per-configuration ones (a batched product gives each
+        # matrix the same value whatever its batch)
+        moving = [int(k) >= 0 for k in qidx.tolist()]
+        tab["moving_frames"] = torch.tensor([i for i, m in enumerate(moving) if m], dtype=torch.long, device=dev)
+        mf = tab["moving_frames"]
+        tab["sub"] = tuple(x.index_select(0, mf) for x in (tab["rev"], tab["pri"], tab["K"], tab["KK"], ax,
+                                                             self._offset, tab["bottom"]))
+        local0 = self._local_of(torch.zeros(1, self.n, dtype=dt, device=dev), tab, None)[0]  # (L, 4, 4)
+        const, pose0 = [], []
+        for i, p in enumerate(self._parent):
+            const.append(not moving[i] and (p < 0 or const[p]))
+            pose0.append(local0[i] if p < 0 else torch.bmm(pose0[p][None], local0[i][None])[0])
+        tab["local0"], tab["pose0"], tab["static"], tab["const"] = local0, pose0, [not m for m in moving], const
         self.__dict__["_fk_cache"] = (key, tab)
         return tab
 
-    def _local(self, q: torch.Tensor, tab: dict | None = None) -> torch.Tensor:
-        """Local transforms of all frames `(Bf, L, 4, 4)` of `q (Bf, n)`: joint origin times joint motion.
-
-        The rotation about each joint axis in closed form (Rodrigues, ``I + s K + (1 - c) K^2`` with
-        the skew matrices K of all axes from `_fk_tables`), all frames in one pass.
-        """
-        tab = tab or self._fk_tables()
-        theta = torch.where(tab["moving"], q.index_select(-1, tab["qsel"]), self._hold)  # (Bf, L)
-        th = theta * tab["rev"]
-        c, s = torch.cos(th), torch.sin(th)  # (Bf, L)
-        R = tab["eye"] + s[..., None, None] * tab["K"] + (1 - c)[..., None, None] * tab["KK"]  # (Bf, L, 3, 3)
-        t = (theta * tab["pri"])[..., None] * self._axis  # (Bf, L, 3)
-        bottom = tab["bottom"].expand(q.shape[0], -1, -1, -1)  # (Bf, L, 1, 4)
-        motion = torch.cat([torch.cat([R, t[..., None]], dim=-1), bottom], dim=-2)  # (Bf, L, 4, 4)
-        return self._offset @ motion
+    def _local_of(self, q: torch.Tensor, tab: dict, frames: torch.Tensor | None) -> torch.Tensor:
+        """Local transforms `(Bf, F, 4, 4)` of frames ``frames (F,)`` (None: all) at `q (Bf, n)`: joint
+        origin times joint motion, the rotation about each joint axis in closed form (Rodrigues,
+        ``I + s K + (1 - c) K^2`` with the skew matrices K of the axes from `_fk_tables`)."""
+        if frames is None:
+            theta = torch.where(tab["moving"], q.index_select(-1, tab["qsel"]), self._hold)  # (Bf, L)
+            rev, pri, K, KK, ax, off, bottom = (tab["rev"], tab["pri"], tab["K"], tab["KK"], self._axis, self._offset,
+                                                tab["bottom"])
+        else:  # planned joints only: their angle is q's
+            theta = q.index_select(-1, tab["qsel"].index_select(0, frames))  # (Bf, F)
+            rev, pri, K, KK, ax, off, bottom = tab["sub"]
+        th = theta * rev
+        c, s = torch.cos(th), torch.sin(th)  # (Bf, F)
+        R = tab["eye"] + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (Bf, F, 3, 3)
+        t = (theta * pri)[..., None] * ax  # (Bf, F, 3)
+        motion = torch.cat([torch.cat([R, t[..., None]], dim=-1), bottom.expand(q.shape[0], -1, -1, -1)], dim=-2)
+        return off @ motion  # (Bf, F, 4, 4)
 
     def _frame_poses(self, q: torch.Tensor) -> torch.Tensor:
         """World poses of all frames in topological order `(..., L, 4, 4)`.
 
         pose_i = pose_parent(i) @ local_i, one batched 3-D product per frame over all
-        configurations (bitwise the values of the 4x4 products of any batch layout).
+        configurations; the local transforms only of the frames that planned joints move (the
+        others, and the poses of frames with no moving ancestor, are constants of `_fk_tables`):
+        bitwise the values of the 4x4 products of the frame-by-frame program.
         """
         batch = q.shape[:-1]
-        local = self._local(q.reshape(-1, q.shape[-1]))  # (Bf, L, 4, 4)
+        tab = self._fk_tables()
+        qf = q.reshape(-1, q.shape[-1])  # (Bf, n)
+        Bf = qf.shape[0]
+        mov = iter(self._local_of(qf, tab, tab["moving_frames"]).unbind(1))  # (Bf, 4, 4) views
         out = []
-        for loc, p in zip(local.unbind(1), self._parent):  # (Bf, 4, 4) views
+        for i, p in enumerate(self._parent):
+            if tab["const"][i]:
+                out.append(tab["pose0"][i].expand(Bf, 4, 4))
+                continue
+            loc = tab["local0"][i].expand(Bf, 4, 4) if tab["static"][i] else next(mov)
             out.append(loc if p < 0 else torch.bmm(out[p], loc))
         frames = torch.stack(out, 1)  # (Bf, L, 4, 4)
         return frames.reshape(batch + frames.shape[1:])
