@@ -300,3 +300,14 @@ def test_fk_keeps_autograd():
     robot = make_robot("tree", torch.float64)
     q = random_q(robot, 2, seed=6).requires_grad_(True)
     torch.autograd.gradcheck(lambda x: robot.link_poses(x)[..., :3, :].sum(-1), (q,))
+
+
+def test_fk_first_called_in_inference_mode_still_differentiates():
+    """Constants cached by a first call under `torch.inference_mode` are plain tensors: a later
+    differentiated call works."""
+    robot = make_robot("panda", torch.float64)
+    with torch.inference_mode():
+        robot.link_poses(torch.zeros(1, robot.n, dtype=torch.float64))
+    q = random_q(robot, 2, seed=7).requires_grad_(True)
+    robot.link_poses(q)[..., :3, 3].sum().backward()
+    assert q.grad is not None and bool(torch.isfinite(q.grad).all()) and bool((q.grad != 0).any())

@@ -5,7 +5,8 @@ Notation (used in shape comments):
     L    : links (all frames of the tree) P : (link, point) pairs
 
 pytorch-kinematics parses the URDF once; the hot path here is a flat, vectorized tensor program
-over the frame tree (one 4x4 product per frame, all joints' local motions computed at once), and
+over the frame tree (one batched 4x4 product per frame; the local motions of all planned joints
+computed at once; the transforms of frames no planned joint moves cached per dtype and device), and
 the Jacobian of any set of points fixed on links comes from the same FK in one broadcasted cross
 product, `J[:, j] = z_j x (p - o_j)` for revolute and `z_j` for prismatic ancestors j of the link.
 """
@@ -320,10 +321,22 @@ class Robot(nn.Module):
         in-place version counters.
         """
         bufs = (self._axis, self._offset, self._hold, self._qidx, self._kind, self._perm, self._fq)
-        key = (bufs, tuple(b._version for b in bufs))
+        try:
+            key = (bufs, tuple(b._version for b in bufs))
+        except RuntimeError:  # inference tensors keep no version counter: no cache
+            key = None
         hit = self.__dict__.get("_fk_cache")
-        if hit is not None and all(a is b for a, b in zip(hit[0][0], bufs)) and hit[0][1] == key[1]:
+        if key is not None and hit is not None and all(a is b for a, b in zip(hit[0][0], bufs)) and hit[0][1] == key[1]:
             return hit[1]
+        # constants of the robot (its geometry is not differentiated), plain tensors even when the first
+        # call runs in inference mode
+        with torch.inference_mode(False), torch.no_grad():
+            tab = self._build_fk_tables()
+        if key is not None:
+            self.__dict__["_fk_cache"] = (key, tab)
+        return tab
+
+    def _build_fk_tables(self) -> dict:
         dt, dev = self._offset.dtype, self._offset.device
         ax, kind, qidx = self._axis, self._kind, self._qidx
         L = ax.shape[0]
@@ -354,25 +367,26 @@ class Robot(nn.Module):
         mf = tab["moving_frames"]
         tab["sub"] = tuple(x.index_select(0, mf) for x in (tab["rev"], tab["pri"], tab["K"], tab["KK"], ax,
                                                              self._offset, tab["bottom"]))
-        local0 = self._local_of(torch.zeros(1, self.n, dtype=dt, device=dev), tab, None)[0]  # (L, 4, 4)
+        local0 = self._local_of(torch.zeros(1, self.n, dtype=dt, device=dev), tab, False)[0]  # (L, 4, 4)
         const, pose0 = [], []
         for i, p in enumerate(self._parent):
             const.append(not moving[i] and (p < 0 or const[p]))
             pose0.append(local0[i] if p < 0 else torch.bmm(pose0[p][None], local0[i][None])[0])
         tab["local0"], tab["pose0"], tab["static"], tab["const"] = local0, pose0, [not m for m in moving], const
-        self.__dict__["_fk_cache"] = (key, tab)
+        tab["qsel_moving"] = tab["qsel"].index_select(0, mf)
         return tab
 
-    def _local_of(self, q: torch.Tensor, tab: dict, frames: torch.Tensor | None) -> torch.Tensor:
-        """Local transforms `(Bf, F, 4, 4)` of frames ``frames (F,)`` (None: all) at `q (Bf, n)`: joint
+    def _local_of(self, q: torch.Tensor, tab: dict, moving_only: bool) -> torch.Tensor:
+        """Local transforms `(Bf, F, 4, 4)` at `q (Bf, n)` of all frames or (``moving_only``) of the F
+        frames of planned joints (`_fk_tables()["moving_frames"]`, in topological order): joint
         origin times joint motion, the rotation about each joint axis in closed form (Rodrigues,
         ``I + s K + (1 - c) K^2`` with the skew matrices K of the axes from `_fk_tables`)."""
-        if frames is None:
+        if not moving_only:
             theta = torch.where(tab["moving"], q.index_select(-1, tab["qsel"]), self._hold)  # (Bf, L)
             rev, pri, K, KK, ax, off, bottom = (tab["rev"], tab["pri"], tab["K"], tab["KK"], self._axis, self._offset,
                                                 tab["bottom"])
         else:  # planned joints only: their angle is q's
-            theta = q.index_select(-1, tab["qsel"].index_select(0, frames))  # (Bf, F)
+            theta = q.index_select(-1, tab["qsel_moving"])  # (Bf, F)
             rev, pri, K, KK, ax, off, bottom = tab["sub"]
         th = theta * rev
         c, s = torch.cos(th), torch.sin(th)  # (Bf, F)
@@ -393,7 +407,7 @@ class Robot(nn.Module):
         tab = self._fk_tables()
         qf = q.reshape(-1, q.shape[-1])  # (Bf, n)
         Bf = qf.shape[0]
-        mov = iter(self._local_of(qf, tab, tab["moving_frames"]).unbind(1))  # (Bf, 4, 4) views
+        mov = iter(self._local_of(qf, tab, True).unbind(1))  # (Bf, 4, 4) views
         out = []
         for i, p in enumerate(self._parent):
             if tab["const"][i]:
