@@ -56,6 +56,8 @@ from scipy.sparse.csgraph import dijkstra
 from torch import Tensor
 
 from torchtraj.collision.base import CollisionModel
+from torchtraj.collision.sphere_check import StateCheck
+from torchtraj.collision.spheres import SphereCollisionModel
 from torchtraj.collision.world import World
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.seeds import problem_generators
@@ -155,20 +157,27 @@ def free_states(model: CollisionModel, world: World, q: Tensor, d_obs: float = 0
 
 
 class _StateChecker:
-    """Free configurations of a batch's problems: `free_states` on the worlds of their owners.
+    """Free configurations of a batch's problems: the verdicts of `free_states` on the worlds of
+    their owners.
 
-    (A dense variant without rows, sphere centres against every obstacle and self pair, agreed
-    with the rows on 6,000 MBM configurations but took 5 to 10 times longer: the model's broad
-    phase on link balls skips most pairs; measured on cage, bookshelf_small, table_under_pick.)
+    On a `SphereCollisionModel` they come from `sphere_check.StateCheck` (the same verdicts from
+    the model's broad phase, one level at a time, without the rows' Jacobians, normals and
+    witness points, and one obstacle table for the whole batch); on any other model from
+    `free_states`. (A dense variant, sphere centres against every obstacle and self pair, agreed
+    with the rows on 6,000 MBM configurations but took 5 to 10 times longer: the broad phase on
+    link balls skips most pairs; measured on cage, bookshelf_small, table_under_pick.)
     """
 
     def __init__(self, model: CollisionModel, world: World, d_obs: float, d_self: float):
         self.model, self.world, self.d_obs, self.d_self = model, world, float(d_obs), float(d_self)
+        self.fast = StateCheck(model, world, d_obs, d_self) if isinstance(model, SphereCollisionModel) else None
 
     def __call__(self, q: Tensor, owner: Tensor) -> Tensor:
         """``(Q,)`` bool: configurations ``q (Q, n)`` of problems ``owner (Q,)`` free."""
         if q.shape[0] == 0:
             return torch.ones(0, dtype=torch.bool, device=q.device)
+        if self.fast is not None:
+            return self.fast(q, owner)
         # the configurations of each problem as one "trajectory" of its world (one rows call)
         uniq, inv = torch.unique(owner, return_inverse=True)
         order = torch.argsort(inv, stable=True)
@@ -271,7 +280,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         prev = torch.where((step == 0)[None, :, None], ends[:, (slot // E)], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * E)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * E)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg)
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
         checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
@@ -319,7 +328,8 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         kid = src + v * (cfg.tree_step / L.clamp(min=cfg.tree_step))
         o = own.repeat_interleave(2 * K)
         free = check(kid.reshape(-1, n), o).reshape(B, 2 * K)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg)
+        # the edges of the free children only (a child in collision is dropped whatever its edge)
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg, free.reshape(-1))
         checks += 2 * K + cnt.reshape(B, -1).sum(1).cpu()
         nodes[:, base:base + 2 * K] = kid
         ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
@@ -344,9 +354,11 @@ def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
     return a[:, None] + s[..., None] * (b - a)[:, None], real
 
 
-def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings) -> tuple[Tensor, Tensor]:
+def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings,
+                alive: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``(E,)`` bool free edges a -> b of problems ``owner (E,)``, and ``(E,)`` points checked
-    (only the real interior points are checked)."""
+    (only the real interior points are checked). ``alive (E,)`` bool: False marks edges known
+    to collide (an end in collision): they are not checked and come back False."""
     if a.shape[0] == 0:
         return torch.ones(0, dtype=torch.bool, device=a.device), torch.zeros(0, dtype=torch.long, device=a.device)
     pts, real = _edge_points(a, b, cfg.step)  # (E, m, n), (E, m)
@@ -354,6 +366,8 @@ def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: 
     # still free (most roadmap edges collide, and most collisions show coarsely): on 10
     # table_under_pick problems the same paths with 37% fewer configurations checked
     ok = torch.ones_like(real)
+    if alive is not None:
+        ok &= alive[:, None]
     done = torch.zeros_like(real)
     idx = torch.arange(real.shape[1], device=real.device) + 1  # (m,) point i of the edge
     for stride in _STRIDES:

@@ -1,0 +1,202 @@
+"""Yes/no state checks on the sphere model: which configurations are free, nothing else.
+
+`SphereCollisionModel.rows` at configurations gives what an optimizer needs (each near pair's
+sd, normal, witness points and Jacobian row); a sampling planner asks only whether a
+configuration collides. `StateCheck` computes that verdict from the model's own tensors, with
+the same broad phase one level at a time and no Jacobians, normals, rows or argmins:
+
+1. sphere centres, group and link balls from forward kinematics (`sphere_kinematics` without
+   the joint axes);
+2. obstacles: link ball against each slot's enclosing ball (centre distances), then the exact sd
+   of the link ball, then of its group balls, then of the spheres of the groups still within
+   the margin; a configuration collides when a sphere's ``sd(c_i) - r_i < d_obs``;
+3. self pairs (the SRDF pairs the model keeps, culled by its certified floors at ``d_self``):
+   link balls, group balls, then every sphere pair of the group pairs within the margin; a
+   configuration collides when ``|c_i - c_j| - r_i - r_j < d_self``.
+
+A level drops a candidate only when its bound (a ball enclosing the spheres beneath it; the sd of
+a point moves by at most the distance moved, so ``sd(c_i) - r_i >= sd(ball) - R``) is at least
+the margin, so the verdict is that of measuring every sphere: the same as a configuration with
+an obstacle row below ``d_obs`` or a self row below ``d_self`` in `rows` (which measures each
+sphere by the same formula). The obstacle table (`ObstacleTable.from_world`) is built once per
+`StateCheck`, and a query names each configuration's problem, so one call checks the states of
+every problem of a batch without regrouping them.
+
+Everything is batched torch on the model's device; the only host syncs are the sizes of the
+candidate sets (``nonzero``).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchtraj.collision.spheres import ObstacleTable, SphereCollisionModel
+from torchtraj.collision.world import World
+
+__all__ = ["StateCheck"]
+
+
+class StateCheck:
+    """Free configurations on a `SphereCollisionModel` in the B scenes of ``world``.
+
+    Args:
+        model: the sphere model (its robot, spheres, balls, groups and self pairs).
+        world: a `World` of batch B (the scenes the queries name by index).
+        d_obs: a configuration collides when a sphere's obstacle sd is below ``d_obs`` (m).
+        d_self: ... or a self pair of spheres is below ``d_self`` (m).
+    """
+
+    def __init__(self, model: SphereCollisionModel, world: World, d_obs: float, d_self: float):
+        if not isinstance(model, SphereCollisionModel):
+            raise TypeError(f"model: expected a SphereCollisionModel, got {type(model).__name__}")
+        if not isinstance(world, World):
+            raise TypeError(f"world: expected a World, got {type(world).__name__}")
+        d_obs, d_self = float(d_obs), float(d_self)
+        for name, v in (("d_obs", d_obs), ("d_self", d_self)):
+            if v != v or abs(v) == float("inf"):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        self.model, self.world, self.d_obs, self.d_self = model, world, d_obs, d_self
+        self.K = world.num_slots
+        self.table = ObstacleTable.from_world(world) if self.K > 0 else None
+        # the pairs `rows` keeps at d_self (culled by the certified floors)
+        self.pairs = model.active_self_pairs(d_self + 1e-9) if model.self_pairs.shape[0] else model.self_pairs
+
+    def __call__(self, q: Tensor, owner: Tensor) -> Tensor:
+        """``(Q,)`` bool: the configurations ``q (Q, n)`` free in the scenes ``owner (Q,)`` (long)."""
+        if q.ndim != 2 or q.shape[1] != self.model.robot.n:
+            raise ValueError(f"q: expected shape (Q, {self.model.robot.n}), got {tuple(q.shape)}")
+        if owner.shape != q.shape[:1]:
+            raise ValueError(f"owner: expected shape ({q.shape[0]},), got {tuple(owner.shape)}")
+        Q = q.shape[0]
+        free = torch.ones(Q, dtype=torch.bool, device=q.device)
+        if Q == 0:
+            return free
+        with torch.no_grad():
+            kin = self._poses(q.detach())
+            if self.K > 0:
+                hit = self._obstacles(kin, owner.to(q.device))
+                if hit is not None:
+                    free[hit] = False
+            if self.pairs.shape[0] > 0:  # the configurations still free only
+                hit = self._self(kin, free.nonzero().squeeze(1))
+                if hit is not None:
+                    free[hit] = False
+        return free
+
+    def _poses(self, q: Tensor) -> dict:
+        """Link rotations ``R (Q, Lc, 3, 3)``, translations ``t (Q, Lc, 3)``, link balls ``(Q, Lc, 3)``
+        and group balls ``(Q * Lc * G, 3)`` (flat: group g of link l of configuration i at
+        ``(i * Lc + l) * G + g``) in the world; sphere centres come later, for the groups a
+        level keeps only (`_centers`)."""
+        m = self.model
+        if m.pad_center.dtype != q.dtype or m.pad_center.device != q.device:
+            raise TypeError(f"q: expected {m.pad_center.dtype} on {m.pad_center.device} like the collision "
+                            f"model, got {q.dtype} on {q.device}")
+        Tl = m.robot.link_poses(q).index_select(1, m.link_ids)  # (Q, Lc, 4, 4)
+        R, t = Tl[..., :3, :3], Tl[..., :3, 3]
+        G = m.group_center.shape[1]
+        local = torch.cat([m.group_center, m.ball_center.unsqueeze(1)], 1)  # (Lc, G + 1, 3)
+        pts = torch.einsum("qlij,lgj->qlgi", R, local) + t.unsqueeze(2)  # (Q, Lc, G + 1, 3)
+        return {"R": R, "t": t, "balls": pts[:, :, G], "groups": pts[:, :, :G].reshape(-1, 3)}
+
+    def _centers(self, kin: dict, qi: Tensor, gid: Tensor) -> Tensor:
+        """World centres ``(N, Mg, 3)`` of the padded spheres of groups ``gid (N,)`` (``l * G + g``)
+        at configurations ``qi (N,)``."""
+        m = self.model
+        G = m.group_center.shape[1]
+        Mg = m.pad_index.shape[1] // G
+        l = torch.div(gid, G, rounding_mode="floor")
+        loc = m.pad_center.reshape(-1, Mg, 3).index_select(0, gid)  # (N, Mg, 3) link-frame centres
+        Lc = m.link_ids.shape[0]
+        ql = qi * Lc + l
+        R = kin["R"].reshape(-1, 3, 3).index_select(0, ql)
+        return torch.bmm(loc, R.transpose(1, 2)) + kin["t"].reshape(-1, 3).index_select(0, ql).unsqueeze(1)
+
+    def _obstacles(self, kin, owner: Tensor) -> Tensor | None:
+        """Indices of the configurations with a sphere below ``d_obs`` of an obstacle (or None)."""
+        m, W, w, K, lim = self.model, self.table, self.world, self.K, self.d_obs
+        cut = lim + m._CULL_MARGIN  # the levels above the spheres: a margin far above round-off
+        Lc = m.link_ids.shape[0]
+        G = m.group_center.shape[1]
+        Mg = m.pad_index.shape[1] // G
+        ball = kin["balls"]  # (Q, Lc, 3)
+        # level 1: enclosing balls of link and slot (centre distance)
+        cheap = (ball.unsqueeze(2) - w.position.index_select(0, owner).unsqueeze(1)).norm(dim=-1) \
+            - m.ball_radius[:, None] - W.bound.index_select(0, owner).unsqueeze(1)  # (Q, Lc, K)
+        cheap = cheap.masked_fill(~w.mask.index_select(0, owner).unsqueeze(1), float("inf"))
+        cand = (cheap < cut).nonzero()  # (N, 3): q, l, k
+        if cand.shape[0] == 0:
+            return None
+        qi, l, k = cand.unbind(1)
+        slot = owner.index_select(0, qi) * K + k
+        # level 2: the link ball's sd
+        sd_b = W.sd(ball[qi, l].unsqueeze(1), slot, normal=False)[0][:, 0] - m.ball_radius.index_select(0, l)
+        keep = (sd_b < cut).nonzero().squeeze(1)
+        if keep.shape[0] == 0:
+            return None
+        qi, l, slot = qi.index_select(0, keep), l.index_select(0, keep), slot.index_select(0, keep)
+        # level 3: its group balls' sd (N, G)
+        gl = l.unsqueeze(1) * G + torch.arange(G, device=l.device)  # (N, G)
+        pg = kin["groups"].index_select(0, (qi.unsqueeze(1) * (Lc * G) + gl).reshape(-1))
+        sd_g = W.sd(pg.reshape(-1, G, 3), slot, normal=False)[0] - m.group_radius.index_select(0, l)  # (N, G)
+        kg = (m.group_valid.index_select(0, l) & (sd_g < cut)).reshape(-1).nonzero().squeeze(1)  # (Ng,)
+        if kg.shape[0] == 0:
+            return None
+        gn = torch.div(kg, G, rounding_mode="floor")
+        # level 4: the spheres of the kept groups (Ng, Mg)
+        idx = m.pad_index.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg)
+        valid = m.pad_valid.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))
+        qg = qi.index_select(0, gn)
+        c = self._centers(kin, qg, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg, 3)
+        sd = W.sd(c, slot.index_select(0, gn), normal=False)[0] - m.sphere_radius[idx]  # (Ng, Mg)
+        bad = ((sd < lim) & valid).any(1)
+        return qg[bad]
+
+    def _self(self, kin, sel: Tensor) -> Tensor | None:
+        """Indices of the configurations ``sel (Q',)`` with a self pair of spheres below ``d_self``
+        (or None)."""
+        m, pairs, lim = self.model, self.pairs, self.d_self
+        cut = lim + m._CULL_MARGIN
+        Lc = m.link_ids.shape[0]
+        G = m.group_center.shape[1]
+        Mg = m.pad_index.shape[1] // G
+        pa, pb = pairs.unbind(1)
+        br = m.ball_radius
+        if sel.shape[0] == 0:
+            return None
+        balls = kin["balls"].index_select(0, sel)
+        gap = (balls[:, pa] - balls[:, pb]).norm(dim=-1) - br[pa] - br[pb]  # (Q', P)
+        cand = (gap < cut).nonzero()
+        if cand.shape[0] == 0:
+            return None
+        qi, p = cand.unbind(1)
+        qi = sel.index_select(0, qi)
+        gab = torch.stack([pa[p], pb[p]], 1).unsqueeze(-1) * G + torch.arange(G, device=p.device)  # (N, 2, G)
+        pg = kin["groups"].index_select(0, (qi[:, None, None] * (Lc * G) + gab).reshape(-1))
+        pg = pg.reshape(-1, 2, G, 3)
+        grr = m.group_radius.reshape(-1)[gab]  # (N, 2, G)
+        dgg = (pg[:, 0, :, None] - pg[:, 1, None, :]).norm(dim=-1) - grr[:, 0, :, None] - grr[:, 1, None, :]
+        cq = (dgg < cut).nonzero()  # (Nq, 3): candidate, group of a, group of b
+        if cq.shape[0] == 0:
+            return None
+        cn, g_a, g_b = cq.unbind(1)
+        own = torch.stack([gab[cn, 0, g_a], gab[cn, 1, g_b]], 1)  # (Nq, 2) group ids
+        ii = m.pad_index.reshape(-1, Mg)[own]  # (Nq, 2, Mg)
+        qq = qi.index_select(0, cn)
+        cs = self._centers(kin, qq.repeat_interleave(2), own.reshape(-1)).reshape(-1, 2, Mg, 3)
+        rs = m.sphere_radius[ii]  # (Nq, 2, Mg)
+        # each side's spheres against the other group's ball (the same bound one level down):
+        # only the pairs of spheres both within the margin are measured
+        bo = pg[cn.unsqueeze(1), torch.tensor([1, 0], device=cn.device), torch.stack([g_b, g_a], 1)]  # (Nq, 2, 3)
+        ro = grr[cn.unsqueeze(1), torch.tensor([1, 0], device=cn.device), torch.stack([g_b, g_a], 1)]  # (Nq, 2)
+        near = m.pad_valid.reshape(-1, Mg)[own] & ((cs - bo.unsqueeze(2)).norm(dim=-1) - rs - ro.unsqueeze(2) < cut)
+        pq = (near[:, 0].unsqueeze(2) & near[:, 1].unsqueeze(1)).nonzero()  # (Qp, 3): group pair, sphere a, b
+        if pq.shape[0] == 0:
+            return None
+        qi_, ma, mb = pq.unbind(1)
+        flat = cs.reshape(-1, 3)
+        base = qi_ * (2 * Mg)
+        d = flat.index_select(0, base + ma) - flat.index_select(0, base + Mg + mb)  # (Qp, 3)
+        rr = rs.reshape(-1)
+        sd = d.norm(dim=-1) - rr.index_select(0, base + ma) - rr.index_select(0, base + Mg + mb)
+        return qq.index_select(0, qi_.index_select(0, (sd < lim).nonzero().squeeze(1)))
