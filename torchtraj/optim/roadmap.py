@@ -467,23 +467,36 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         node_ok = check(samples.reshape(B * N, n), own).reshape(B, N)  # (B, N)
         node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), tree_ok, node_ok], 1)  # (B, V)
         V = nodes.shape[1]
-        dist = torch.cdist(nodes, nodes)  # (B, V, V)
-        masked = dist.masked_fill(~(node_ok[:, :, None] & node_ok[:, None, :]), float("inf"))
-        masked.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-        kk = min(cfg.k, V - 1)
-        nn_d, nn_i = masked.topk(kk, dim=2, largest=False)  # (B, V, k)
-    nn_d, nn_i = nn_d.cpu().numpy(), nn_i.cpu().numpy()
-    dist_np = dist.cpu().numpy()
+        # the distances among each problem's free nodes only (every edge joins two of them; the
+        # nodes in collision are most of the trees' slots: a dense (V, V) matrix was half the
+        # roadmap's time on cage), and each free node's k nearest free nodes
+        ok_np = node_ok.cpu().numpy()
+        free_i = [np.flatnonzero(ok_np[b]) for b in range(B)]
+        dist_np, nn_np = [], []
+        for b in range(B):
+            x = nodes[b, torch.as_tensor(free_i[b], device=dev)]  # (F, n)
+            d = torch.cdist(x, x)  # (F, F)
+            dist_np.append(d.cpu().numpy())
+            kk = min(cfg.k, x.shape[0] - 1)
+            if kk > 0:
+                d = d.clone()
+                d.fill_diagonal_(float("inf"))
+                nn_np.append(d.topk(kk, dim=1, largest=False)[1].cpu().numpy())  # (F, kk) local indices
+            else:
+                nn_np.append(np.zeros((x.shape[0], 0), dtype=np.int64))
     tree_ok_np, par_np, join_np = tree_ok.cpu().numpy(), parent.cpu().numpy(), join.cpu().numpy()
+    # node -> its index among its problem's free nodes (-1: in collision), for the edge lengths
+    local = np.full((B, V), -1, dtype=np.int64)
+    for b in range(B):
+        local[b, free_i[b]] = np.arange(len(free_i[b]))
     # candidate edges: symmetric k-NN graph plus start-goal, as per-problem dicts (i < j) -> state
     # (0 unchecked, 1 free); colliding edges are deleted
     edges = []
     for b in range(B):
         e = {}
-        fin = np.isfinite(nn_d[b])
-        for i, j in zip(*np.nonzero(fin)):
-            a, c = int(i), int(nn_i[b, i, j])
-            e[(min(a, c), max(a, c))] = 0
+        fi = free_i[b]
+        for i, c in zip(np.repeat(fi, nn_np[b].shape[1]).tolist(), fi[nn_np[b]].reshape(-1).tolist()):
+            e[(min(i, c), max(i, c))] = 0
         e[(0, 1)] = 0
         for c in np.nonzero(tree_ok_np[b])[0]:  # the trees' edges were checked while growing them
             a, p = int(c) + 2, int(par_np[b, c])
@@ -504,7 +517,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             ij = np.array(list(edges[b].keys()), dtype=np.int64).reshape(-1, 2)
             r.append(ij[:, 0] + pos * V)
             c.append(ij[:, 1] + pos * V)
-            w.append(np.maximum(dist_np[b][ij[:, 0], ij[:, 1]], 1e-12))
+            w.append(np.maximum(dist_np[b][local[b, ij[:, 0]], local[b, ij[:, 1]]], 1e-12))
         A = len(active)
         graph = csr_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))), shape=(A * V, A * V))
         # from every start and every goal at once: d[pos] from problem pos's start, d[A + pos] from its goal
