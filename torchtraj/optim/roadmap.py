@@ -505,6 +505,17 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             if j >= 0 and (j < 2 or tree_ok_np[b, j - 2]):
                 e[(min(a, j), max(a, j))] = 1
         edges.append(e)
+    # the candidate edges of each problem as arrays, in the dicts' order: ends (E, 2), length,
+    # state (0 unchecked, 1 free) and alive (False: found colliding, out of the graph), and the
+    # index of each edge (i < j) for the lookups along paths
+    ends_e, len_e, state_e, alive_e, eid = [], [], [], [], []
+    for b, e in enumerate(edges):
+        ij = np.array(list(e.keys()), dtype=np.int64).reshape(-1, 2)
+        ends_e.append(ij)
+        len_e.append(np.maximum(dist_np[b][local[b, ij[:, 0]], local[b, ij[:, 1]]], 1e-12))
+        state_e.append(np.array(list(e.values()), dtype=np.int8))
+        alive_e.append(np.ones(len(ij), dtype=bool))
+        eid.append({k: i for i, k in enumerate(e)})
     found = np.zeros(B, dtype=bool)
     paths: list = [None] * B
     active = list(range(B))
@@ -514,10 +525,10 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         # one Dijkstra over the block-diagonal graph of the active problems
         r, c, w = [], [], []
         for pos, b in enumerate(active):
-            ij = np.array(list(edges[b].keys()), dtype=np.int64).reshape(-1, 2)
+            ij = ends_e[b][alive_e[b]]
             r.append(ij[:, 0] + pos * V)
             c.append(ij[:, 1] + pos * V)
-            w.append(np.maximum(dist_np[b][local[b, ij[:, 0]], local[b, ij[:, 1]]], 1e-12))
+            w.append(len_e[b][alive_e[b]])
         A = len(active)
         graph = csr_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))), shape=(A * V, A * V))
         # from every start and every goal at once: d[pos] from problem pos's start, d[A + pos] from its goal
@@ -529,7 +540,8 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             if not np.isfinite(d[pos, o + 1]):
                 continue  # no path left in this roadmap: not found
             path = _walk(pred[pos], o, o + 1, o)
-            unchecked = {(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if edges[b][(min(p, q), max(p, q))] == 0}
+            st, ix = state_e[b], eid[b]
+            unchecked = {(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if st[ix[(min(p, q), max(p, q))]] == 0}
             if not unchecked:
                 found[b], paths[b] = True, path
                 continue
@@ -543,7 +555,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
                     break
                 alt = _walk(pred[pos], o, o + v, o) + _walk(pred[A + pos], o + 1, o + v, o)[::-1][1:]
                 unchecked |= {(min(p, q), max(p, q)) for p, q in zip(alt[:-1], alt[1:])
-                              if edges[b][(min(p, q), max(p, q))] == 0}
+                              if st[ix[(min(p, q), max(p, q))]] == 0}
             todo += [(b, e) for e in sorted(unchecked)]
             still.append(b)
         if todo and rnd < cfg.rounds:
@@ -555,9 +567,9 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             checks.index_add_(0, owner.cpu(), cnt.cpu())
             for (b, e), f in zip(todo, ok.tolist()):
                 if f:
-                    edges[b][e] = 1
+                    state_e[b][eid[b][e]] = 1
                 else:
-                    del edges[b][e]
+                    alive_e[b][eid[b][e]] = False
         active = still
     nodes_np = nodes.double().cpu().numpy()
     polys = [nodes_np[b][paths[b]] if found[b] else None for b in range(B)]
