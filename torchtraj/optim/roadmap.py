@@ -35,9 +35,12 @@ RRT check collisions only where a candidate path needs them, which is what makes
    its path (one batched check), keeping the free chord that saves the most length.
 5. resample to T waypoints at equal arc length.
 
-The check is the sphere model `CollisionModel.rows` at configurations (discrete rows): obstacle
-pairs below ``d_obs`` and self pairs below ``d_self`` collide. It is only a seed: the planner runs
-the SCO from it and judges the result by the exact validator, never the roadmap.
+The check is the verdict of the sphere model's discrete rows at configurations: obstacle pairs
+below ``d_obs`` and self pairs below ``d_self`` collide (`free_states`), computed by
+`collision.sphere_check.StateCheck` on a `SphereCollisionModel` (the same verdicts without the
+rows' Jacobians and normals; on the captured roadmap calls of MBM box, cage, table_under_pick and
+bookshelf_small, both halves, the very same paths at about half the CPU time). It is only a seed:
+the planner runs the SCO from it and judges the result by the exact validator, never the roadmap.
 
 Determinism: a problem's samples come from its own generator (`seeds.problem_generators`, seeded by
 (seed, salt, its start and goal)); its graph, checks and shortcuts use its own scene and samples
