@@ -35,9 +35,12 @@ RRT check collisions only where a candidate path needs them, which is what makes
    its path (one batched check), keeping the free chord that saves the most length.
 5. resample to T waypoints at equal arc length.
 
-The check is the sphere model `CollisionModel.rows` at configurations (discrete rows): obstacle
-pairs below ``d_obs`` and self pairs below ``d_self`` collide. It is only a seed: the planner runs
-the SCO from it and judges the result by the exact validator, never the roadmap.
+The check is the verdict of the sphere model's discrete rows at configurations: obstacle pairs
+below ``d_obs`` and self pairs below ``d_self`` collide (`free_states`), computed by
+`collision.sphere_check.StateCheck` on a `SphereCollisionModel` (the same verdicts without the
+rows' Jacobians and normals; on the captured roadmap calls of MBM box, cage, table_under_pick and
+bookshelf_small, both halves, the very same paths at about half the CPU time). It is only a seed:
+the planner runs the SCO from it and judges the result by the exact validator, never the roadmap.
 
 Determinism: a problem's samples come from its own generator (`seeds.problem_generators`, seeded by
 (seed, salt, its start and goal)); its graph, checks and shortcuts use its own scene and samples
@@ -56,6 +59,8 @@ from scipy.sparse.csgraph import dijkstra
 from torch import Tensor
 
 from torchtraj.collision.base import CollisionModel
+from torchtraj.collision.sphere_check import StateCheck
+from torchtraj.collision.spheres import SphereCollisionModel
 from torchtraj.collision.world import World
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.seeds import problem_generators
@@ -155,20 +160,27 @@ def free_states(model: CollisionModel, world: World, q: Tensor, d_obs: float = 0
 
 
 class _StateChecker:
-    """Free configurations of a batch's problems: `free_states` on the worlds of their owners.
+    """Free configurations of a batch's problems: the verdicts of `free_states` on the worlds of
+    their owners.
 
-    (A dense variant without rows, sphere centres against every obstacle and self pair, agreed
-    with the rows on 6,000 MBM configurations but took 5 to 10 times longer: the model's broad
-    phase on link balls skips most pairs; measured on cage, bookshelf_small, table_under_pick.)
+    On a `SphereCollisionModel` they come from `sphere_check.StateCheck` (the same verdicts from
+    the model's broad phase, one level at a time, without the rows' Jacobians, normals and
+    witness points, and one obstacle table for the whole batch); on any other model from
+    `free_states`. (A dense variant, sphere centres against every obstacle and self pair, agreed
+    with the rows on 6,000 MBM configurations but took 5 to 10 times longer: the broad phase on
+    link balls skips most pairs; measured on cage, bookshelf_small, table_under_pick.)
     """
 
     def __init__(self, model: CollisionModel, world: World, d_obs: float, d_self: float):
         self.model, self.world, self.d_obs, self.d_self = model, world, float(d_obs), float(d_self)
+        self.fast = StateCheck(model, world, d_obs, d_self) if isinstance(model, SphereCollisionModel) else None
 
     def __call__(self, q: Tensor, owner: Tensor) -> Tensor:
         """``(Q,)`` bool: configurations ``q (Q, n)`` of problems ``owner (Q,)`` free."""
         if q.shape[0] == 0:
             return torch.ones(0, dtype=torch.bool, device=q.device)
+        if self.fast is not None:
+            return self.fast(q, owner)
         # the configurations of each problem as one "trajectory" of its world (one rows call)
         uniq, inv = torch.unique(owner, return_inverse=True)
         order = torch.argsort(inv, stable=True)
@@ -271,7 +283,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         prev = torch.where((step == 0)[None, :, None], ends[:, (slot // E)], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * E)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * E)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg)
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
         checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
@@ -319,7 +331,8 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         kid = src + v * (cfg.tree_step / L.clamp(min=cfg.tree_step))
         o = own.repeat_interleave(2 * K)
         free = check(kid.reshape(-1, n), o).reshape(B, 2 * K)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg)
+        # the edges of the free children only (a child in collision is dropped whatever its edge)
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg, free.reshape(-1))
         checks += 2 * K + cnt.reshape(B, -1).sum(1).cpu()
         nodes[:, base:base + 2 * K] = kid
         ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
@@ -344,9 +357,11 @@ def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
     return a[:, None] + s[..., None] * (b - a)[:, None], real
 
 
-def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings) -> tuple[Tensor, Tensor]:
+def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings,
+                alive: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """``(E,)`` bool free edges a -> b of problems ``owner (E,)``, and ``(E,)`` points checked
-    (only the real interior points are checked)."""
+    (only the real interior points are checked). ``alive (E,)`` bool: False marks edges known
+    to collide (an end in collision): they are not checked and come back False."""
     if a.shape[0] == 0:
         return torch.ones(0, dtype=torch.bool, device=a.device), torch.zeros(0, dtype=torch.long, device=a.device)
     pts, real = _edge_points(a, b, cfg.step)  # (E, m, n), (E, m)
@@ -354,6 +369,8 @@ def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: 
     # still free (most roadmap edges collide, and most collisions show coarsely): on 10
     # table_under_pick problems the same paths with 37% fewer configurations checked
     ok = torch.ones_like(real)
+    if alive is not None:
+        ok &= alive[:, None]
     done = torch.zeros_like(real)
     idx = torch.arange(real.shape[1], device=real.device) + 1  # (m,) point i of the edge
     for stride in _STRIDES:
@@ -453,23 +470,36 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         node_ok = check(samples.reshape(B * N, n), own).reshape(B, N)  # (B, N)
         node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), tree_ok, node_ok], 1)  # (B, V)
         V = nodes.shape[1]
-        dist = torch.cdist(nodes, nodes)  # (B, V, V)
-        masked = dist.masked_fill(~(node_ok[:, :, None] & node_ok[:, None, :]), float("inf"))
-        masked.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-        kk = min(cfg.k, V - 1)
-        nn_d, nn_i = masked.topk(kk, dim=2, largest=False)  # (B, V, k)
-    nn_d, nn_i = nn_d.cpu().numpy(), nn_i.cpu().numpy()
-    dist_np = dist.cpu().numpy()
+        # the distances among each problem's free nodes only (every edge joins two of them; the
+        # nodes in collision are most of the trees' slots: a dense (V, V) matrix was half the
+        # roadmap's time on cage), and each free node's k nearest free nodes
+        ok_np = node_ok.cpu().numpy()
+        free_i = [np.flatnonzero(ok_np[b]) for b in range(B)]
+        dist_np, nn_np = [], []
+        for b in range(B):
+            x = nodes[b, torch.as_tensor(free_i[b], device=dev)]  # (F, n)
+            d = torch.cdist(x, x)  # (F, F)
+            dist_np.append(d.cpu().numpy())
+            kk = min(cfg.k, x.shape[0] - 1)
+            if kk > 0:
+                d = d.clone()
+                d.fill_diagonal_(float("inf"))
+                nn_np.append(d.topk(kk, dim=1, largest=False)[1].cpu().numpy())  # (F, kk) local indices
+            else:
+                nn_np.append(np.zeros((x.shape[0], 0), dtype=np.int64))
     tree_ok_np, par_np, join_np = tree_ok.cpu().numpy(), parent.cpu().numpy(), join.cpu().numpy()
+    # node -> its index among its problem's free nodes (-1: in collision), for the edge lengths
+    local = np.full((B, V), -1, dtype=np.int64)
+    for b in range(B):
+        local[b, free_i[b]] = np.arange(len(free_i[b]))
     # candidate edges: symmetric k-NN graph plus start-goal, as per-problem dicts (i < j) -> state
     # (0 unchecked, 1 free); colliding edges are deleted
     edges = []
     for b in range(B):
         e = {}
-        fin = np.isfinite(nn_d[b])
-        for i, j in zip(*np.nonzero(fin)):
-            a, c = int(i), int(nn_i[b, i, j])
-            e[(min(a, c), max(a, c))] = 0
+        fi = free_i[b]
+        for i, c in zip(np.repeat(fi, nn_np[b].shape[1]).tolist(), fi[nn_np[b]].reshape(-1).tolist()):
+            e[(min(i, c), max(i, c))] = 0
         e[(0, 1)] = 0
         for c in np.nonzero(tree_ok_np[b])[0]:  # the trees' edges were checked while growing them
             a, p = int(c) + 2, int(par_np[b, c])
@@ -478,6 +508,17 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             if j >= 0 and (j < 2 or tree_ok_np[b, j - 2]):
                 e[(min(a, j), max(a, j))] = 1
         edges.append(e)
+    # the candidate edges of each problem as arrays, in the dicts' order: ends (E, 2), length,
+    # state (0 unchecked, 1 free) and alive (False: found colliding, out of the graph), and the
+    # index of each edge (i < j) for the lookups along paths
+    ends_e, len_e, state_e, alive_e, eid = [], [], [], [], []
+    for b, e in enumerate(edges):
+        ij = np.array(list(e.keys()), dtype=np.int64).reshape(-1, 2)
+        ends_e.append(ij)
+        len_e.append(np.maximum(dist_np[b][local[b, ij[:, 0]], local[b, ij[:, 1]]], 1e-12))
+        state_e.append(np.array(list(e.values()), dtype=np.int8))
+        alive_e.append(np.ones(len(ij), dtype=bool))
+        eid.append({k: i for i, k in enumerate(e)})
     found = np.zeros(B, dtype=bool)
     paths: list = [None] * B
     active = list(range(B))
@@ -487,10 +528,10 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         # one Dijkstra over the block-diagonal graph of the active problems
         r, c, w = [], [], []
         for pos, b in enumerate(active):
-            ij = np.array(list(edges[b].keys()), dtype=np.int64).reshape(-1, 2)
+            ij = ends_e[b][alive_e[b]]
             r.append(ij[:, 0] + pos * V)
             c.append(ij[:, 1] + pos * V)
-            w.append(np.maximum(dist_np[b][ij[:, 0], ij[:, 1]], 1e-12))
+            w.append(len_e[b][alive_e[b]])
         A = len(active)
         graph = csr_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))), shape=(A * V, A * V))
         # from every start and every goal at once: d[pos] from problem pos's start, d[A + pos] from its goal
@@ -502,7 +543,8 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             if not np.isfinite(d[pos, o + 1]):
                 continue  # no path left in this roadmap: not found
             path = _walk(pred[pos], o, o + 1, o)
-            unchecked = {(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if edges[b][(min(p, q), max(p, q))] == 0}
+            st, ix = state_e[b], eid[b]
+            unchecked = {(min(p, q), max(p, q)) for p, q in zip(path[:-1], path[1:]) if st[ix[(min(p, q), max(p, q))]] == 0}
             if not unchecked:
                 found[b], paths[b] = True, path
                 continue
@@ -516,7 +558,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
                     break
                 alt = _walk(pred[pos], o, o + v, o) + _walk(pred[A + pos], o + 1, o + v, o)[::-1][1:]
                 unchecked |= {(min(p, q), max(p, q)) for p, q in zip(alt[:-1], alt[1:])
-                              if edges[b][(min(p, q), max(p, q))] == 0}
+                              if st[ix[(min(p, q), max(p, q))]] == 0}
             todo += [(b, e) for e in sorted(unchecked)]
             still.append(b)
         if todo and rnd < cfg.rounds:
@@ -528,9 +570,9 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             checks.index_add_(0, owner.cpu(), cnt.cpu())
             for (b, e), f in zip(todo, ok.tolist()):
                 if f:
-                    edges[b][e] = 1
+                    state_e[b][eid[b][e]] = 1
                 else:
-                    del edges[b][e]
+                    alive_e[b][eid[b][e]] = False
         active = still
     nodes_np = nodes.double().cpu().numpy()
     polys = [nodes_np[b][paths[b]] if found[b] else None for b in range(B)]
