@@ -478,26 +478,39 @@ def numpy_fk_batch(robot):
     KK = K @ K
     rev, pri = kind == 1, kind == 2
     offR, offp = off[:, :3, :3], off[:, :3, 3]
+    # local rotation offR @ (I + sin K + (1 - cos) K^2) = offR + sin offR K + (1 - cos) offR K^2, and
+    # local translation offp + offR axis (theta of a prismatic joint): constants per frame
+    R0, R1, R2 = offR, offR @ K, offR @ KK  # (F, 3, 3)
+    pax = (offR @ axis[..., None])[..., 0]  # (F, 3)
+    moving = [bool(rev[i] or pri[i]) for i in range(F)]
 
+    # Frames as columns over the configurations ("structure of arrays": (3, 3, M) rotations and
+    # (3, M) translations), so each product is a few elementwise numpy calls on M-vectors, not M
+    # stacked 3x3 products.
     def fk(q):
         q = np.asarray(q, dtype=np.float64).reshape(-1, qidx.shape[0] and q.shape[-1])
         M = q.shape[0]
-        th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold)  # (M, F)
-        tr = th * rev
-        c, s = np.cos(tr), np.sin(tr)  # (M, F)
-        Rm = np.eye(3) + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (M, F, 3, 3)
-        tm = (th * pri)[..., None] * axis  # (M, F, 3)
-        R_loc = offR @ Rm  # (M, F, 3, 3)
-        p_loc = (offR @ tm[..., None])[..., 0] + offp  # (M, F, 3)
+        th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold).T  # (F, M)
+        c, s = np.cos(th * rev[:, None]), np.sin(th * rev[:, None])  # (F, M)
+        tp = th * pri[:, None]
+        Rw, pw = [None] * F, [None] * F
+        for i, par in enumerate(parent):
+            if moving[i]:
+                Rl = R0[i][:, :, None] + R1[i][:, :, None] * s[i] + R2[i][:, :, None] * (1 - c[i])  # (3, 3, M)
+                pl = offp[i][:, None] + pax[i][:, None] * tp[i]  # (3, M)
+            else:
+                Rl = np.broadcast_to(R0[i][:, :, None], (3, 3, M))  # a fixed joint
+                pl = np.broadcast_to(offp[i][:, None], (3, M))
+            if par < 0:
+                Rw[i], pw[i] = Rl, pl
+            else:
+                Rp, pp = Rw[par], pw[par]
+                Rw[i] = Rp[:, 0:1] * Rl[0:1] + Rp[:, 1:2] * Rl[1:2] + Rp[:, 2:3] * Rl[2:3]
+                pw[i] = Rp[:, 0] * pl[0] + Rp[:, 1] * pl[1] + Rp[:, 2] * pl[2] + pp
         out = np.zeros((M, F, 4, 4))
         out[:, :, 3, 3] = 1.0
-        for i, par in enumerate(parent):
-            if par < 0:
-                out[:, i, :3, :3], out[:, i, :3, 3] = R_loc[:, i], p_loc[:, i]
-            else:
-                Rp = out[:, par, :3, :3]
-                out[:, i, :3, :3] = Rp @ R_loc[:, i]
-                out[:, i, :3, 3] = (Rp @ p_loc[:, i, :, None])[..., 0] + out[:, par, :3, 3]
+        out[:, :, :3, :3] = np.stack(Rw).transpose(3, 0, 1, 2)
+        out[:, :, :3, 3] = np.stack(pw).transpose(2, 0, 1)
         return out[:, perm]
 
     return fk

@@ -59,6 +59,8 @@ __all__ = ["ValidationResult", "validate", "validate_states", "StateValidator"]
 _TOUCH = 1e-4  # fcl distance (m) at or below which fcl collide gives the verdict of a pair
 _SKIP_MARGIN = 1e-6  # m kept from each measured gap when skipping checks
 _STEP_UNBOUNDED = 1e3  # m: the step of a check whose motion bound is not finite (no skip past it)
+_WINDOW = 16  # checks of FK fetched at once for a run that moves by short steps
+_DENSE = 4  # a run's step of at most this many checks is short
 
 
 @dataclass
@@ -343,46 +345,31 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
     q = traj.detach()
     lim = robot.within_limits(q, tol=limit_tol).cpu()  # (B, T)
     in_limits = lim.all(1)
-    prob, seg, frac, too_long, piece, box_lo, box_hi, step = _schedule(robot, checker.hulls, q, float(resolution),
-                                                                        int(max_checks_per_piece))
-    travel = np.cumsum(step[piece]) - step[piece]  # (M,) bound on any point's motion since the first check
+    prob, seg, frac, too_long, piece, box_lo, box_hi, step_shape, step_self = _schedule(
+        robot, checker.hulls, q, float(resolution), int(max_checks_per_piece), self_pairs=checker.self_pairs)
     wprob = prob if world.batch_size > 1 else np.zeros(len(prob), dtype=np.int64)  # (M,) world of each check
     pw = np.zeros(len(box_lo), dtype=np.int64)  # (Np,) world of each piece
     pw[piece] = wprob
     pair_mask, self_mask = _piece_candidates(checker, box_lo, box_hi, pw)  # (Np, S, K), (Np, P)
-    # checks of pieces where no pair can touch are free without FK or narrowphase
-    need = pair_mask.any((1, 2)) | (self_mask.any(1) if self_mask.shape[1] else False)  # (Np,)
-    todo = np.nonzero(need[piece])[0]  # (M',) in check order: problems, then time
     qd = q.to("cpu", torch.float64)
     # numpy FK (no torch dispatch per operation) where it computes what the robot's own FK does:
     # float64 (a float32 robot's poses are float32 numbers, kept so that verdicts stay the same)
     fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 else None
-    hits = {}
-    # chunks in check order, so a problem stops being checked after the chunk of its first collision;
-    # they double from 256 checks (a colliding start costs one small chunk, a free trajectory of M
-    # checks about log2(M / 256) chunks)
-    chunk, start = 256, 0
-    while start < len(todo):
-        idx = todo[start:start + chunk]
-        start += chunk
-        chunk = min(2 * chunk, 8192)
-        if hits:
-            idx = idx[np.array([b not in hits for b in prob[idx].tolist()])]
-            if not len(idx):
-                continue
+    shape_link = checker.hulls.link
+
+    def shape_poses(idx: np.ndarray) -> np.ndarray:  # (m,) checks -> (m, S, 4, 4) poses of the shapes
         nxt = np.minimum(seg[idx] + 1, T - 1)
         f = torch.as_tensor(frac[idx])[:, None]
         pi, si, ni = (torch.as_tensor(a) for a in (prob[idx], seg[idx], nxt))
-        qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (M', n)
+        qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (m, n)
         if fk is not None:
-            poses = fk(qs.numpy())  # (M', L, 4, 4)
-        else:
-            with torch.no_grad():
-                poses = robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()
-        pc = piece[idx]
-        found = checker.collisions(poses, wprob[idx], prob[idx], pair_mask[pc], self_mask[pc], travel[idx])
-        for g, (mi, li, other) in found.items():
-            hits[g] = (int(idx[mi]), li, other)
+            return fk(qs.numpy())[:, shape_link]
+        with torch.no_grad():
+            return robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()[:, shape_link]
+
+    travel_shape = np.ascontiguousarray((np.cumsum(step_shape, 0) - step_shape).T)  # (S, M)
+    travel_self = np.ascontiguousarray((np.cumsum(step_self, 0) - step_self).T)  # (P, M)
+    hits = _first_hits(checker, shape_poses, prob, wprob, piece, pair_mask, self_mask, travel_shape, travel_self)
     names = robot.link_names
     free = torch.ones(B, dtype=torch.bool)
     first_time = torch.full((B,), -1, dtype=torch.long)
@@ -415,15 +402,107 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
                             first_s.to(dev), pairs, reasons, checks.to(dev))
 
 
-def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1):
+# Temporal coherence along a trajectory (conservative advancement). ``travel[x, m]`` bounds the
+# path length, from the problem's first check to check m, of every point of shape x (world motion)
+# or of one shape of self pair x relative to the other (`_schedule`'s steps, summed), so between
+# checks i < j a pair's gap closes by at most ``travel[x, j] - travel[x, i]``: a pair at fcl
+# distance d at check i cannot touch before ``travel[x, j] - travel[x, i] >= d``. A run is one pair
+# of one problem over the checks of the pieces where the broadphase keeps it; it is tested (fcl
+# distance, and fcl collide where the distance is below _TOUCH, so the verdict is collide's as in
+# the plain pass) only at checks where it may have closed its last measured gap. All runs advance
+# together in rounds, each round one FK batch of the checks the runs ask for. A problem's first
+# hit is the smallest (check, shape, candidate) over its runs (the order of the plain loop:
+# obstacle slots by index, then self pairs by index); a run stops once it is past that.
+def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_mask, self_mask, travel_shape,
+                travel_self) -> dict:
+    """First collision of each problem: dict problem -> (check m, link_index, other) with other =
+    slot k >= 0 or -1 - link_b; `shape_poses (m,) checks -> (m, S, 4, 4)` gives the poses."""
+    H = checker.hulls
+    M, NP = len(prob), len(pair_mask)
+    pstart = np.zeros(NP, dtype=np.int64)
+    pstart[piece[::-1]] = np.arange(M)[::-1]  # first check of each piece (its checks are contiguous)
+    pend = pstart + np.bincount(piece, minlength=NP)
+    gp = prob[pstart]  # (NP,) problem of each piece
+    runs = []  # (problem, shape a, other, kind, index, travel row, piece starts, piece ends)
+    pn, ps, pk = np.nonzero(pair_mask)
+    qn, qi = np.nonzero(self_mask) if self_mask.shape[1] else (np.zeros(0, np.int64),) * 2
+    for kind, (n_, key_a, key_b) in ((0, (pn, ps, pk)), (1, (qn, qi, qi))):
+        if not len(n_):
+            continue
+        order = np.lexsort((pstart[n_], key_b, key_a, gp[n_]))
+        n_, ka, kb, g_ = n_[order], key_a[order], key_b[order], gp[n_[order]]
+        cut = np.nonzero((np.diff(g_) != 0) | (np.diff(ka) != 0) | (np.diff(kb) != 0))[0] + 1
+        for lo, hi in zip(np.concatenate([[0], cut]).tolist(), np.concatenate([cut, [len(n_)]]).tolist()):
+            pieces = n_[lo:hi]
+            if kind == 0:
+                sa, other, idx, row = int(ka[lo]), int(kb[lo]), int(kb[lo]), travel_shape[int(ka[lo])]
+            else:
+                idx = int(ka[lo])
+                sa, other, row = int(checker.self_pairs[idx, 0]), -1 - int(checker.self_pairs[idx, 1]), travel_self[idx]
+            runs.append((int(g_[lo]), sa, other, kind, idx, row, pstart[pieces], pend[pieces]))
+    if not runs:
+        return {}
+    # FK of every check of the pieces that hold a run, in one batch
+    need = np.zeros(NP, dtype=bool)
+    need[np.concatenate([pn, qn])] = True
+    todo = np.nonzero(need[piece])[0]
+    poses = np.empty((M, len(H.link), 4, 4))
+    poses[todo] = shape_poses(todo)
+    req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
+    best = {}  # problem -> (check, shape, kind, index, link, other)
+    for g, sa, oi, kind, idx, row, starts, ends in runs:
+        ci, kp = int(starts[0]), 0
+        link_a = int(H.link[sa])
+        while True:
+            b = best.get(g)
+            if b is not None and (ci, sa) > b[:2]:
+                break  # this run cannot give an earlier first hit
+            sp = poses[ci]  # (S, 4, 4)
+            obj_a = H.place(sa, sp[sa])
+            obj_b = checker.obstacles(int(wprob[ci]), oi) if oi >= 0 else checker._second.place(-1 - oi, sp[-1 - oi])
+            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
+            if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
+                key = (ci, sa, kind, idx)
+                if b is None or key < b[:4]:
+                    best[g] = key + (link_a, oi if oi >= 0 else -1 - int(H.link[-1 - oi]))
+                break
+            j = int(row.searchsorted(row[ci] + max(d, 0.0) - _SKIP_MARGIN))
+            j = max(ci + 1, j)
+            if j >= ends[kp]:  # past this piece: the run's next piece holding j or after it
+                kp = int(ends.searchsorted(j, side="right"))
+                if kp == len(ends):
+                    break
+                j = max(j, int(starts[kp]))
+            ci = j
+    return {g: (v[0], v[4], v[5]) for g, v in best.items()}
+
+
+def _box_gap(ca, Ra, ha, cb, Rb, hb) -> np.ndarray:
+    """``(N,)`` a lower bound on the distance between oriented boxes A and B (centers ``(N, 3)``,
+    rotations ``(N, 3, 3)``, half extents ``(N, 3)``): their largest gap along the 6 face normals
+    (<= 0 where those axes do not separate them)."""
+    t = cb - ca
+    Rm = np.abs(np.einsum("nji,njk->nik", Ra, Rb))  # (N, 3, 3) |A_i . B_k|
+    ga = np.abs(np.einsum("nji,nj->ni", Ra, t)) - ha - np.einsum("nik,nk->ni", Rm, hb)
+    gb = np.abs(np.einsum("nji,nj->ni", Rb, t)) - hb - np.einsum("nik,ni->nk", Rm, ha)
+    return np.maximum(ga.max(-1), gb.max(-1))
+
+
+def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1,
+              self_pairs=None):
     """The checks of all problems: ``prob, seg, frac (M,)`` (segment t and fraction s of each
     check, problems in order, the last waypoint closing each trajectory) and ``too_long
-    (B, T-1)`` (segments whose checks were capped at ``max_checks`` per piece).
+    (B, T-1)`` (segments whose checks were capped at ``max_checks`` per piece); then ``piece (M,)``
+    (the piece of each check; the final waypoints are pseudo-pieces ``Np + b`` of no motion), the
+    pieces' boxes ``box_lo, box_hi (Np + B, S, 3)`` (`_swept_boxes`), and the motion bounds from one
+    check to the next: ``step_shape (M, S)`` (any point of a shape, in the world) and ``step_self
+    (M, P)`` (a shape of self pair ``self_pairs[i] = (a, b)`` relative to the other one).
 
     Each segment is cut into pieces of at most ``piece`` rad of total joint motion (so the
     Gronwall factor of the bound stays near 1), each piece into `_substeps` checks.
     """
     B, T, n = q.shape
+    self_pairs = np.zeros((0, 2), dtype=np.int64) if self_pairs is None else np.asarray(self_pairs).reshape(-1, 2)
     dq = (q[:, 1:] - q[:, :-1]).to("cpu", torch.float64)  # (B, T-1, n)
     P = np.maximum(np.ceil(dq.abs().sum(-1).numpy() / piece), 1).astype(np.int64)  # (B, T-1) pieces
     pb, pt = np.nonzero(np.ones((B, max(T - 1, 0)), dtype=bool))
@@ -437,7 +516,7 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     u1 = torch.as_tensor((pi + 1) / np.maximum(Pp, 1))[:, None]
     base, step = qd[torch.as_tensor(pb), torch.as_tensor(pt)], dq[torch.as_tensor(pb), torch.as_tensor(pt)]
     ends = torch.stack([base + u0 * step, base + u1 * step], 1).to(q.dtype).to(q.device)  # (Np, 2, n)
-    bound, poses = _motion_bound(robot, hulls, ends)  # (Np, 1), (Np, 2, L, 4, 4)
+    bound, poses, links = _motion_bound(robot, hulls, ends, per_link=True)  # (Np, 1), (Np, 2, L, 4, 4)
     counts, bad = _counts(bound, resolution)  # (Np, 1)
     counts, bad = counts[:, 0], bad[:, 0] | (counts[:, 0] > max_checks)
     counts = np.minimum(counts, max_checks)
@@ -452,7 +531,22 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     with torch.no_grad():
         last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()  # (B, L, 4, 4)
     D = np.where(np.isfinite(bound[:, 0]), bound[:, 0], np.inf)  # (Np,) path length of any link point
-    box_lo, box_hi = _swept_boxes(hulls, poses[:, 0], poses[:, 1], D)  # (Np, S, 3)
+    S = len(hulls.link)
+    finite = np.isfinite(D)[:, None]
+    if links is not None:  # each shape's own bound (a link near the base hardly moves)
+        per_link = {li: links.world(li)[:, 0] for li in set(hulls.link.tolist())}
+        Ds = np.stack([per_link[li] for li in hulls.link.tolist()], 1).reshape(len(D), S)  # (Np, S)
+        Ds = np.where(finite & np.isfinite(Ds), np.minimum(Ds, D[:, None]), np.inf)
+        rel = []
+        for sa, sb in self_pairs.tolist():
+            r = links.relative(int(hulls.link[sa]), int(hulls.link[sb]))
+            rel.append(Ds[:, sa] + Ds[:, sb] if r is None else np.minimum(r[:, 0], Ds[:, sa] + Ds[:, sb]))
+        Dp = np.stack(rel, 1) if rel else np.zeros((len(D), 0))
+        Dp = np.where(finite & np.isfinite(Dp), Dp, np.inf)  # (Np, P)
+    else:
+        Ds = np.repeat(D[:, None], S, 1)
+        Dp = np.repeat(2 * D[:, None], len(self_pairs), 1)
+    box_lo, box_hi = _swept_boxes(hulls, poses[:, 0], poses[:, 1], Ds)  # (Np, S, 3)
     llo, lhi = hulls.aabbs(last[:, hulls.link])  # (B, S, 3)
     box_lo, box_hi = np.concatenate([box_lo, llo]), np.concatenate([box_hi, lhi])
     prob = np.concatenate([cb, np.arange(B)])
@@ -461,23 +555,26 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     piece = np.concatenate([np.repeat(np.arange(len(pb)), counts), len(pb) + np.arange(B)])
     # the motion bound of one check to the next: bound / count within a piece (the bound is on the
     # speed over the whole piece), none after a problem's last waypoint
-    step = np.concatenate([np.where(np.isfinite(D), D / np.maximum(counts, 1), _STEP_UNBOUNDED), np.zeros(B)])
-    step = np.minimum(step, _STEP_UNBOUNDED)
+    c = np.maximum(counts, 1)[:, None]
+    step_shape = np.concatenate([np.where(np.isfinite(Ds), Ds / c, _STEP_UNBOUNDED), np.zeros((B, S))])
+    step_self = np.concatenate([np.where(np.isfinite(Dp), Dp / c, _STEP_UNBOUNDED), np.zeros((B, len(self_pairs)))])
     order = np.lexsort((frac, seg, prob))
-    return prob[order], seg[order], frac[order], too_long, piece[order], box_lo, box_hi, step
+    pc = piece[order]
+    return (prob[order], seg[order], frac[order], too_long, pc, box_lo, box_hi,
+            np.minimum(step_shape, _STEP_UNBOUNDED)[pc], np.minimum(step_self, _STEP_UNBOUNDED)[pc])
 
 
 def _swept_boxes(hulls: RobotHulls, pose0: np.ndarray, pose1: np.ndarray, D: np.ndarray):
     """World boxes ``lo, hi (N, S, 3)`` holding each shape at every configuration of a piece.
 
-    Every point of a shape stays within ``D (N,)`` (the piece's bound on any link point's path
-    length, `_motion_bound`) of where it is at either end of the piece, so the shape lies in its
-    AABB at pose0 ``(N, L, 4, 4)`` grown by D, and in the one at pose1 grown by D: in their
+    Every point of shape s stays within ``D (N, S)`` (the piece's bound on the path length of the
+    shape's points, `_motion_bound`) of where it is at either end of the piece, so the shape lies
+    in its AABB at pose0 ``(N, L, 4, 4)`` grown by D, and in the one at pose1 grown by D: in their
     intersection.
     """
     lo0, hi0 = hulls.aabbs(pose0[:, hulls.link])  # (N, S, 3)
     lo1, hi1 = hulls.aabbs(pose1[:, hulls.link])
-    d = D[:, None, None]
+    d = D[:, :, None]
     return np.maximum(lo0, lo1) - d, np.minimum(hi0, hi1) + d
 
 
@@ -516,16 +613,22 @@ def _counts(bound: np.ndarray, resolution: float):
     return np.maximum(N, 1).astype(np.int64), bad
 
 
-def _motion_bound(robot, hulls: RobotHulls, q: Tensor):
+def _motion_bound(robot, hulls: RobotHulls, q: Tensor, per_link: bool = False):
     """``(B, T-1)`` bound ``A + 2 L D(1)`` on the path length of any link point along each segment
-    (module doc; inf or NaN where it overflows) and the link poses ``(B, T, L, 4, 4)`` of the FK."""
+    (module doc; inf or NaN where it overflows) and the link poses ``(B, T, L, 4, 4)`` of the FK.
+
+    With ``per_link`` also `_LinkBounds` of the segments (the same bound for the points of one link,
+    or for one link relative to another), or None where the robot lacks the ancestor masks.
+    """
     B, T, n = q.shape
     L = robot.num_links
     if T < 2:
-        return np.zeros((B, 0)), np.zeros((B, T, L, 4, 4))
+        out = np.zeros((B, 0)), np.zeros((B, T, L, 4, 4))
+        return out + (None,) if per_link else out
     rho = np.zeros(L)
     for s, li in enumerate(hulls.link.tolist()):
         rho[li] = max(rho[li], float(np.linalg.norm(hulls.vertices[s], axis=1).max()))
+    known = getattr(robot, "_anc_links", None) is not None and getattr(robot, "_revolute_q", None) is not None
     anc = getattr(robot, "_anc_links", None)  # (L, n) link moved by joint; all True if unknown
     anc = np.ones((L, n), dtype=bool) if anc is None else anc.cpu().numpy()
     rev = getattr(robot, "_revolute_q", None)  # (n,); all revolute if unknown (conservative)
@@ -543,7 +646,59 @@ def _motion_bound(robot, hulls: RobotHulls, q: Tensor):
     with np.errstate(over="ignore", invalid="ignore"):
         growth = np.where(L1 > 1e-12, np.expm1(2 * L1) / np.maximum(2 * L1, 1e-300), 1.0)
         D = A * growth
-        return A + 2 * L1 * D, poses
+        bound = A + 2 * L1 * D
+    if not per_link:
+        return bound, poses
+    links = None
+    if known:
+        # the levers of each link's own points: joint j moves link l only if it is an ancestor
+        lev_l = np.where(rev[None, None], lever_o + rho[None, :, None], 1.0) * anc[None]  # (BT, L, n)
+        lev_l = lev_l.reshape(B, T, L, n)
+        links = _LinkBounds(np.maximum(lev_l[:, :-1], lev_l[:, 1:]), dq, D, anc)
+    return bound, poses, links
+
+
+class _LinkBounds:
+    """The motion bound of the module doc restricted to one link's points and to the joints that
+    move them: for link l and a joint set ``Jm``, ``sum_(j in Jm) |dq_j| r_lj + 2 L_m D(1)`` with
+    ``r_lj`` link l's lever about joint j at the segment's ends, ``L_m = sum_(j in Jm) |dq_j|`` and
+    ``D(1)`` the whole robot's displacement bound (a lever changes by at most twice the largest
+    displacement, whichever joints cause it). Every point of link l moves at most that far along the
+    segment by the joints of Jm (the other joints held), which bounds
+
+    - its world motion, with Jm the joints that move link l (`Robot.moved_by`);
+    - its motion relative to a link a whose moving joints are all among link l's (an ancestor, or a
+      link fixed to one): Jm is then l's joints that do not move a, since the common ones move both
+      links as one rigid body.
+
+    Args:
+        lev: ``(B, T-1, L, n)`` levers (max over both ends; 1 for a prismatic joint, 0 where j does
+            not move l).
+        dq: ``(B, T-1, n)`` |joint steps|; D: ``(B, T-1)`` the global displacement bound D(1).
+        anc: ``(L, n)`` bool, link moved by joint.
+    """
+
+    def __init__(self, lev, dq, D, anc) -> None:
+        self.lev, self.dq, self.D, self.anc = lev, dq, D, anc
+
+    def bound(self, link: int, joints: np.ndarray) -> np.ndarray:
+        """``(B, T-1)`` path-length bound of link ``link``'s points moved by the ``(n,)`` bool joints."""
+        dqm = self.dq * joints
+        with np.errstate(over="ignore", invalid="ignore"):
+            return (dqm * self.lev[:, :, link]).sum(-1) + 2 * dqm.sum(-1) * self.D
+
+    def world(self, link: int) -> np.ndarray:
+        return self.bound(link, self.anc[link])
+
+    def relative(self, la: int, lb: int):
+        """Bound on the motion of one link's points relative to the other link, or None if neither
+        link's moving joints are among the other's."""
+        a, b = self.anc[la], self.anc[lb]
+        if not (a & ~b).any():
+            return self.bound(lb, b & ~a)
+        if not (b & ~a).any():
+            return self.bound(la, a & ~b)
+        return None
 
 
 def _allowed_set(allowed):
