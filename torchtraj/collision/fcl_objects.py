@@ -254,6 +254,7 @@ class ObstacleObjects:
         self.world = world
         self.kind, self.size, self.pos, self.rot, self.mask = _world_arrays(world)
         self._cache = {}
+        self._by_index = {}  # (b, k) -> object (the slot arrays are fixed at construction)
         self._taken = []  # (pool key, (object, geometry)) to return
         self._mesh_keys = {}  # id(mesh vertices) -> digest of their bytes
         _POOL.lend_many(self, self._taken)
@@ -263,11 +264,15 @@ class ObstacleObjects:
         return (kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))
 
     def __call__(self, b: int, k: int) -> fcl.CollisionObject:
+        obj = self._by_index.get((b, k))
+        if obj is not None:
+            return obj
         key = self._key(b, k)
         hit = self._cache.get(key)
         if hit is None:
             hit = self._make(b, k)
             self._cache[key] = hit
+        self._by_index[(b, k)] = hit[0]
         return hit[0]
 
     def _make(self, b: int, k: int):
