@@ -514,8 +514,9 @@ def numpy_fk_batch(robot):
                 pw[i] = Rp[:, 0] * pl[0] + Rp[:, 1] * pl[1] + Rp[:, 2] * pl[2] + pp
         out = np.zeros((M, F, 4, 4))
         out[:, :, 3, 3] = 1.0
-        out[:, :, :3, :3] = np.stack(Rw).transpose(3, 0, 1, 2)
-        out[:, :, :3, 3] = np.stack(pw).transpose(2, 0, 1)
-        return out[:, perm]
+        for li, f in enumerate(perm.tolist()):  # link order
+            out[:, li, :3, :3] = Rw[f].transpose(2, 0, 1)
+            out[:, li, :3, 3] = pw[f].T
+        return out
 
     return fk

@@ -633,10 +633,21 @@ def _motion_bound(robot, hulls: RobotHulls, q: Tensor, per_link: bool = False):
     anc = np.ones((L, n), dtype=bool) if anc is None else anc.cpu().numpy()
     rev = getattr(robot, "_revolute_q", None)  # (n,); all revolute if unknown (conservative)
     rev = np.ones(n, dtype=bool) if rev is None else rev.cpu().numpy()
-    with torch.no_grad():
-        P, _, J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))  # (BT, L, 3, n)
-    poses = P.reshape(B, T, L, 4, 4).to("cpu", torch.float64).numpy()
-    lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
+    fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 and known and hasattr(robot, "_fq") else None
+    if fk is not None:  # numpy: the formulas of `Robot.kinematics` without torch's dispatch per operation
+        P = fk(q.reshape(B * T, n).detach().cpu().numpy())  # (BT, L, 4, 4) link order
+        fq = robot._fq.cpu().numpy()
+        Tj = P[:, np.argsort(robot._perm.cpu().numpy())[fq]]  # (BT, n, 4, 4) frame of each joint
+        z = (Tj[..., :3, :3] @ robot._axis.detach().cpu().double().numpy()[fq][..., None])[..., 0]  # (BT, n, 3)
+        arm = P[:, :, None, :3, 3] - Tj[:, None, :, :3, 3]  # (BT, L, n, 3) o_l - o_j
+        col = np.where(rev[None, None, :, None], np.cross(np.broadcast_to(z[:, None], arm.shape), arm), z[:, None])
+        lever_o = np.sqrt((col * col).sum(-1)) * anc[None]  # (BT, L, n) |z_j x (o_l - o_j)|
+        poses = P.reshape(B, T, L, 4, 4)
+    else:
+        with torch.no_grad():
+            P, _, J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))  # (BT, L, 3, n)
+        poses = P.reshape(B, T, L, 4, 4).to("cpu", torch.float64).numpy()
+        lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
     lever = (lever_o + rho[None, :, None] * (anc & rev[None])[None]).max(1)  # (BT, n)
     lever = np.where(rev[None], lever, 1.0).reshape(B, T, n)
     lev = np.maximum(lever[:, :-1], lever[:, 1:])  # (B, T-1, n)
