@@ -226,9 +226,10 @@ def _world_arrays(world: World):
     return world.kind.cpu().numpy(), s, p, R, world.mask.cpu().numpy()
 
 
-def obstacle_aabbs(world: World):
-    """World AABBs ``lo, hi (B, K, 3)`` of all slots (padding: empty boxes, +inf/-inf)."""
-    kind, s, p, R, mask = _world_arrays(world)
+def obstacle_aabbs(world: World, arrays=None):
+    """World AABBs ``lo, hi (B, K, 3)`` of all slots (padding: empty boxes, +inf/-inf); ``arrays``:
+    the world's `_world_arrays` if already made."""
+    kind, s, p, R, mask = arrays if arrays is not None else _world_arrays(world)
     a = np.abs(R[..., :, 2])  # (B, K, 3) |axis| components
     r = s[..., 0:1]
     ext = np.where((kind == ObstacleKind.BOX)[..., None], np.einsum("...ij,...j->...i", np.abs(R), s), r)
@@ -250,9 +251,9 @@ class ObstacleObjects:
     scale) and go back to it when this instance is garbage-collected.
     """
 
-    def __init__(self, world: World) -> None:
+    def __init__(self, world: World, arrays=None) -> None:
         self.world = world
-        self.kind, self.size, self.pos, self.rot, self.mask = _world_arrays(world)
+        self.kind, self.size, self.pos, self.rot, self.mask = arrays if arrays is not None else _world_arrays(world)
         self._cache = {}
         self._by_index = {}  # (b, k) -> object (the slot arrays are fixed at construction)
         self._taken = []  # (pool key, (object, geometry)) to return
@@ -339,9 +340,10 @@ def signed_distance(obj_a, obj_b):
 
 
 
-def obstacle_obbs(world: World):
-    """Oriented boxes holding each slot: ``center (B, K, 3)``, ``rot (B, K, 3, 3)``, ``half (B, K, 3)``."""
-    kind, s, p, R, mask = _world_arrays(world)
+def obstacle_obbs(world: World, arrays=None):
+    """Oriented boxes holding each slot: ``center (B, K, 3)``, ``rot (B, K, 3, 3)``, ``half (B, K, 3)``
+    (``arrays``: the world's `_world_arrays` if already made)."""
+    kind, s, p, R, mask = arrays if arrays is not None else _world_arrays(world)
     r = s[..., 0]
     half = s.copy()
     half[kind == ObstacleKind.SPHERE] = np.repeat(r[..., None], 3, -1)[kind == ObstacleKind.SPHERE]

@@ -46,6 +46,7 @@ from torchtraj.collision.fcl_objects import (
     ObstacleObjects,
     RobotHulls,
     SingleStateChecker,
+    _world_arrays,
     numpy_fk_batch,
     obb_overlap,
     obstacle_aabbs,
@@ -107,9 +108,10 @@ class StateValidator:
             raise TypeError(f"world: expected a torchtraj.World, received {type(world).__name__}")
         self.robot, self.world = robot, world
         self.hulls = RobotHulls(robot)
-        self.obstacles = ObstacleObjects(world)
-        self.olo, self.ohi = obstacle_aabbs(world)  # (B, K, 3)
-        self.obb = obstacle_obbs(world)  # center, rot, half (B, K, ...)
+        arrays = _world_arrays(world)  # kinds, sizes, positions, rotations, mask: numpy, once
+        self.obstacles = ObstacleObjects(world, arrays)
+        self.olo, self.ohi = obstacle_aabbs(world, arrays)  # (B, K, 3)
+        self.obb = obstacle_obbs(world, arrays)  # center, rot, half (B, K, ...)
         self.check_limits = bool(check_limits)
         allowed = _allowed_set(allowed)
         names = robot.link_names
@@ -528,20 +530,22 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     j = np.arange(len(cb)) - start
     cf = (np.repeat(pi, counts) + j / np.repeat(counts, counts)) / np.repeat(Pp, counts)
     # the pieces' boxes (final waypoints: pseudo-pieces of no motion)
-    with torch.no_grad():
-        last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()  # (B, L, 4, 4)
+    if robot.dtype == torch.float64:
+        last = numpy_fk_batch(robot)(qd[:, -1].numpy())  # (B, L, 4, 4)
+    else:
+        with torch.no_grad():
+            last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()
     D = np.where(np.isfinite(bound[:, 0]), bound[:, 0], np.inf)  # (Np,) path length of any link point
     S = len(hulls.link)
     finite = np.isfinite(D)[:, None]
     if links is not None:  # each shape's own bound (a link near the base hardly moves)
-        per_link = {li: links.world(li)[:, 0] for li in set(hulls.link.tolist())}
-        Ds = np.stack([per_link[li] for li in hulls.link.tolist()], 1).reshape(len(D), S)  # (Np, S)
+        Ds = links.world(hulls.link)[:, 0]  # (Np, S)
         Ds = np.where(finite & np.isfinite(Ds), np.minimum(Ds, D[:, None]), np.inf)
-        rel = []
-        for sa, sb in self_pairs.tolist():
-            r = links.relative(int(hulls.link[sa]), int(hulls.link[sb]))
-            rel.append(Ds[:, sa] + Ds[:, sb] if r is None else np.minimum(r[:, 0], Ds[:, sa] + Ds[:, sb]))
-        Dp = np.stack(rel, 1) if rel else np.zeros((len(D), 0))
+        if len(self_pairs):
+            # relative motion where one link's joints are among the other's, else both world motions
+            Dp = np.minimum(links.relative(hulls.link[self_pairs])[:, 0], Ds[:, self_pairs[:, 0]] + Ds[:, self_pairs[:, 1]])
+        else:
+            Dp = np.zeros((len(D), 0))
         Dp = np.where(finite & np.isfinite(Dp), Dp, np.inf)  # (Np, P)
     else:
         Ds = np.repeat(D[:, None], S, 1)
@@ -692,24 +696,28 @@ class _LinkBounds:
     def __init__(self, lev, dq, D, anc) -> None:
         self.lev, self.dq, self.D, self.anc = lev, dq, D, anc
 
-    def bound(self, link: int, joints: np.ndarray) -> np.ndarray:
-        """``(B, T-1)`` path-length bound of link ``link``'s points moved by the ``(n,)`` bool joints."""
-        dqm = self.dq * joints
+    def bounds(self, links, joints: np.ndarray) -> np.ndarray:
+        """``(B, T-1, Q)`` path-length bounds of the points of ``links (Q,)``, each moved by its row
+        of the ``(Q, n)`` bool ``joints``."""
+        dqm = self.dq[:, :, None, :] * joints  # (B, T-1, Q, n)
         with np.errstate(over="ignore", invalid="ignore"):
-            return (dqm * self.lev[:, :, link]).sum(-1) + 2 * dqm.sum(-1) * self.D
+            return (dqm * self.lev[:, :, np.asarray(links, dtype=np.int64)]).sum(-1) + 2 * dqm.sum(-1) * self.D[..., None]
 
-    def world(self, link: int) -> np.ndarray:
-        return self.bound(link, self.anc[link])
+    def world(self, links) -> np.ndarray:
+        """``(B, T-1, Q)``: the world motion bounds of ``links (Q,)``."""
+        return self.bounds(links, self.anc[np.asarray(links, dtype=np.int64)])
 
-    def relative(self, la: int, lb: int):
-        """Bound on the motion of one link's points relative to the other link, or None if neither
-        link's moving joints are among the other's."""
-        a, b = self.anc[la], self.anc[lb]
-        if not (a & ~b).any():
-            return self.bound(lb, b & ~a)
-        if not (b & ~a).any():
-            return self.bound(la, a & ~b)
-        return None
+    def relative(self, pairs) -> np.ndarray:
+        """``(B, T-1, Q)`` bounds on the motion of one link's points relative to the other link of
+        each of ``pairs (Q, 2)``; inf where neither link's moving joints are among the other's."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        a, b = self.anc[pairs[:, 0]], self.anc[pairs[:, 1]]  # (Q, n)
+        a_in_b = ~(a & ~b).any(-1)  # a's joints are among b's: b's points move by b's other joints
+        b_in_a = ~(b & ~a).any(-1)
+        link = np.where(a_in_b, pairs[:, 1], pairs[:, 0])
+        joints = np.where(a_in_b[:, None], b & ~a, a & ~b)
+        out = self.bounds(link, joints)
+        return np.where(a_in_b | b_in_a, out, np.inf)
 
 
 def _allowed_set(allowed):
