@@ -165,27 +165,37 @@ class RobotHulls:
                 faces.append(np.asarray(shape.faces, dtype=np.int64))
         self._build(link, vertices, faces)
 
-    def _build(self, link, vertices, faces) -> None:
+    def _build(self, link, vertices, faces, digest=None) -> None:
         self.link = np.asarray(link, dtype=np.int64)
         self.vertices, self.faces = list(vertices), list(faces)
-        h = hashlib.blake2b(self.link.tobytes(), digest_size=16)
-        for v, f in zip(self.vertices, self.faces):
-            h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
-            h.update(np.asarray(v.shape, dtype=np.int64).tobytes())
-            h.update(np.ascontiguousarray(f, dtype=np.int64).tobytes())
-            h.update(np.asarray(np.shape(f), dtype=np.int64).tobytes())
+        if digest is None:
+            h = hashlib.blake2b(self.link.tobytes(), digest_size=16)
+            for v, f in zip(self.vertices, self.faces):
+                h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+                h.update(np.asarray(v.shape, dtype=np.int64).tobytes())
+                h.update(np.ascontiguousarray(f, dtype=np.int64).tobytes())
+                h.update(np.asarray(np.shape(f), dtype=np.int64).tobytes())
+            digest = h.digest()
+        self._digest = digest
 
         def make():
             geometries = [convex(v, f) for v, f in zip(self.vertices, self.faces)]
             return geometries, [fcl.CollisionObject(g, fcl.Transform()) for g in geometries]
 
-        self.geometries, self.objects = _POOL.lend(self, ("hulls", h.digest()), make)
+        self.geometries, self.objects = _POOL.lend(self, ("hulls", digest), make)
         lo = np.asarray([v.min(0) for v in self.vertices]).reshape(-1, 3)
         hi = np.asarray([v.max(0) for v in self.vertices]).reshape(-1, 3)
         self.center, self.half = (lo + hi) / 2, (hi - lo) / 2  # (S, 3)
         self.shapes_of = {}
         for s, li in enumerate(self.link.tolist()):
             self.shapes_of.setdefault(li, []).append(s)
+
+    def twin(self) -> "RobotHulls":
+        """A second set of fcl objects of the same shapes (self pairs place two shapes at once),
+        without hashing the hulls again."""
+        out = RobotHulls.__new__(RobotHulls)
+        out._build(self.link, self.vertices, self.faces, self._digest)
+        return out
 
     # fcl objects cannot be pickled or deep-copied (``no default __reduce__ due to non-trivial
     # __cinit__``): a copy keeps the float64 arrays and builds fresh fcl objects from them. fcl works

@@ -132,7 +132,7 @@ class StateValidator:
                     continue
                 pairs += [(sa, sb) for sa in H.shapes_of.get(la, []) for sb in H.shapes_of.get(lb, [])]
         self.self_pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        self._second = RobotHulls(robot) if len(pairs) else None  # self pairs place two shapes at once
+        self._second = self.hulls.twin() if len(pairs) else None  # self pairs place two shapes at once
         self._single = {}  # world index -> SingleStateChecker, made on first use
         self._lower = robot.lower_f64.detach().cpu().numpy()  # the URDF's float64 limits, whatever the robot's dtype
         self._upper = robot.upper_f64.detach().cpu().numpy()
@@ -514,11 +514,18 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     pi = np.arange(len(pb)) - first  # piece index inside its segment
     Pp = P[pb, pt] if len(pb) else np.zeros(0, dtype=np.int64)
     qd = q.to("cpu", torch.float64)
-    u0 = torch.as_tensor(pi / np.maximum(Pp, 1))[:, None]
-    u1 = torch.as_tensor((pi + 1) / np.maximum(Pp, 1))[:, None]
-    base, step = qd[torch.as_tensor(pb), torch.as_tensor(pt)], dq[torch.as_tensor(pb), torch.as_tensor(pt)]
-    ends = torch.stack([base + u0 * step, base + u1 * step], 1).to(q.dtype).to(q.device)  # (Np, 2, n)
-    bound, poses, links = _motion_bound(robot, hulls, ends, per_link=True)  # (Np, 1), (Np, 2, L, 4, 4)
+    # the pieces' ends: rows i / P (i = 0..P) of each segment, a piece k from row r_k to r_k + 1 (one
+    # FK per end; the same numbers as each piece's own ends u0 = pi / P, u1 = (pi + 1) / P)
+    sb, st = np.nonzero(np.ones((B, max(T - 1, 0)), dtype=bool))  # segments
+    nrow = (P[sb, st] + 1) if len(sb) else np.zeros(0, dtype=np.int64)
+    rs, rt = np.repeat(sb, nrow), np.repeat(st, nrow)
+    ri = np.arange(len(rs)) - np.repeat(np.cumsum(nrow) - nrow, nrow)
+    u = torch.as_tensor(ri / np.maximum(P[rs, rt], 1) if len(rs) else np.zeros(0))[:, None]
+    rows = qd[torch.as_tensor(rs), torch.as_tensor(rt)] + u * dq[torch.as_tensor(rs), torch.as_tensor(rt)]  # (R, n)
+    r_k = np.arange(len(pb)) + np.repeat(np.arange(len(sb)), reps)  # (Np,) row of each piece's start
+    bound, poses, links = _motion_bound(robot, hulls, rows.to(q.dtype).to(q.device)[None], per_link=True)
+    bound, poses = bound[0, r_k][:, None], np.stack([poses[0, r_k], poses[0, r_k + 1]], 1)  # (Np, 1), (Np, 2, L, 4, 4)
+    links = links.select(r_k) if links is not None else None
     counts, bad = _counts(bound, resolution)  # (Np, 1)
     counts, bad = counts[:, 0], bad[:, 0] | (counts[:, 0] > max_checks)
     counts = np.minimum(counts, max_checks)
@@ -695,6 +702,10 @@ class _LinkBounds:
 
     def __init__(self, lev, dq, D, anc) -> None:
         self.lev, self.dq, self.D, self.anc = lev, dq, D, anc
+
+    def select(self, idx: np.ndarray) -> "_LinkBounds":
+        """The bounds of segments ``idx`` of the first trajectory, as ``(len(idx), 1)`` segments."""
+        return _LinkBounds(self.lev[0, idx][:, None], self.dq[0, idx][:, None], self.D[0, idx][:, None], self.anc)
 
     def bounds(self, links, joints: np.ndarray) -> np.ndarray:
         """``(B, T-1, Q)`` path-length bounds of the points of ``links (Q,)``, each moved by its row
