@@ -23,15 +23,20 @@ factor ``(exp(2 L) - 1) / (2 L)`` stays below 1.11 and the levers are those of n
 How `validate` finds the first collision fast, with the verdicts of a plain pass over every check
 (fcl collide at each check, in order; ``tests.helpers.fcl.plain_first_hits``):
 
-1. Broadphase per piece: the same bound confines every shape, over a whole piece, to its AABB at
-   either end grown by the piece's bound (`_swept_boxes`); (shape, slot) and self pairs whose grown
-   boxes do not meet are free at every check of the piece, and a piece with no such pair needs no
-   FK at all.
-2. The remaining checks in chunks of doubling size, in check order: a problem stops after the chunk
-   holding its first collision.
-3. Per check: AABB then OBB test of the pairs left by step 1, then fcl per pair in check order,
-   skipping the checks a measured gap proves free (`StateValidator._coherent_hits`).
-4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas).
+1. Per-shape bounds: the same bound restricted to the joints that move a link bounds each shape's
+   world motion (`_LinkBounds`; a link near the base hardly moves), and restricted to the joints
+   between two links of one chain, the motion of one relative to the other (a self pair).
+2. Broadphase per piece: a shape stays, over a whole piece, within its AABB at either end grown by
+   its bound (`_swept_boxes`); (shape, slot) and self pairs whose grown boxes do not meet are free at
+   every check of the piece, and a piece with no such pair needs no FK at all.
+3. Conservative advancement per pair (`_first_hits`): each pair left by step 2 is tested (fcl
+   distance, then collide near contact) only at checks where it may have closed its last measured
+   gap, by its own bound; a problem's runs stop past its first hit.
+4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas), once per
+   call for all checks of the pieces left by step 2.
+
+Measured on the planner's calls (MBM Panda, `Planner(robot)`): no segment is ever validated twice
+(every SCO step moves every interior waypoint), so verdicts are not cached across calls.
 """
 from __future__ import annotations
 
@@ -137,8 +142,7 @@ class StateValidator:
         self._lower = robot.lower_f64.detach().cpu().numpy()  # the URDF's float64 limits, whatever the robot's dtype
         self._upper = robot.upper_f64.detach().cpu().numpy()
 
-    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray, pair_mask=None, self_mask=None,
-                   travel=None):
+    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray, pair_mask=None, self_mask=None):
         """First collision of each group of configurations.
 
         Args:
@@ -148,9 +152,6 @@ class StateValidator:
             pair_mask: optional ``(M, S, K)`` bool, the (shape, slot) pairs that may collide (others
                 are known free, e.g. by `validate`'s broadphase over a whole piece).
             self_mask: optional ``(M, P)`` bool, the same for the self pairs.
-            travel: optional ``(M,)`` bound on the path length of any link point from the group's
-                first configuration (the configurations of a group then follow one path in
-                order): pairs are tested only where they may have closed their last gap.
 
         Returns:
             dict group -> (m, link_index, other) with other = slot k >= 0 or -1 - link_b.
@@ -191,8 +192,6 @@ class StateValidator:
         m = np.concatenate([m1, m2])
         a = np.concatenate([s1, s2a])
         o = np.concatenate([k1, -1 - s2b])  # slot k, or -1 - shape_b
-        if travel is not None:
-            return self._coherent_hits(sp, prob, group, m, a, o, travel)
         order = np.lexsort((a, m))
         hits, last, obj_a = {}, None, None
         req = fcl.CollisionRequest()
@@ -213,52 +212,6 @@ class StateValidator:
                 other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
                 hits[g] = (mi, int(H.link[sa]), other)
         return hits
-
-    # Temporal coherence along a trajectory (conservative advancement). ``travel[m]`` bounds the
-    # path length of every link point from the group's first check to check m (`validate`'s
-    # schedule: the sum of the per-check steps ``bound / count`` of the lever-arm bound), so between
-    # checks i < j no point of the robot moves more than ``travel[j] - travel[i]``. A static slot at
-    # distance d from a shape at check i cannot touch it before ``travel[j] - travel[i] >= d``; two
-    # robot shapes both move, so a self pair cannot touch before ``2 (travel[j] - travel[i]) >= d``.
-    # Candidates are visited pair by pair in check order; a pair is tested (fcl distance, and
-    # fcl collide where the distance is below _TOUCH, so the verdict is collide's as without this
-    # skip) only where it may have closed its last measured gap. The first hit of a group is the
-    # smallest (check, shape, candidate position) over its pairs: the order of the plain loop.
-    def _coherent_hits(self, sp, prob, group, m, a, o, travel):
-        H = self.hulls
-        order = np.lexsort((m, o, a, group[m]))  # (N,) group, pair, then check order
-        ml, al, ol = m[order].tolist(), a[order].tolist(), o[order].tolist()
-        gl, pl, rank = group[m[order]].tolist(), prob[m[order]].tolist(), order.tolist()
-        tl = travel.tolist()
-        req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
-        best = {}  # group -> (m, shape, rank, link, other)
-        pair, reach, done = None, -np.inf, False
-        for i in range(len(ml)):
-            mi, g, sa, oi = ml[i], gl[i], al[i], ol[i]
-            if (g, sa, oi) != pair:
-                pair, reach, done = (g, sa, oi), -np.inf, False
-            if done or tl[mi] < reach:
-                continue
-            b = best.get(g)
-            if b is not None and (mi, sa) > (b[0], b[1]):
-                done = True  # this pair cannot give an earlier first hit
-                continue
-            obj_a = H.place(sa, sp[mi, sa])
-            if oi >= 0:
-                obj_b = self.obstacles(pl[i], oi)
-            else:
-                obj_b = self._second.place(-1 - oi, sp[mi, -1 - oi])
-            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
-            if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
-                key = (mi, sa, rank[i])
-                if b is None or key < b[:3]:
-                    other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
-                    best[g] = key + (int(H.link[sa]), other)
-                done = True
-                continue
-            gap = max(d, 0.0) if oi >= 0 else max(d, 0.0) / 2
-            reach = tl[mi] + gap - _SKIP_MARGIN  # checks before this travel are free for the pair
-        return {g: (v[0], v[3], v[4]) for g, v in best.items()}
 
     def is_valid(self, q, b: int = 0) -> bool:
         """Validity of one configuration ``q`` (a sequence of n floats, numpy or tensor) in world
@@ -479,17 +432,6 @@ def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_m
     return {g: (v[0], v[4], v[5]) for g, v in best.items()}
 
 
-def _box_gap(ca, Ra, ha, cb, Rb, hb) -> np.ndarray:
-    """``(N,)`` a lower bound on the distance between oriented boxes A and B (centers ``(N, 3)``,
-    rotations ``(N, 3, 3)``, half extents ``(N, 3)``): their largest gap along the 6 face normals
-    (<= 0 where those axes do not separate them)."""
-    t = cb - ca
-    Rm = np.abs(np.einsum("nji,njk->nik", Ra, Rb))  # (N, 3, 3) |A_i . B_k|
-    ga = np.abs(np.einsum("nji,nj->ni", Ra, t)) - ha - np.einsum("nik,nk->ni", Rm, hb)
-    gb = np.abs(np.einsum("nji,nj->ni", Rb, t)) - hb - np.einsum("nik,ni->nk", Rm, ha)
-    return np.maximum(ga.max(-1), gb.max(-1))
-
-
 def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1,
               self_pairs=None):
     """The checks of all problems: ``prob, seg, frac (M,)`` (segment t and fraction s of each
@@ -550,7 +492,8 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
         Ds = np.where(finite & np.isfinite(Ds), np.minimum(Ds, D[:, None]), np.inf)
         if len(self_pairs):
             # relative motion where one link's joints are among the other's, else both world motions
-            Dp = np.minimum(links.relative(hulls.link[self_pairs])[:, 0], Ds[:, self_pairs[:, 0]] + Ds[:, self_pairs[:, 1]])
+            both = Ds[:, self_pairs[:, 0]] + Ds[:, self_pairs[:, 1]]  # (Np, P)
+            Dp = np.minimum(links.relative(hulls.link[self_pairs])[:, 0], both)
         else:
             Dp = np.zeros((len(D), 0))
         Dp = np.where(finite & np.isfinite(Dp), Dp, np.inf)  # (Np, P)
@@ -712,7 +655,8 @@ class _LinkBounds:
         of the ``(Q, n)`` bool ``joints``."""
         dqm = self.dq[:, :, None, :] * joints  # (B, T-1, Q, n)
         with np.errstate(over="ignore", invalid="ignore"):
-            return (dqm * self.lev[:, :, np.asarray(links, dtype=np.int64)]).sum(-1) + 2 * dqm.sum(-1) * self.D[..., None]
+            lev = self.lev[:, :, np.asarray(links, dtype=np.int64)]  # (B, T-1, Q, n)
+            return (dqm * lev).sum(-1) + 2 * dqm.sum(-1) * self.D[..., None]
 
     def world(self, links) -> np.ndarray:
         """``(B, T-1, Q)``: the world motion bounds of ``links (Q,)``."""
