@@ -165,27 +165,37 @@ class RobotHulls:
                 faces.append(np.asarray(shape.faces, dtype=np.int64))
         self._build(link, vertices, faces)
 
-    def _build(self, link, vertices, faces) -> None:
+    def _build(self, link, vertices, faces, digest=None) -> None:
         self.link = np.asarray(link, dtype=np.int64)
         self.vertices, self.faces = list(vertices), list(faces)
-        h = hashlib.blake2b(self.link.tobytes(), digest_size=16)
-        for v, f in zip(self.vertices, self.faces):
-            h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
-            h.update(np.asarray(v.shape, dtype=np.int64).tobytes())
-            h.update(np.ascontiguousarray(f, dtype=np.int64).tobytes())
-            h.update(np.asarray(np.shape(f), dtype=np.int64).tobytes())
+        if digest is None:
+            h = hashlib.blake2b(self.link.tobytes(), digest_size=16)
+            for v, f in zip(self.vertices, self.faces):
+                h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+                h.update(np.asarray(v.shape, dtype=np.int64).tobytes())
+                h.update(np.ascontiguousarray(f, dtype=np.int64).tobytes())
+                h.update(np.asarray(np.shape(f), dtype=np.int64).tobytes())
+            digest = h.digest()
+        self._digest = digest
 
         def make():
             geometries = [convex(v, f) for v, f in zip(self.vertices, self.faces)]
             return geometries, [fcl.CollisionObject(g, fcl.Transform()) for g in geometries]
 
-        self.geometries, self.objects = _POOL.lend(self, ("hulls", h.digest()), make)
+        self.geometries, self.objects = _POOL.lend(self, ("hulls", digest), make)
         lo = np.asarray([v.min(0) for v in self.vertices]).reshape(-1, 3)
         hi = np.asarray([v.max(0) for v in self.vertices]).reshape(-1, 3)
         self.center, self.half = (lo + hi) / 2, (hi - lo) / 2  # (S, 3)
         self.shapes_of = {}
         for s, li in enumerate(self.link.tolist()):
             self.shapes_of.setdefault(li, []).append(s)
+
+    def twin(self) -> "RobotHulls":
+        """A second set of fcl objects of the same shapes (self pairs place two shapes at once),
+        without hashing the hulls again."""
+        out = RobotHulls.__new__(RobotHulls)
+        out._build(self.link, self.vertices, self.faces, self._digest)
+        return out
 
     # fcl objects cannot be pickled or deep-copied (``no default __reduce__ due to non-trivial
     # __cinit__``): a copy keeps the float64 arrays and builds fresh fcl objects from them. fcl works
@@ -226,9 +236,10 @@ def _world_arrays(world: World):
     return world.kind.cpu().numpy(), s, p, R, world.mask.cpu().numpy()
 
 
-def obstacle_aabbs(world: World):
-    """World AABBs ``lo, hi (B, K, 3)`` of all slots (padding: empty boxes, +inf/-inf)."""
-    kind, s, p, R, mask = _world_arrays(world)
+def obstacle_aabbs(world: World, arrays=None):
+    """World AABBs ``lo, hi (B, K, 3)`` of all slots (padding: empty boxes, +inf/-inf); ``arrays``:
+    the world's `_world_arrays` if already made."""
+    kind, s, p, R, mask = arrays if arrays is not None else _world_arrays(world)
     a = np.abs(R[..., :, 2])  # (B, K, 3) |axis| components
     r = s[..., 0:1]
     ext = np.where((kind == ObstacleKind.BOX)[..., None], np.einsum("...ij,...j->...i", np.abs(R), s), r)
@@ -250,10 +261,11 @@ class ObstacleObjects:
     scale) and go back to it when this instance is garbage-collected.
     """
 
-    def __init__(self, world: World) -> None:
+    def __init__(self, world: World, arrays=None) -> None:
         self.world = world
-        self.kind, self.size, self.pos, self.rot, self.mask = _world_arrays(world)
+        self.kind, self.size, self.pos, self.rot, self.mask = arrays if arrays is not None else _world_arrays(world)
         self._cache = {}
+        self._by_index = {}  # (b, k) -> object (the slot arrays are fixed at construction)
         self._taken = []  # (pool key, (object, geometry)) to return
         self._mesh_keys = {}  # id(mesh vertices) -> digest of their bytes
         _POOL.lend_many(self, self._taken)
@@ -263,11 +275,15 @@ class ObstacleObjects:
         return (kd, s.tobytes(), p.tobytes(), R.tobytes(), id(self.world.mesh_vertices[b][k]))
 
     def __call__(self, b: int, k: int) -> fcl.CollisionObject:
+        obj = self._by_index.get((b, k))
+        if obj is not None:
+            return obj
         key = self._key(b, k)
         hit = self._cache.get(key)
         if hit is None:
             hit = self._make(b, k)
             self._cache[key] = hit
+        self._by_index[(b, k)] = hit[0]
         return hit[0]
 
     def _make(self, b: int, k: int):
@@ -334,9 +350,10 @@ def signed_distance(obj_a, obj_b):
 
 
 
-def obstacle_obbs(world: World):
-    """Oriented boxes holding each slot: ``center (B, K, 3)``, ``rot (B, K, 3, 3)``, ``half (B, K, 3)``."""
-    kind, s, p, R, mask = _world_arrays(world)
+def obstacle_obbs(world: World, arrays=None):
+    """Oriented boxes holding each slot: ``center (B, K, 3)``, ``rot (B, K, 3, 3)``, ``half (B, K, 3)``
+    (``arrays``: the world's `_world_arrays` if already made)."""
+    kind, s, p, R, mask = arrays if arrays is not None else _world_arrays(world)
     r = s[..., 0]
     half = s.copy()
     half[kind == ObstacleKind.SPHERE] = np.repeat(r[..., None], 3, -1)[kind == ObstacleKind.SPHERE]
@@ -478,26 +495,40 @@ def numpy_fk_batch(robot):
     KK = K @ K
     rev, pri = kind == 1, kind == 2
     offR, offp = off[:, :3, :3], off[:, :3, 3]
+    # local rotation offR @ (I + sin K + (1 - cos) K^2) = offR + sin offR K + (1 - cos) offR K^2, and
+    # local translation offp + offR axis (theta of a prismatic joint): constants per frame
+    R0, R1, R2 = offR, offR @ K, offR @ KK  # (F, 3, 3)
+    pax = (offR @ axis[..., None])[..., 0]  # (F, 3)
+    moving = [bool(rev[i] or pri[i]) for i in range(F)]
 
+    # Frames as columns over the configurations ("structure of arrays": (3, 3, M) rotations and
+    # (3, M) translations), so each product is a few elementwise numpy calls on M-vectors, not M
+    # stacked 3x3 products.
     def fk(q):
         q = np.asarray(q, dtype=np.float64).reshape(-1, qidx.shape[0] and q.shape[-1])
         M = q.shape[0]
-        th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold)  # (M, F)
-        tr = th * rev
-        c, s = np.cos(tr), np.sin(tr)  # (M, F)
-        Rm = np.eye(3) + s[..., None, None] * K + (1 - c)[..., None, None] * KK  # (M, F, 3, 3)
-        tm = (th * pri)[..., None] * axis  # (M, F, 3)
-        R_loc = offR @ Rm  # (M, F, 3, 3)
-        p_loc = (offR @ tm[..., None])[..., 0] + offp  # (M, F, 3)
+        th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold).T  # (F, M)
+        c, s = np.cos(th * rev[:, None]), np.sin(th * rev[:, None])  # (F, M)
+        tp = th * pri[:, None]
+        Rw, pw = [None] * F, [None] * F
+        for i, par in enumerate(parent):
+            if moving[i]:
+                Rl = R0[i][:, :, None] + R1[i][:, :, None] * s[i] + R2[i][:, :, None] * (1 - c[i])  # (3, 3, M)
+                pl = offp[i][:, None] + pax[i][:, None] * tp[i]  # (3, M)
+            else:
+                Rl = np.broadcast_to(R0[i][:, :, None], (3, 3, M))  # a fixed joint
+                pl = np.broadcast_to(offp[i][:, None], (3, M))
+            if par < 0:
+                Rw[i], pw[i] = Rl, pl
+            else:
+                Rp, pp = Rw[par], pw[par]
+                Rw[i] = Rp[:, 0:1] * Rl[0:1] + Rp[:, 1:2] * Rl[1:2] + Rp[:, 2:3] * Rl[2:3]
+                pw[i] = Rp[:, 0] * pl[0] + Rp[:, 1] * pl[1] + Rp[:, 2] * pl[2] + pp
         out = np.zeros((M, F, 4, 4))
         out[:, :, 3, 3] = 1.0
-        for i, par in enumerate(parent):
-            if par < 0:
-                out[:, i, :3, :3], out[:, i, :3, 3] = R_loc[:, i], p_loc[:, i]
-            else:
-                Rp = out[:, par, :3, :3]
-                out[:, i, :3, :3] = Rp @ R_loc[:, i]
-                out[:, i, :3, 3] = (Rp @ p_loc[:, i, :, None])[..., 0] + out[:, par, :3, 3]
-        return out[:, perm]
+        for li, f in enumerate(perm.tolist()):  # link order
+            out[:, li, :3, :3] = Rw[f].transpose(2, 0, 1)
+            out[:, li, :3, 3] = pw[f].T
+        return out
 
     return fk

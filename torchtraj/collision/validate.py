@@ -23,15 +23,20 @@ factor ``(exp(2 L) - 1) / (2 L)`` stays below 1.11 and the levers are those of n
 How `validate` finds the first collision fast, with the verdicts of a plain pass over every check
 (fcl collide at each check, in order; ``tests.helpers.fcl.plain_first_hits``):
 
-1. Broadphase per piece: the same bound confines every shape, over a whole piece, to its AABB at
-   either end grown by the piece's bound (`_swept_boxes`); (shape, slot) and self pairs whose grown
-   boxes do not meet are free at every check of the piece, and a piece with no such pair needs no
-   FK at all.
-2. The remaining checks in chunks of doubling size, in check order: a problem stops after the chunk
-   holding its first collision.
-3. Per check: AABB then OBB test of the pairs left by step 1, then fcl per pair in check order,
-   skipping the checks a measured gap proves free (`StateValidator._coherent_hits`).
-4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas).
+1. Per-shape bounds: the same bound restricted to the joints that move a link bounds each shape's
+   world motion (`_LinkBounds`; a link near the base hardly moves), and restricted to the joints
+   between two links of one chain, the motion of one relative to the other (a self pair).
+2. Broadphase per piece: a shape stays, over a whole piece, within its AABB at either end grown by
+   its bound (`_swept_boxes`); (shape, slot) and self pairs whose grown boxes do not meet are free at
+   every check of the piece, and a piece with no such pair needs no FK at all.
+3. Conservative advancement per pair (`_first_hits`): each pair left by step 2 is tested (fcl
+   distance, then collide near contact) only at checks where it may have closed its last measured
+   gap, by its own bound; a problem's runs stop past its first hit.
+4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas), once per
+   call for all checks of the pieces left by step 2.
+
+Measured on the planner's calls (MBM Panda, `Planner(robot)`): no segment is ever validated twice
+(every SCO step moves every interior waypoint), so verdicts are not cached across calls.
 """
 from __future__ import annotations
 
@@ -46,6 +51,7 @@ from torchtraj.collision.fcl_objects import (
     ObstacleObjects,
     RobotHulls,
     SingleStateChecker,
+    _world_arrays,
     numpy_fk_batch,
     obb_overlap,
     obstacle_aabbs,
@@ -59,6 +65,8 @@ __all__ = ["ValidationResult", "validate", "validate_states", "StateValidator"]
 _TOUCH = 1e-4  # fcl distance (m) at or below which fcl collide gives the verdict of a pair
 _SKIP_MARGIN = 1e-6  # m kept from each measured gap when skipping checks
 _STEP_UNBOUNDED = 1e3  # m: the step of a check whose motion bound is not finite (no skip past it)
+_WINDOW = 16  # checks of FK fetched at once for a run that moves by short steps
+_DENSE = 4  # a run's step of at most this many checks is short
 
 
 @dataclass
@@ -105,9 +113,10 @@ class StateValidator:
             raise TypeError(f"world: expected a torchtraj.World, received {type(world).__name__}")
         self.robot, self.world = robot, world
         self.hulls = RobotHulls(robot)
-        self.obstacles = ObstacleObjects(world)
-        self.olo, self.ohi = obstacle_aabbs(world)  # (B, K, 3)
-        self.obb = obstacle_obbs(world)  # center, rot, half (B, K, ...)
+        arrays = _world_arrays(world)  # kinds, sizes, positions, rotations, mask: numpy, once
+        self.obstacles = ObstacleObjects(world, arrays)
+        self.olo, self.ohi = obstacle_aabbs(world, arrays)  # (B, K, 3)
+        self.obb = obstacle_obbs(world, arrays)  # center, rot, half (B, K, ...)
         self.check_limits = bool(check_limits)
         allowed = _allowed_set(allowed)
         names = robot.link_names
@@ -128,13 +137,12 @@ class StateValidator:
                     continue
                 pairs += [(sa, sb) for sa in H.shapes_of.get(la, []) for sb in H.shapes_of.get(lb, [])]
         self.self_pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        self._second = RobotHulls(robot) if len(pairs) else None  # self pairs place two shapes at once
+        self._second = self.hulls.twin() if len(pairs) else None  # self pairs place two shapes at once
         self._single = {}  # world index -> SingleStateChecker, made on first use
         self._lower = robot.lower_f64.detach().cpu().numpy()  # the URDF's float64 limits, whatever the robot's dtype
         self._upper = robot.upper_f64.detach().cpu().numpy()
 
-    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray, pair_mask=None, self_mask=None,
-                   travel=None):
+    def collisions(self, poses: np.ndarray, prob: np.ndarray, group: np.ndarray, pair_mask=None, self_mask=None):
         """First collision of each group of configurations.
 
         Args:
@@ -144,9 +152,6 @@ class StateValidator:
             pair_mask: optional ``(M, S, K)`` bool, the (shape, slot) pairs that may collide (others
                 are known free, e.g. by `validate`'s broadphase over a whole piece).
             self_mask: optional ``(M, P)`` bool, the same for the self pairs.
-            travel: optional ``(M,)`` bound on the path length of any link point from the group's
-                first configuration (the configurations of a group then follow one path in
-                order): pairs are tested only where they may have closed their last gap.
 
         Returns:
             dict group -> (m, link_index, other) with other = slot k >= 0 or -1 - link_b.
@@ -187,8 +192,6 @@ class StateValidator:
         m = np.concatenate([m1, m2])
         a = np.concatenate([s1, s2a])
         o = np.concatenate([k1, -1 - s2b])  # slot k, or -1 - shape_b
-        if travel is not None:
-            return self._coherent_hits(sp, prob, group, m, a, o, travel)
         order = np.lexsort((a, m))
         hits, last, obj_a = {}, None, None
         req = fcl.CollisionRequest()
@@ -209,52 +212,6 @@ class StateValidator:
                 other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
                 hits[g] = (mi, int(H.link[sa]), other)
         return hits
-
-    # Temporal coherence along a trajectory (conservative advancement). ``travel[m]`` bounds the
-    # path length of every link point from the group's first check to check m (`validate`'s
-    # schedule: the sum of the per-check steps ``bound / count`` of the lever-arm bound), so between
-    # checks i < j no point of the robot moves more than ``travel[j] - travel[i]``. A static slot at
-    # distance d from a shape at check i cannot touch it before ``travel[j] - travel[i] >= d``; two
-    # robot shapes both move, so a self pair cannot touch before ``2 (travel[j] - travel[i]) >= d``.
-    # Candidates are visited pair by pair in check order; a pair is tested (fcl distance, and
-    # fcl collide where the distance is below _TOUCH, so the verdict is collide's as without this
-    # skip) only where it may have closed its last measured gap. The first hit of a group is the
-    # smallest (check, shape, candidate position) over its pairs: the order of the plain loop.
-    def _coherent_hits(self, sp, prob, group, m, a, o, travel):
-        H = self.hulls
-        order = np.lexsort((m, o, a, group[m]))  # (N,) group, pair, then check order
-        ml, al, ol = m[order].tolist(), a[order].tolist(), o[order].tolist()
-        gl, pl, rank = group[m[order]].tolist(), prob[m[order]].tolist(), order.tolist()
-        tl = travel.tolist()
-        req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
-        best = {}  # group -> (m, shape, rank, link, other)
-        pair, reach, done = None, -np.inf, False
-        for i in range(len(ml)):
-            mi, g, sa, oi = ml[i], gl[i], al[i], ol[i]
-            if (g, sa, oi) != pair:
-                pair, reach, done = (g, sa, oi), -np.inf, False
-            if done or tl[mi] < reach:
-                continue
-            b = best.get(g)
-            if b is not None and (mi, sa) > (b[0], b[1]):
-                done = True  # this pair cannot give an earlier first hit
-                continue
-            obj_a = H.place(sa, sp[mi, sa])
-            if oi >= 0:
-                obj_b = self.obstacles(pl[i], oi)
-            else:
-                obj_b = self._second.place(-1 - oi, sp[mi, -1 - oi])
-            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
-            if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
-                key = (mi, sa, rank[i])
-                if b is None or key < b[:3]:
-                    other = oi if oi >= 0 else -1 - int(H.link[-1 - oi])
-                    best[g] = key + (int(H.link[sa]), other)
-                done = True
-                continue
-            gap = max(d, 0.0) if oi >= 0 else max(d, 0.0) / 2
-            reach = tl[mi] + gap - _SKIP_MARGIN  # checks before this travel are free for the pair
-        return {g: (v[0], v[3], v[4]) for g, v in best.items()}
 
     def is_valid(self, q, b: int = 0) -> bool:
         """Validity of one configuration ``q`` (a sequence of n floats, numpy or tensor) in world
@@ -343,46 +300,31 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
     q = traj.detach()
     lim = robot.within_limits(q, tol=limit_tol).cpu()  # (B, T)
     in_limits = lim.all(1)
-    prob, seg, frac, too_long, piece, box_lo, box_hi, step = _schedule(robot, checker.hulls, q, float(resolution),
-                                                                        int(max_checks_per_piece))
-    travel = np.cumsum(step[piece]) - step[piece]  # (M,) bound on any point's motion since the first check
+    prob, seg, frac, too_long, piece, box_lo, box_hi, step_shape, step_self = _schedule(
+        robot, checker.hulls, q, float(resolution), int(max_checks_per_piece), self_pairs=checker.self_pairs)
     wprob = prob if world.batch_size > 1 else np.zeros(len(prob), dtype=np.int64)  # (M,) world of each check
     pw = np.zeros(len(box_lo), dtype=np.int64)  # (Np,) world of each piece
     pw[piece] = wprob
     pair_mask, self_mask = _piece_candidates(checker, box_lo, box_hi, pw)  # (Np, S, K), (Np, P)
-    # checks of pieces where no pair can touch are free without FK or narrowphase
-    need = pair_mask.any((1, 2)) | (self_mask.any(1) if self_mask.shape[1] else False)  # (Np,)
-    todo = np.nonzero(need[piece])[0]  # (M',) in check order: problems, then time
     qd = q.to("cpu", torch.float64)
     # numpy FK (no torch dispatch per operation) where it computes what the robot's own FK does:
     # float64 (a float32 robot's poses are float32 numbers, kept so that verdicts stay the same)
     fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 else None
-    hits = {}
-    # chunks in check order, so a problem stops being checked after the chunk of its first collision;
-    # they double from 256 checks (a colliding start costs one small chunk, a free trajectory of M
-    # checks about log2(M / 256) chunks)
-    chunk, start = 256, 0
-    while start < len(todo):
-        idx = todo[start:start + chunk]
-        start += chunk
-        chunk = min(2 * chunk, 8192)
-        if hits:
-            idx = idx[np.array([b not in hits for b in prob[idx].tolist()])]
-            if not len(idx):
-                continue
+    shape_link = checker.hulls.link
+
+    def shape_poses(idx: np.ndarray) -> np.ndarray:  # (m,) checks -> (m, S, 4, 4) poses of the shapes
         nxt = np.minimum(seg[idx] + 1, T - 1)
         f = torch.as_tensor(frac[idx])[:, None]
         pi, si, ni = (torch.as_tensor(a) for a in (prob[idx], seg[idx], nxt))
-        qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (M', n)
+        qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (m, n)
         if fk is not None:
-            poses = fk(qs.numpy())  # (M', L, 4, 4)
-        else:
-            with torch.no_grad():
-                poses = robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()
-        pc = piece[idx]
-        found = checker.collisions(poses, wprob[idx], prob[idx], pair_mask[pc], self_mask[pc], travel[idx])
-        for g, (mi, li, other) in found.items():
-            hits[g] = (int(idx[mi]), li, other)
+            return fk(qs.numpy())[:, shape_link]
+        with torch.no_grad():
+            return robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()[:, shape_link]
+
+    travel_shape = np.ascontiguousarray((np.cumsum(step_shape, 0) - step_shape).T)  # (S, M)
+    travel_self = np.ascontiguousarray((np.cumsum(step_self, 0) - step_self).T)  # (P, M)
+    hits = _first_hits(checker, shape_poses, prob, wprob, piece, pair_mask, self_mask, travel_shape, travel_self)
     names = robot.link_names
     free = torch.ones(B, dtype=torch.bool)
     first_time = torch.full((B,), -1, dtype=torch.long)
@@ -415,15 +357,96 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
                             first_s.to(dev), pairs, reasons, checks.to(dev))
 
 
-def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1):
+# Temporal coherence along a trajectory (conservative advancement). ``travel[x, m]`` bounds the
+# path length, from the problem's first check to check m, of every point of shape x (world motion)
+# or of one shape of self pair x relative to the other (`_schedule`'s steps, summed), so between
+# checks i < j a pair's gap closes by at most ``travel[x, j] - travel[x, i]``: a pair at fcl
+# distance d at check i cannot touch before ``travel[x, j] - travel[x, i] >= d``. A run is one pair
+# of one problem over the checks of the pieces where the broadphase keeps it; it is tested (fcl
+# distance, and fcl collide where the distance is below _TOUCH, so the verdict is collide's as in
+# the plain pass) only at checks where it may have closed its last measured gap. All runs advance
+# together in rounds, each round one FK batch of the checks the runs ask for. A problem's first
+# hit is the smallest (check, shape, candidate) over its runs (the order of the plain loop:
+# obstacle slots by index, then self pairs by index); a run stops once it is past that.
+def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_mask, self_mask, travel_shape,
+                travel_self) -> dict:
+    """First collision of each problem: dict problem -> (check m, link_index, other) with other =
+    slot k >= 0 or -1 - link_b; `shape_poses (m,) checks -> (m, S, 4, 4)` gives the poses."""
+    H = checker.hulls
+    M, NP = len(prob), len(pair_mask)
+    pstart = np.zeros(NP, dtype=np.int64)
+    pstart[piece[::-1]] = np.arange(M)[::-1]  # first check of each piece (its checks are contiguous)
+    pend = pstart + np.bincount(piece, minlength=NP)
+    gp = prob[pstart]  # (NP,) problem of each piece
+    runs = []  # (problem, shape a, other, kind, index, travel row, piece starts, piece ends)
+    pn, ps, pk = np.nonzero(pair_mask)
+    qn, qi = np.nonzero(self_mask) if self_mask.shape[1] else (np.zeros(0, np.int64),) * 2
+    for kind, (n_, key_a, key_b) in ((0, (pn, ps, pk)), (1, (qn, qi, qi))):
+        if not len(n_):
+            continue
+        order = np.lexsort((pstart[n_], key_b, key_a, gp[n_]))
+        n_, ka, kb, g_ = n_[order], key_a[order], key_b[order], gp[n_[order]]
+        cut = np.nonzero((np.diff(g_) != 0) | (np.diff(ka) != 0) | (np.diff(kb) != 0))[0] + 1
+        for lo, hi in zip(np.concatenate([[0], cut]).tolist(), np.concatenate([cut, [len(n_)]]).tolist()):
+            pieces = n_[lo:hi]
+            if kind == 0:
+                sa, other, idx, row = int(ka[lo]), int(kb[lo]), int(kb[lo]), travel_shape[int(ka[lo])]
+            else:
+                idx = int(ka[lo])
+                sa, other, row = int(checker.self_pairs[idx, 0]), -1 - int(checker.self_pairs[idx, 1]), travel_self[idx]
+            runs.append((int(g_[lo]), sa, other, kind, idx, row, pstart[pieces], pend[pieces]))
+    if not runs:
+        return {}
+    # FK of every check of the pieces that hold a run, in one batch
+    need = np.zeros(NP, dtype=bool)
+    need[np.concatenate([pn, qn])] = True
+    todo = np.nonzero(need[piece])[0]
+    poses = np.empty((M, len(H.link), 4, 4))
+    poses[todo] = shape_poses(todo)
+    req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
+    best = {}  # problem -> (check, shape, kind, index, link, other)
+    for g, sa, oi, kind, idx, row, starts, ends in runs:
+        ci, kp = int(starts[0]), 0
+        link_a = int(H.link[sa])
+        while True:
+            b = best.get(g)
+            if b is not None and (ci, sa) > b[:2]:
+                break  # this run cannot give an earlier first hit
+            sp = poses[ci]  # (S, 4, 4)
+            obj_a = H.place(sa, sp[sa])
+            obj_b = checker.obstacles(int(wprob[ci]), oi) if oi >= 0 else checker._second.place(-1 - oi, sp[-1 - oi])
+            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
+            if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
+                key = (ci, sa, kind, idx)
+                if b is None or key < b[:4]:
+                    best[g] = key + (link_a, oi if oi >= 0 else -1 - int(H.link[-1 - oi]))
+                break
+            j = int(row.searchsorted(row[ci] + max(d, 0.0) - _SKIP_MARGIN))
+            j = max(ci + 1, j)
+            if j >= ends[kp]:  # past this piece: the run's next piece holding j or after it
+                kp = int(ends.searchsorted(j, side="right"))
+                if kp == len(ends):
+                    break
+                j = max(j, int(starts[kp]))
+            ci = j
+    return {g: (v[0], v[4], v[5]) for g, v in best.items()}
+
+
+def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks: int, piece: float = 0.1,
+              self_pairs=None):
     """The checks of all problems: ``prob, seg, frac (M,)`` (segment t and fraction s of each
     check, problems in order, the last waypoint closing each trajectory) and ``too_long
-    (B, T-1)`` (segments whose checks were capped at ``max_checks`` per piece).
+    (B, T-1)`` (segments whose checks were capped at ``max_checks`` per piece); then ``piece (M,)``
+    (the piece of each check; the final waypoints are pseudo-pieces ``Np + b`` of no motion), the
+    pieces' boxes ``box_lo, box_hi (Np + B, S, 3)`` (`_swept_boxes`), and the motion bounds from one
+    check to the next: ``step_shape (M, S)`` (any point of a shape, in the world) and ``step_self
+    (M, P)`` (a shape of self pair ``self_pairs[i] = (a, b)`` relative to the other one).
 
     Each segment is cut into pieces of at most ``piece`` rad of total joint motion (so the
     Gronwall factor of the bound stays near 1), each piece into `_substeps` checks.
     """
     B, T, n = q.shape
+    self_pairs = np.zeros((0, 2), dtype=np.int64) if self_pairs is None else np.asarray(self_pairs).reshape(-1, 2)
     dq = (q[:, 1:] - q[:, :-1]).to("cpu", torch.float64)  # (B, T-1, n)
     P = np.maximum(np.ceil(dq.abs().sum(-1).numpy() / piece), 1).astype(np.int64)  # (B, T-1) pieces
     pb, pt = np.nonzero(np.ones((B, max(T - 1, 0)), dtype=bool))
@@ -433,11 +456,18 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     pi = np.arange(len(pb)) - first  # piece index inside its segment
     Pp = P[pb, pt] if len(pb) else np.zeros(0, dtype=np.int64)
     qd = q.to("cpu", torch.float64)
-    u0 = torch.as_tensor(pi / np.maximum(Pp, 1))[:, None]
-    u1 = torch.as_tensor((pi + 1) / np.maximum(Pp, 1))[:, None]
-    base, step = qd[torch.as_tensor(pb), torch.as_tensor(pt)], dq[torch.as_tensor(pb), torch.as_tensor(pt)]
-    ends = torch.stack([base + u0 * step, base + u1 * step], 1).to(q.dtype).to(q.device)  # (Np, 2, n)
-    bound, poses = _motion_bound(robot, hulls, ends)  # (Np, 1), (Np, 2, L, 4, 4)
+    # the pieces' ends: rows i / P (i = 0..P) of each segment, a piece k from row r_k to r_k + 1 (one
+    # FK per end; the same numbers as each piece's own ends u0 = pi / P, u1 = (pi + 1) / P)
+    sb, st = np.nonzero(np.ones((B, max(T - 1, 0)), dtype=bool))  # segments
+    nrow = (P[sb, st] + 1) if len(sb) else np.zeros(0, dtype=np.int64)
+    rs, rt = np.repeat(sb, nrow), np.repeat(st, nrow)
+    ri = np.arange(len(rs)) - np.repeat(np.cumsum(nrow) - nrow, nrow)
+    u = torch.as_tensor(ri / np.maximum(P[rs, rt], 1) if len(rs) else np.zeros(0))[:, None]
+    rows = qd[torch.as_tensor(rs), torch.as_tensor(rt)] + u * dq[torch.as_tensor(rs), torch.as_tensor(rt)]  # (R, n)
+    r_k = np.arange(len(pb)) + np.repeat(np.arange(len(sb)), reps)  # (Np,) row of each piece's start
+    bound, poses, links = _motion_bound(robot, hulls, rows.to(q.dtype).to(q.device)[None], per_link=True)
+    bound, poses = bound[0, r_k][:, None], np.stack([poses[0, r_k], poses[0, r_k + 1]], 1)  # (Np, 1), (Np, 2, L, 4, 4)
+    links = links.select(r_k) if links is not None else None
     counts, bad = _counts(bound, resolution)  # (Np, 1)
     counts, bad = counts[:, 0], bad[:, 0] | (counts[:, 0] > max_checks)
     counts = np.minimum(counts, max_checks)
@@ -449,10 +479,28 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     j = np.arange(len(cb)) - start
     cf = (np.repeat(pi, counts) + j / np.repeat(counts, counts)) / np.repeat(Pp, counts)
     # the pieces' boxes (final waypoints: pseudo-pieces of no motion)
-    with torch.no_grad():
-        last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()  # (B, L, 4, 4)
+    if robot.dtype == torch.float64:
+        last = numpy_fk_batch(robot)(qd[:, -1].numpy())  # (B, L, 4, 4)
+    else:
+        with torch.no_grad():
+            last = robot.link_poses(q[:, -1]).to("cpu", torch.float64).numpy()
     D = np.where(np.isfinite(bound[:, 0]), bound[:, 0], np.inf)  # (Np,) path length of any link point
-    box_lo, box_hi = _swept_boxes(hulls, poses[:, 0], poses[:, 1], D)  # (Np, S, 3)
+    S = len(hulls.link)
+    finite = np.isfinite(D)[:, None]
+    if links is not None:  # each shape's own bound (a link near the base hardly moves)
+        Ds = links.world(hulls.link)[:, 0]  # (Np, S)
+        Ds = np.where(finite & np.isfinite(Ds), np.minimum(Ds, D[:, None]), np.inf)
+        if len(self_pairs):
+            # relative motion where one link's joints are among the other's, else both world motions
+            both = Ds[:, self_pairs[:, 0]] + Ds[:, self_pairs[:, 1]]  # (Np, P)
+            Dp = np.minimum(links.relative(hulls.link[self_pairs])[:, 0], both)
+        else:
+            Dp = np.zeros((len(D), 0))
+        Dp = np.where(finite & np.isfinite(Dp), Dp, np.inf)  # (Np, P)
+    else:
+        Ds = np.repeat(D[:, None], S, 1)
+        Dp = np.repeat(2 * D[:, None], len(self_pairs), 1)
+    box_lo, box_hi = _swept_boxes(hulls, poses[:, 0], poses[:, 1], Ds)  # (Np, S, 3)
     llo, lhi = hulls.aabbs(last[:, hulls.link])  # (B, S, 3)
     box_lo, box_hi = np.concatenate([box_lo, llo]), np.concatenate([box_hi, lhi])
     prob = np.concatenate([cb, np.arange(B)])
@@ -461,23 +509,26 @@ def _schedule(robot, hulls: RobotHulls, q: Tensor, resolution: float, max_checks
     piece = np.concatenate([np.repeat(np.arange(len(pb)), counts), len(pb) + np.arange(B)])
     # the motion bound of one check to the next: bound / count within a piece (the bound is on the
     # speed over the whole piece), none after a problem's last waypoint
-    step = np.concatenate([np.where(np.isfinite(D), D / np.maximum(counts, 1), _STEP_UNBOUNDED), np.zeros(B)])
-    step = np.minimum(step, _STEP_UNBOUNDED)
+    c = np.maximum(counts, 1)[:, None]
+    step_shape = np.concatenate([np.where(np.isfinite(Ds), Ds / c, _STEP_UNBOUNDED), np.zeros((B, S))])
+    step_self = np.concatenate([np.where(np.isfinite(Dp), Dp / c, _STEP_UNBOUNDED), np.zeros((B, len(self_pairs)))])
     order = np.lexsort((frac, seg, prob))
-    return prob[order], seg[order], frac[order], too_long, piece[order], box_lo, box_hi, step
+    pc = piece[order]
+    return (prob[order], seg[order], frac[order], too_long, pc, box_lo, box_hi,
+            np.minimum(step_shape, _STEP_UNBOUNDED)[pc], np.minimum(step_self, _STEP_UNBOUNDED)[pc])
 
 
 def _swept_boxes(hulls: RobotHulls, pose0: np.ndarray, pose1: np.ndarray, D: np.ndarray):
     """World boxes ``lo, hi (N, S, 3)`` holding each shape at every configuration of a piece.
 
-    Every point of a shape stays within ``D (N,)`` (the piece's bound on any link point's path
-    length, `_motion_bound`) of where it is at either end of the piece, so the shape lies in its
-    AABB at pose0 ``(N, L, 4, 4)`` grown by D, and in the one at pose1 grown by D: in their
+    Every point of shape s stays within ``D (N, S)`` (the piece's bound on the path length of the
+    shape's points, `_motion_bound`) of where it is at either end of the piece, so the shape lies
+    in its AABB at pose0 ``(N, L, 4, 4)`` grown by D, and in the one at pose1 grown by D: in their
     intersection.
     """
     lo0, hi0 = hulls.aabbs(pose0[:, hulls.link])  # (N, S, 3)
     lo1, hi1 = hulls.aabbs(pose1[:, hulls.link])
-    d = D[:, None, None]
+    d = D[:, :, None]
     return np.maximum(lo0, lo1) - d, np.minimum(hi0, hi1) + d
 
 
@@ -516,24 +567,41 @@ def _counts(bound: np.ndarray, resolution: float):
     return np.maximum(N, 1).astype(np.int64), bad
 
 
-def _motion_bound(robot, hulls: RobotHulls, q: Tensor):
+def _motion_bound(robot, hulls: RobotHulls, q: Tensor, per_link: bool = False):
     """``(B, T-1)`` bound ``A + 2 L D(1)`` on the path length of any link point along each segment
-    (module doc; inf or NaN where it overflows) and the link poses ``(B, T, L, 4, 4)`` of the FK."""
+    (module doc; inf or NaN where it overflows) and the link poses ``(B, T, L, 4, 4)`` of the FK.
+
+    With ``per_link`` also `_LinkBounds` of the segments (the same bound for the points of one link,
+    or for one link relative to another), or None where the robot lacks the ancestor masks.
+    """
     B, T, n = q.shape
     L = robot.num_links
     if T < 2:
-        return np.zeros((B, 0)), np.zeros((B, T, L, 4, 4))
+        out = np.zeros((B, 0)), np.zeros((B, T, L, 4, 4))
+        return out + (None,) if per_link else out
     rho = np.zeros(L)
     for s, li in enumerate(hulls.link.tolist()):
         rho[li] = max(rho[li], float(np.linalg.norm(hulls.vertices[s], axis=1).max()))
+    known = getattr(robot, "_anc_links", None) is not None and getattr(robot, "_revolute_q", None) is not None
     anc = getattr(robot, "_anc_links", None)  # (L, n) link moved by joint; all True if unknown
     anc = np.ones((L, n), dtype=bool) if anc is None else anc.cpu().numpy()
     rev = getattr(robot, "_revolute_q", None)  # (n,); all revolute if unknown (conservative)
     rev = np.ones(n, dtype=bool) if rev is None else rev.cpu().numpy()
-    with torch.no_grad():
-        P, _, J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))  # (BT, L, 3, n)
-    poses = P.reshape(B, T, L, 4, 4).to("cpu", torch.float64).numpy()
-    lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
+    fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 and known and hasattr(robot, "_fq") else None
+    if fk is not None:  # numpy: the formulas of `Robot.kinematics` without torch's dispatch per operation
+        P = fk(q.reshape(B * T, n).detach().cpu().numpy())  # (BT, L, 4, 4) link order
+        fq = robot._fq.cpu().numpy()
+        Tj = P[:, np.argsort(robot._perm.cpu().numpy())[fq]]  # (BT, n, 4, 4) frame of each joint
+        z = (Tj[..., :3, :3] @ robot._axis.detach().cpu().double().numpy()[fq][..., None])[..., 0]  # (BT, n, 3)
+        arm = P[:, :, None, :3, 3] - Tj[:, None, :, :3, 3]  # (BT, L, n, 3) o_l - o_j
+        col = np.where(rev[None, None, :, None], np.cross(np.broadcast_to(z[:, None], arm.shape), arm), z[:, None])
+        lever_o = np.sqrt((col * col).sum(-1)) * anc[None]  # (BT, L, n) |z_j x (o_l - o_j)|
+        poses = P.reshape(B, T, L, 4, 4)
+    else:
+        with torch.no_grad():
+            P, _, J = robot.kinematics(q.reshape(B * T, n), list(range(L)), q.new_zeros(L, 3))  # (BT, L, 3, n)
+        poses = P.reshape(B, T, L, 4, 4).to("cpu", torch.float64).numpy()
+        lever_o = J.norm(dim=-2).to("cpu", torch.float64).numpy()  # (BT, L, n) |z_j x (o_l - o_j)|
     lever = (lever_o + rho[None, :, None] * (anc & rev[None])[None]).max(1)  # (BT, n)
     lever = np.where(rev[None], lever, 1.0).reshape(B, T, n)
     lev = np.maximum(lever[:, :-1], lever[:, 1:])  # (B, T-1, n)
@@ -543,7 +611,68 @@ def _motion_bound(robot, hulls: RobotHulls, q: Tensor):
     with np.errstate(over="ignore", invalid="ignore"):
         growth = np.where(L1 > 1e-12, np.expm1(2 * L1) / np.maximum(2 * L1, 1e-300), 1.0)
         D = A * growth
-        return A + 2 * L1 * D, poses
+        bound = A + 2 * L1 * D
+    if not per_link:
+        return bound, poses
+    links = None
+    if known:
+        # the levers of each link's own points: joint j moves link l only if it is an ancestor
+        lev_l = np.where(rev[None, None], lever_o + rho[None, :, None], 1.0) * anc[None]  # (BT, L, n)
+        lev_l = lev_l.reshape(B, T, L, n)
+        links = _LinkBounds(np.maximum(lev_l[:, :-1], lev_l[:, 1:]), dq, D, anc)
+    return bound, poses, links
+
+
+class _LinkBounds:
+    """The motion bound of the module doc restricted to one link's points and to the joints that
+    move them: for link l and a joint set ``Jm``, ``sum_(j in Jm) |dq_j| r_lj + 2 L_m D(1)`` with
+    ``r_lj`` link l's lever about joint j at the segment's ends, ``L_m = sum_(j in Jm) |dq_j|`` and
+    ``D(1)`` the whole robot's displacement bound (a lever changes by at most twice the largest
+    displacement, whichever joints cause it). Every point of link l moves at most that far along the
+    segment by the joints of Jm (the other joints held), which bounds
+
+    - its world motion, with Jm the joints that move link l (`Robot.moved_by`);
+    - its motion relative to a link a whose moving joints are all among link l's (an ancestor, or a
+      link fixed to one): Jm is then l's joints that do not move a, since the common ones move both
+      links as one rigid body.
+
+    Args:
+        lev: ``(B, T-1, L, n)`` levers (max over both ends; 1 for a prismatic joint, 0 where j does
+            not move l).
+        dq: ``(B, T-1, n)`` |joint steps|; D: ``(B, T-1)`` the global displacement bound D(1).
+        anc: ``(L, n)`` bool, link moved by joint.
+    """
+
+    def __init__(self, lev, dq, D, anc) -> None:
+        self.lev, self.dq, self.D, self.anc = lev, dq, D, anc
+
+    def select(self, idx: np.ndarray) -> "_LinkBounds":
+        """The bounds of segments ``idx`` of the first trajectory, as ``(len(idx), 1)`` segments."""
+        return _LinkBounds(self.lev[0, idx][:, None], self.dq[0, idx][:, None], self.D[0, idx][:, None], self.anc)
+
+    def bounds(self, links, joints: np.ndarray) -> np.ndarray:
+        """``(B, T-1, Q)`` path-length bounds of the points of ``links (Q,)``, each moved by its row
+        of the ``(Q, n)`` bool ``joints``."""
+        dqm = self.dq[:, :, None, :] * joints  # (B, T-1, Q, n)
+        with np.errstate(over="ignore", invalid="ignore"):
+            lev = self.lev[:, :, np.asarray(links, dtype=np.int64)]  # (B, T-1, Q, n)
+            return (dqm * lev).sum(-1) + 2 * dqm.sum(-1) * self.D[..., None]
+
+    def world(self, links) -> np.ndarray:
+        """``(B, T-1, Q)``: the world motion bounds of ``links (Q,)``."""
+        return self.bounds(links, self.anc[np.asarray(links, dtype=np.int64)])
+
+    def relative(self, pairs) -> np.ndarray:
+        """``(B, T-1, Q)`` bounds on the motion of one link's points relative to the other link of
+        each of ``pairs (Q, 2)``; inf where neither link's moving joints are among the other's."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        a, b = self.anc[pairs[:, 0]], self.anc[pairs[:, 1]]  # (Q, n)
+        a_in_b = ~(a & ~b).any(-1)  # a's joints are among b's: b's points move by b's other joints
+        b_in_a = ~(b & ~a).any(-1)
+        link = np.where(a_in_b, pairs[:, 1], pairs[:, 0])
+        joints = np.where(a_in_b[:, None], b & ~a, a & ~b)
+        out = self.bounds(link, joints)
+        return np.where(a_in_b | b_in_a, out, np.inf)
 
 
 def _allowed_set(allowed):
