@@ -1,5 +1,5 @@
 """Determinism: identical inputs give bitwise identical results in one process, and a problem's
-result does not depend on its batch-mates.
+result does not depend on its batch-mates (to round-off: `test_alone_equals_inside_batch`).
 
 The source that was found and fixed: proxsuite's AVX2 / AVX-512 builds, whose QP solutions
 depend on where their buffers lie in memory (last-bit differences that the SCO's accept / reject
@@ -104,9 +104,14 @@ def test_gradient_repeat_bitwise(panda64, mbm_small):
 
 
 def test_alone_equals_inside_batch(panda64, mbm_small):
-    """A problem solved alone and inside a batch of 5: bitwise the same trajectory and status (the
-    via-point draws depend on the problem's own data, QPs run per problem, and the batched torch
-    operations give each row the same result at any batch size, measured at B = 1, 5 and 9)."""
+    """A problem solved alone and inside a batch of 5: the same search (status, success, iteration
+    and QP counts, chosen start bitwise) and the same trajectory to round-off. The via-point draws
+    depend on the problem's own data and QPs run per problem; torch's vectorized CPU kernels,
+    though, may round a row differently by where it falls in a batched tensor (vector body or
+    scalar tail, with or without FMA): measured on an AMD EPYC (AVX2), the second iterate's
+    collision Jacobian rows of a problem differ by 3.6e-16 between B = 1 and B = 5 and the final
+    trajectory by 9.8e-14 rad (bitwise equal on the AVX-512 machine the test was written on).
+    Repeated calls of one batch are bitwise (`test_planner_repeat_bitwise`)."""
     world, start, goal = mbm_small
     planner = Planner(panda64)
     batch = planner(start, goal, world)
@@ -114,7 +119,11 @@ def test_alone_equals_inside_batch(panda64, mbm_small):
         alone = planner(start[i:i + 1], goal[i:i + 1], world[torch.tensor([i])])
         for name in _FIELDS:
             a, b = getattr(alone, name)[0], getattr(batch, name)[i]
-            assert _same(a, b), f"problem {i}, {name} differs: {(a.double() - b.double()).abs().max().item():.3g}"
+            if a.is_floating_point():
+                err = (a - b).abs().max().item()
+                assert err <= 1e-9 * (1.0 + b.abs().max().item()), f"problem {i}, {name} differs: {err:.3g}"
+            else:
+                assert _same(a, b), f"problem {i}, {name} differs: {a} vs {b}"
 
 
 @pytest.mark.slow
