@@ -157,7 +157,8 @@ def _planner_kwargs(args) -> dict:
         over = {}
         for item in args.sco:
             key, _, value = item.partition("=")
-            cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after") else float
+            cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
+                                                 "refill_stall_after") else float
             over[key] = None if value == "None" else cast(value)
         kw["settings"] = dataclasses.replace(torchtraj.SCOSettings(), **over)
     return kw

@@ -162,6 +162,46 @@ def test_stall_rule(violations, hopeless):
     assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0))._hopeless(p) is False
 
 
+@pytest.mark.parametrize("refilled, stall_after, refill_stall_after, hopeless", [
+    (True, 0, 5, True),  # a refilled start: the stall rule of refills
+    (False, 0, 5, False),  # a first start: only the halving rule (not met within 6 QPs)
+    (True, 0, None, False),  # None (off outside the planner) and 0: off
+    (True, 0, 0, False),
+    (True, 8, 5, True),  # both set: the smaller one counts for a refilled start
+    (False, 8, 5, False),
+])
+def test_refill_stall_rule(refilled, stall_after, refill_stall_after, hopeless):
+    from torchtraj.optim.sco import _Start
+
+    p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=[1.0] * 6, refilled=refilled)
+    st = SCOSettings(abandon_after=10, stall_after=stall_after, refill_stall_after=refill_stall_after)
+    assert SCOSolver(st)._hopeless(p) is hopeless
+
+
+def test_refill_stall_after_stops_only_refilled_starts():
+    """refill_stall_after: the first start of an impossible problem runs to the halving rule
+    (abandon_after=20), the start a refill gave stops after a stall of refill_stall_after QPs."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    init = problem.straight_line().clone()
+    init[:, 1, 0] = 1.0  # violation 2 at the start: it falls toward 1, never halves again
+    given = []
+
+    def refill(rows):
+        given.append(list(rows))
+        return {r: init[r] for r in rows} if len(given) == 1 else {}
+
+    never = _Recorder(lambda call, i: False)
+    res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3)).solve(problem, terms, init, check=never,
+                                                                               refill=refill)
+    first = int(res.qp_solves_all[0] - res.qp_solves[0])
+    assert res.attempts.tolist() == [2] and res.status[0] == Status.ABANDONED
+    assert first > 20 and 3 < int(res.qp_solves[0]) < first
+    with pytest.raises(ValueError, match="refill_stall_after"):
+        SCOSettings(refill_stall_after=-1)
+
+
 def _abandoned_and_refilled_once(robot):
     """Two starts of an impossible problem (abandoned after 5 QPs), refilled once with the
     straight line: (SCOResult, the rows each refill call was offered)."""

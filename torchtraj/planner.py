@@ -85,6 +85,14 @@ ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # width is n_starts (no spare rows): 4 is worth it only with a roadmap that costs no more than a
 # few SCO steps per call.
 REFILL_WIDTH = 2
+# SCOSettings.refill_stall_after of a racing call (for None): a start given by a refill (a problem's
+# third and later seeds, after its first two stopped without a valid point) stops as ABANDONED once
+# its violation has made no progress (no new lowest value by sco.STALL_GAIN) within its last this
+# many QPs, besides the halving rule (abandon_after). The first starts keep the halving rule only,
+# so the problems the cheap seeds solve reach the roadmap seed no sooner; an unsolved problem's
+# chain of up to 8 seeds, which sets the call's number of SCO steps, gets shorter.
+# Measured: see the report of branch s5-search (benchmarks.mbm, both halves).
+REFILL_STALL_AFTER = 5
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -725,6 +733,9 @@ class Planner(nn.Module):
             # call and its backward (read again by loss.backward()), the bisection when racing
             coll.model.exact_sweep = not racing
         solver = SCOSolver(settings)
+        if racing and settings.refill_stall_after is None:
+            # a problem's later seeds (its refills) stop at a stall of their violation (REFILL_STALL_AFTER)
+            solver.settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K, max_starts = self.starts(racing)
         # R rows per problem: its K first starts, then R - K spare rows (Status.WAITING) that its

@@ -123,6 +123,10 @@ class SCOSettings:
             (and then no stall rule either).
         stall_after: ... and also when its violation has made no progress at all within its last
             `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
+        refill_stall_after: the same stall rule for the starts a `solve` refill gave (the later
+            initial trajectories of a problem whose first ones stopped without a valid point);
+            where both apply, the smaller positive one counts; 0 or None: off (`Planner` uses
+            `torchtraj.planner.REFILL_STALL_AFTER` for None in its racing calls).
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         check_violation: a searching start's point is a candidate for `check` when the model's
@@ -155,6 +159,9 @@ class SCOSettings:
     # (box 51..99: a call 8.7 -> 10.7 s; table_under_pick 10.4 -> 10.0 s): a time gain only where the
     # roadmap is cheap. See planner.REFILL_WIDTH.
     stall_after: int = 0
+    # the stall rule (as stall_after) for the starts a refill gave (a problem's later seeds); None:
+    # off here, the planner's racing calls use planner.REFILL_STALL_AFTER for None
+    refill_stall_after: Optional[int] = None
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
@@ -166,7 +173,8 @@ class SCOSettings:
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
 
     def __post_init__(self):
-        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after"):
+        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
+                     "refill_stall_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -275,6 +283,7 @@ class _Start:
     lins: int = 0  # convexifications (term evaluations at a point) of this start
     refused: float = float("inf")  # model violation at its last point that failed `check`
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
+    refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
 
     @property
     def running(self) -> bool:
@@ -437,6 +446,9 @@ class SCOSolver:
         """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
         or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
         k, j = self.settings.abandon_after, self.settings.stall_after
+        r = self.settings.refill_stall_after
+        if p.refilled and r:
+            j = min(j, r) if j > 0 else r
         v = p.violations
         if k <= 0 or p.kept is not None:
             return False
@@ -674,7 +686,8 @@ class SCOSolver:
                         _tally(work, b, P[b])
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
-                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap)
+                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
+                                      refilled=True)
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
                     solver.reset(rows_new)
