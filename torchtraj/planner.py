@@ -85,14 +85,18 @@ ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # width is n_starts (no spare rows): 4 is worth it only with a roadmap that costs no more than a
 # few SCO steps per call.
 REFILL_WIDTH = 2
-# SCOSettings.refill_stall_after of a racing call (for None): a start given by a refill (a problem's
-# third and later seeds, after its first two stopped without a valid point) stops as ABANDONED once
-# its violation has made no progress (no new lowest value by sco.STALL_GAIN) within its last this
-# many QPs, besides the halving rule (abandon_after). The first starts keep the halving rule only,
-# so the problems the cheap seeds solve reach the roadmap seed no sooner; an unsolved problem's
-# chain of up to 8 seeds, which sets the call's number of SCO steps, gets shorter.
-# Measured: see the report of branch s5-search (benchmarks.mbm, both halves).
-REFILL_STALL_AFTER = 5
+# SCOSettings.refill_stall_after of a racing call (for None; 0: off): a start given by a refill (a
+# problem's third and later seeds, after its first two stopped without a valid point) would stop as
+# ABANDONED once its violation made no progress (no new lowest value by sco.STALL_GAIN) within its
+# last this many QPs; the first starts keep the halving rule only, so the problems the cheap seeds
+# solve reach the roadmap seed no sooner. OFF: measured with 5 (benchmarks.mbm, 10 problems per
+# family, all 7 families, side by side): numbers 1..49: SCO steps per call 22.1 -> 20.1 (cage 44 ->
+# 35, bookshelf_small 36 -> 31), QPs of failed attempts 9.4 -> 8.5 per problem, the same 68/70 valid
+# and roadmap attempts; but 51..99: 69/70 -> 68/70 valid (cage/0051, solved in 79 QPs from the
+# roadmap retry seed 4 with the halving rule, was abandoned at a stall from it), steps 26.0 -> 24.6.
+# With REFILL_WIDTH 4 and the retry at seed 6 as well: 69/70 and 19.1 steps on 1..49 (cage/0001
+# solved), 67/70 and 21.9 steps on 51..99. Roadmap seeds need the patience; exempting them is untried.
+REFILL_STALL_AFTER = 0
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -733,7 +737,7 @@ class Planner(nn.Module):
             # call and its backward (read again by loss.backward()), the bisection when racing
             coll.model.exact_sweep = not racing
         solver = SCOSolver(settings)
-        if racing and settings.refill_stall_after is None:
+        if racing and settings.refill_stall_after is None and REFILL_STALL_AFTER:
             # a problem's later seeds (its refills) stop at a stall of their violation (REFILL_STALL_AFTER)
             solver.settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)

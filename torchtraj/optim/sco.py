@@ -168,6 +168,14 @@ class SCOSettings:
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
     # and took more iterations than a cold start on these QPs (benchmarks/qp.py)
+    # Measured (s5, the planner's own QP sequence, box + cage, 3 problems each: 206 QPs, ~78
+    # variables and ~8 rows after the presolve, replayed, CPU time): 2.2-3.0 ms and 21.5 iterations
+    # per QP median, about 0.1 ms an iteration; no proxsuite setting tried lowered it: eps_abs 1e-6,
+    # check_duality_gap off, warm_start "previous", default_rho 1e-4, default_mu_in 1e-2,
+    # compute_preconditioner off, nb_iterative_refinement 2, the objective rescaled (x sqrt(scale),
+    # unscaled, x10, x0.1) all within +-10% (noise) or slower; default_mu_in 1 and mu_update_factor
+    # 0.01 5-15x slower; "none" (cold) 1.6x slower. OSQP (polish on, presolved QPs): 3-7 ms, and
+    # 22-35% unsolved at eps_abs 1e-5..1e-7.
     qp: QPSettings = field(default_factory=lambda: QPSettings(backend="dense", eps_abs=1e-7, num_threads=1,
                                                               warm_start="primal_dual",
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
