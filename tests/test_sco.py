@@ -178,9 +178,11 @@ def test_refill_stall_rule(refilled, stall_after, refill_stall_after, hopeless):
     assert SCOSolver(st)._hopeless(p) is hopeless
 
 
-def test_refill_stall_after_stops_only_refilled_starts():
+@pytest.mark.parametrize("patient", [False, True])
+def test_refill_stall_after_stops_only_refilled_starts(patient):
     """refill_stall_after: the first start of an impossible problem runs to the halving rule
-    (abandon_after=20), the start a refill gave stops after a stall of refill_stall_after QPs."""
+    (abandon_after=20), the start a refill gave stops after a stall of refill_stall_after QPs,
+    unless the refill gave it as ``(traj, False)`` (then it runs as long as the first)."""
     robot = make_robot("panda")
     problem = _problem(robot, batch=1)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
@@ -190,14 +192,17 @@ def test_refill_stall_after_stops_only_refilled_starts():
 
     def refill(rows):
         given.append(list(rows))
-        return {r: init[r] for r in rows} if len(given) == 1 else {}
+        return {r: (init[r], False) if patient else init[r] for r in rows} if len(given) == 1 else {}
 
     never = _Recorder(lambda call, i: False)
     res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3)).solve(problem, terms, init, check=never,
                                                                                refill=refill)
     first = int(res.qp_solves_all[0] - res.qp_solves[0])
     assert res.attempts.tolist() == [2] and res.status[0] == Status.ABANDONED
-    assert first > 20 and 3 < int(res.qp_solves[0]) < first
+    if patient:
+        assert first > 20 and int(res.qp_solves[0]) == first
+    else:
+        assert first > 20 and 3 < int(res.qp_solves[0]) < first
     with pytest.raises(ValueError, match="refill_stall_after"):
         SCOSettings(refill_stall_after=-1)
 

@@ -788,7 +788,9 @@ class Planner(nn.Module):
             t0 = time.perf_counter()
             trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
             timings["seeds"] += time.perf_counter() - t0
-            return {i: trajs[j] for j, i in enumerate(give)}
+            # the roadmap's seeds keep the halving rule only (REFILL_STALL_AFTER)
+            patient = {ROADMAP_SEED, ROADMAP_RETRY[0]} if ROADMAP_SEED >= 0 else set()
+            return {i: (trajs[j], seed_of[i] not in patient) for j, i in enumerate(give)}
 
         t0 = time.perf_counter()
         res = solver.solve(big, terms, inits, status=status_rows, group=rep, check=check_rows if racing else None,

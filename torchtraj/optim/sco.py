@@ -533,7 +533,9 @@ class SCOSolver:
                 problems that passed it and for the groups where none passed.
             final: compute the rows and multipliers at the solution (False: `rows` and
                 `multipliers` are empty lists, see `at_solution`).
-            refill: optional ``refill(rows: list[int]) -> {row: traj (T, n)}``: called with the
+            refill: optional ``refill(rows: list[int]) -> {row: traj (T, n)}`` (or ``{row: (traj,
+                stall)}``, stall False: that start keeps the first starts' rules, not
+                `SCOSettings.refill_stall_after`): called with the
                 problems that stopped without passing `check` (abandoned, limits, failed QP, or
                 converged and refused) while no start of their group has passed; a problem given
                 a new initial trajectory starts over from it (fresh trust box, penalty, history).
@@ -689,13 +691,16 @@ class SCOSolver:
                 new = refill(done) if done else {}
                 if new:
                     rows_new = sorted(new)
+                    # a value (traj, False): a start the refill stall rule leaves alone
+                    stall = {b: not isinstance(v, tuple) or bool(v[1]) for b, v in new.items()}
+                    new = {b: v[0] if isinstance(v, tuple) else v for b, v in new.items()}
                     for b in rows_new:
                         inits[b] = new[b].to(inits)
                         _tally(work, b, P[b])
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
                         P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
-                                      refilled=True)
+                                      refilled=stall[b])
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
                     solver.reset(rows_new)
