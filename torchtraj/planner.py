@@ -86,17 +86,19 @@ ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # few SCO steps per call.
 REFILL_WIDTH = 2
 # SCOSettings.refill_stall_after of a racing call (for None; 0: off): a start given by a refill (a
-# problem's third and later seeds, after its first two stopped without a valid point) would stop as
+# problem's third and later seeds, after its first two stopped without a valid point) stops as
 # ABANDONED once its violation made no progress (no new lowest value by sco.STALL_GAIN) within its
-# last this many QPs; the first starts keep the halving rule only, so the problems the cheap seeds
-# solve reach the roadmap seed no sooner. OFF: measured with 5 (benchmarks.mbm, 10 problems per
-# family, all 7 families, side by side): numbers 1..49: SCO steps per call 22.1 -> 20.1 (cage 44 ->
-# 35, bookshelf_small 36 -> 31), QPs of failed attempts 9.4 -> 8.5 per problem, the same 68/70 valid
-# and roadmap attempts; but 51..99: 69/70 -> 68/70 valid (cage/0051, solved in 79 QPs from the
-# roadmap retry seed 4 with the halving rule, was abandoned at a stall from it), steps 26.0 -> 24.6.
-# With REFILL_WIDTH 4 and the retry at seed 6 as well: 69/70 and 19.1 steps on 1..49 (cage/0001
-# solved), 67/70 and 21.9 steps on 51..99. Roadmap seeds need the patience; exempting them is untried.
-REFILL_STALL_AFTER = 0
+# last this many QPs, besides the halving rule (abandon_after). Exempt: the first starts (so the
+# problems the cheap seeds solve reach the roadmap seed no sooner) and the roadmap's seeds
+# (ROADMAP_SEED, ROADMAP_RETRY[0]: paths free in the exact geometry that the SCO repairs slowly in
+# the sphere model; unexempted, MBM cage/0051, solved in 79 QPs from seed 4, was abandoned at a
+# stall). Measured side by side (benchmarks.mbm, 10 problems per family, all 7 families): the same
+# problems valid with the same paths (68/70 on numbers 1..49, 69/70 on 51..99) and the same roadmap
+# attempts (21, 26); SCO steps per call 22.1 -> 20.7 and 26.0 -> 25.1 (cage 44 -> 39 and 45 -> 39,
+# bookshelf_small 36 -> 31 on 1..49, the other families unchanged); QPs of an unsolved problem 88 ->
+# 74.5 and 89 -> 73. With REFILL_WIDTH 4 and the retry at seed 6 as well (no exemption): 69/70 on
+# 1..49 but 67/70 on 51..99.
+REFILL_STALL_AFTER = 5
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
