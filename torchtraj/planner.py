@@ -85,6 +85,20 @@ ROADMAP_RETRY = (4, {"samples": 1024, "tree_rounds": 64})
 # width is n_starts (no spare rows): 4 is worth it only with a roadmap that costs no more than a
 # few SCO steps per call.
 REFILL_WIDTH = 2
+# SCOSettings.refill_stall_after of a racing call (for None; 0: off): a start given by a refill (a
+# problem's third and later seeds, after its first two stopped without a valid point) stops as
+# ABANDONED once its violation made no progress (no new lowest value by sco.STALL_GAIN) within its
+# last this many QPs, besides the halving rule (abandon_after). Exempt: the first starts (so the
+# problems the cheap seeds solve reach the roadmap seed no sooner) and the roadmap's seeds
+# (ROADMAP_SEED, ROADMAP_RETRY[0]: paths free in the exact geometry that the SCO repairs slowly in
+# the sphere model; unexempted, MBM cage/0051, solved in 79 QPs from seed 4, was abandoned at a
+# stall). Measured side by side (benchmarks.mbm, 10 problems per family, all 7 families): the same
+# problems valid with the same paths (68/70 on numbers 1..49, 69/70 on 51..99) and the same roadmap
+# attempts (21, 26); SCO steps per call 22.1 -> 20.7 and 26.0 -> 25.1 (cage 44 -> 39 and 45 -> 39,
+# bookshelf_small 36 -> 31 on 1..49, the other families unchanged); QPs of an unsolved problem 88 ->
+# 74.5 and 89 -> 73. With REFILL_WIDTH 4 and the retry at seed 6 as well (no exemption): 69/70 on
+# 1..49 but 67/70 on 51..99.
+REFILL_STALL_AFTER = 5
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -725,6 +739,9 @@ class Planner(nn.Module):
             # call and its backward (read again by loss.backward()), the bisection when racing
             coll.model.exact_sweep = not racing
         solver = SCOSolver(settings)
+        if racing and settings.refill_stall_after is None and REFILL_STALL_AFTER:
+            # a problem's later seeds (its refills) stop at a stall of their violation (REFILL_STALL_AFTER)
+            solver.settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K, max_starts = self.starts(racing)
         # R rows per problem: its K first starts, then R - K spare rows (Status.WAITING) that its
@@ -773,7 +790,9 @@ class Planner(nn.Module):
             t0 = time.perf_counter()
             trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
             timings["seeds"] += time.perf_counter() - t0
-            return {i: trajs[j] for j, i in enumerate(give)}
+            # the roadmap's seeds keep the halving rule only (REFILL_STALL_AFTER)
+            patient = {ROADMAP_SEED, ROADMAP_RETRY[0]} if ROADMAP_SEED >= 0 else set()
+            return {i: (trajs[j], seed_of[i] not in patient) for j, i in enumerate(give)}
 
         t0 = time.perf_counter()
         res = solver.solve(big, terms, inits, status=status_rows, group=rep, check=check_rows if racing else None,

@@ -123,6 +123,10 @@ class SCOSettings:
             (and then no stall rule either).
         stall_after: ... and also when its violation has made no progress at all within its last
             `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
+        refill_stall_after: the same stall rule for the starts a `solve` refill gave (the later
+            initial trajectories of a problem whose first ones stopped without a valid point);
+            where both apply, the smaller positive one counts; 0 or None: off (`Planner` uses
+            `torchtraj.planner.REFILL_STALL_AFTER` for None in its racing calls).
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         check_violation: a searching start's point is a candidate for `check` when the model's
@@ -155,18 +159,30 @@ class SCOSettings:
     # (box 51..99: a call 8.7 -> 10.7 s; table_under_pick 10.4 -> 10.0 s): a time gain only where the
     # roadmap is cheap. See planner.REFILL_WIDTH.
     stall_after: int = 0
+    # the stall rule (as stall_after) for the starts a refill gave (a problem's later seeds); None:
+    # off here, the planner's racing calls use planner.REFILL_STALL_AFTER for None
+    refill_stall_after: Optional[int] = None
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
     # and took more iterations than a cold start on these QPs (benchmarks/qp.py)
+    # Measured (s5, the planner's own QP sequence, box + cage, 3 problems each: 206 QPs, ~78
+    # variables and ~8 rows after the presolve, replayed, CPU time): 2.2-3.0 ms and 21.5 iterations
+    # per QP median, about 0.1 ms an iteration; no proxsuite setting tried lowered it: eps_abs 1e-6,
+    # check_duality_gap off, warm_start "previous", default_rho 1e-4, default_mu_in 1e-2,
+    # compute_preconditioner off, nb_iterative_refinement 2, the objective rescaled (x sqrt(scale),
+    # unscaled, x10, x0.1) all within +-10% (noise) or slower; default_mu_in 1 and mu_update_factor
+    # 0.01 5-15x slower; "none" (cold) 1.6x slower. OSQP (polish on, presolved QPs): 3-7 ms, and
+    # 22-35% unsolved at eps_abs 1e-5..1e-7.
     qp: QPSettings = field(default_factory=lambda: QPSettings(backend="dense", eps_abs=1e-7, num_threads=1,
                                                               warm_start="primal_dual",
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
 
     def __post_init__(self):
-        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after"):
+        for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
+                     "refill_stall_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -275,6 +291,7 @@ class _Start:
     lins: int = 0  # convexifications (term evaluations at a point) of this start
     refused: float = float("inf")  # model violation at its last point that failed `check`
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
+    refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
 
     @property
     def running(self) -> bool:
@@ -437,6 +454,9 @@ class SCOSolver:
         """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
         or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
         k, j = self.settings.abandon_after, self.settings.stall_after
+        r = self.settings.refill_stall_after
+        if p.refilled and r:
+            j = min(j, r) if j > 0 else r
         v = p.violations
         if k <= 0 or p.kept is not None:
             return False
@@ -513,7 +533,9 @@ class SCOSolver:
                 problems that passed it and for the groups where none passed.
             final: compute the rows and multipliers at the solution (False: `rows` and
                 `multipliers` are empty lists, see `at_solution`).
-            refill: optional ``refill(rows: list[int]) -> {row: traj (T, n)}``: called with the
+            refill: optional ``refill(rows: list[int]) -> {row: traj (T, n)}`` (or ``{row: (traj,
+                stall)}``, stall False: that start keeps the first starts' rules, not
+                `SCOSettings.refill_stall_after`): called with the
                 problems that stopped without passing `check` (abandoned, limits, failed QP, or
                 converged and refused) while no start of their group has passed; a problem given
                 a new initial trajectory starts over from it (fresh trust box, penalty, history).
@@ -669,12 +691,16 @@ class SCOSolver:
                 new = refill(done) if done else {}
                 if new:
                     rows_new = sorted(new)
+                    # a value (traj, False): a start the refill stall rule leaves alone
+                    stall = {b: not isinstance(v, tuple) or bool(v[1]) for b, v in new.items()}
+                    new = {b: v[0] if isinstance(v, tuple) else v for b, v in new.items()}
                     for b in rows_new:
                         inits[b] = new[b].to(inits)
                         _tally(work, b, P[b])
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
-                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap)
+                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
+                                      refilled=stall[b])
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
                     solver.reset(rows_new)
