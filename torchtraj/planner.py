@@ -699,7 +699,10 @@ class Planner(nn.Module):
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
         wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
-        racing = self.search == "race" or (self.search == "auto" and not wants_grad)
+        # a differentiated call plans like a plain one (the race: same successes) and then goes on
+        # from its kept valid point to a KKT point (`_converge_grad`, in the polish block below),
+        # except for unrolled gradients, which replay one start's own iterations
+        racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
         settings = self.settings
         if settings.polish_iters is None and racing:
             # a call that is not differentiated: a valid start polishes a bounded number of steps
@@ -832,12 +835,45 @@ class Planner(nn.Module):
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
             work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
         gradient, report, polished, kkt_res = None, None, None, None
-        if not racing and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
+        if (not racing or wants_grad) and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
                 and not (wants_grad and self.backward == "unroll"):
             # a converging call ends at a KKT point: the kept solutions Newton-polished on their
             # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
             # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
             t0 = time.perf_counter()
+            if racing and coll is not None and hasattr(coll.model, "exact_sweep"):
+                # the continuation, the polish and the backward differentiate the swept closest
+                # points exactly (the race used the bisection)
+                coll.model.exact_sweep = True
+
+            def accept(idx: Tensor, traj: Tensor) -> Tensor:
+                # a continued point replaces the SCO's where the exact validator passes it
+                # (or the SCO's point did not pass either): a differentiated call never
+                # loses a success to the refinement
+                v = validate(robot, free_world[idx], traj, resolution=self.validate_resolution)
+                ok = v.valid.to(dev)
+                if pose is not None:
+                    ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
+                take = ok | ~success[idx]
+                for j, b in enumerate(idx.tolist()):
+                    if bool(take[j]):
+                        verdicts[b] = (v, j, bool(ok[j]))
+                return take
+
+            if racing:
+                # the race's kept valid points stopped before convergence (the first valid point,
+                # then a bounded polish: Status.FEASIBLE): TrajOpt's converging loop goes on from
+                # each (its own settings, no abandonment, no first-valid stop), so the polish
+                # below starts from a converged point; a continued point replaces the race's only
+                # where the exact validator passes it (`accept`), else the race's valid point is
+                # kept and its gradient says NOT_CONVERGED. Measured on MBM cage (numbers 1..49):
+                # the converging call from the straight line ended at the penalty limit where the
+                # race found a valid point
+                go = (sco.status.to(dev) == int(Status.FEASIBLE)) & success
+                if bool(go.any()):
+                    sco, _ = self._refine(problem, terms, sco, go, timings, accept,
+                                          settings=dataclasses.replace(self.settings, abandon_after=0))
+                    merit, violation = sco.merit, sco.violation
             # the rows of every piece of a collision pair (`_kink_terms`): a pair's distance is the
             # min over its sub-segments, and TrajOpt's loop can stop at a kink of that min (two
             # pieces equally close: measured on box, a row whose other sub-segment comes closer by
@@ -859,20 +895,6 @@ class Planner(nn.Module):
                 final_res = torch.where(polished, kkt_res[1], kkt_res[0])
                 fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
                 if bool(fail.any()):
-                    def accept(idx: Tensor, traj: Tensor) -> Tensor:
-                        # a continued point replaces the SCO's where the exact validator passes it
-                        # (or the SCO's point did not pass either): a differentiated call never
-                        # loses a success to the refinement
-                        v = validate(robot, free_world[idx], traj, resolution=self.validate_resolution)
-                        ok = v.valid.to(dev)
-                        if pose is not None:
-                            ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
-                        take = ok | ~success[idx]
-                        for j, b in enumerate(idx.tolist()):
-                            if bool(take[j]):
-                                verdicts[b] = (v, j, bool(ok[j]))
-                        return take
-
                     sco, refined = self._refine(problem, terms, sco, fail, timings, accept)
                     merit, violation = sco.merit, sco.violation
                     # the boundary tolerance of the continued solve's points is that of its own
@@ -993,7 +1015,10 @@ class Planner(nn.Module):
         settings = settings or self.settings
         tol = adj.active_tol if adj.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
         dev = sco.traj.device
-        use = _polishable(sco, self.settings).to(dev)
+        # and the valid points a race stopped before convergence (Status.FEASIBLE), kept only
+        # where the polish reaches KKT_TOL, like the iteration-limited ones
+        feasible = (sco.status == int(Status.FEASIBLE)) & sco.valid.to(sco.status.device)
+        use = (_polishable(sco, self.settings) | feasible).to(dev)
         zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
         if not bool(use.any()):
             return sco, torch.zeros_like(use), zeros
@@ -1007,7 +1032,8 @@ class Planner(nn.Module):
         residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
         return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
 
-    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, accept=None):
+    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, accept=None,
+                settings: SCOSettings | None = None):
         """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
         KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
         1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12) and a row for every
@@ -1021,9 +1047,11 @@ class Planner(nn.Module):
         whose continued solve converged and was accepted)."""
         dev = sco.traj.device
         idx = torch.nonzero(rows).flatten()
-        solver = SCOSolver(dataclasses.replace(fd_settings(self.settings), abandon_after=0, trust_box_size=REFINE_TRUST))
+        if settings is None:
+            settings = dataclasses.replace(fd_settings(self.settings), abandon_after=0, trust_box_size=REFINE_TRUST)
+            terms = self._kink_terms(terms)
+        solver = SCOSolver(settings)
         sub = problem.select(idx)
-        terms = self._kink_terms(terms)
         res = solver.solve(sub, terms, sco.traj[idx], final=False)
         for key in ("terms", "qp_build", "qp"):
             timings[key] += res.timings[key]
@@ -1038,6 +1066,9 @@ class Planner(nn.Module):
         refined[idx[ok]] = True
         traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
         traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
+        # a continuation that converged is a converged point (the race's FEASIBLE ones too)
+        conv = ok & (res.status.to(dev) == int(Status.CONVERGED))
+        status[idx[conv]] = int(Status.CONVERGED)
         iterations = sco.iterations.clone()
         iterations[idx[ok]] += res.iterations.to(iterations)[ok]
         qp_solves = sco.qp_solves.clone()
