@@ -198,16 +198,20 @@ def test_unconverged_problem_gets_zero_gradient():
     assert torch.isfinite(start.grad).all() and start.grad.abs().max() > 0
 
 
+@pytest.mark.parametrize("search,stopped", [("converge", Status.ITERATION_LIMIT), ("auto", Status.FEASIBLE)])
 @pytest.mark.parametrize("max_iter", [1, 2])
-def test_polish_finishes_a_feasible_iteration_limited_point(max_iter):
+def test_polish_finishes_a_feasible_iteration_limited_point(max_iter, search, stopped):
     """A feasible point stopped by the iteration limit is Newton-polished; where the polish reaches
     a KKT point (KKT_TOL), that point is returned and differentiated exactly (OK, against finite
-    differences of converged re-solves); PlanResult.status still says ITERATION_LIMIT."""
+    differences of converged re-solves); PlanResult.status still says where the SCO stopped
+    (ITERATION_LIMIT converging; FEASIBLE for the race of a default differentiated call, whose
+    converging continuation the same limit stopped)."""
     pl = make_planner(T, settings=tight_settings(max_iter=max_iter))
+    pl.search = search
     start, goal, world = make_inputs()
     s = start.clone().requires_grad_(True)
     res = pl(s, goal, world)
-    assert int(res.status[0]) == Status.ITERATION_LIMIT and bool(res.polished[0])
+    assert int(res.status[0]) == stopped and bool(res.polished[0])
     assert float(res.kkt_residual[0]) <= 1e-9 and int(res.gradient[0]) == GradientStatus.OK
     (loss_weights(T) * res.traj[0]).sum().backward()
     full = make_planner(T)
