@@ -189,7 +189,9 @@ def test_gradient_status_on_the_bundled_problems():
         if st == GradientStatus.WEAKLY_ACTIVE:
             assert int(res.status[b]) == Status.CONVERGED and weak[b]
         if st == GradientStatus.NOT_CONVERGED:
-            assert int(res.status[b]) in (Status.ITERATION_LIMIT, Status.PENALTY_LIMIT)
+            # the race found no valid point (ABANDONED ...), or its valid point (FEASIBLE) was
+            # not continued to a converged one the exact validator passes
+            assert int(res.status[b]) != Status.CONVERGED
             assert s.grad[b].abs().max() == 0
         if st == GradientStatus.APPROXIMATE:
             # converged by TrajOpt's tolerances at a point the Newton polish could not take to a
@@ -293,3 +295,44 @@ def test_warm_resolve_at_the_defaults_reaches_the_perturbed_optimum():
                 assert abs(moved - predicted) <= 1e-3 * abs(predicted), (k, moved, predicted)
             else:
                 assert abs(moved - predicted) > 1e-3 * abs(predicted), (k, moved, predicted)
+
+
+def _race_then_converge_case():
+    """bookshelf_tall, problem number 5 (index 2): TrajOpt's converging loop from the straight
+    line ends at the penalty limit (the differentiated call before it raced: PlanResult.success
+    False, NOT_CONVERGED, zero gradient); the race finds a valid point."""
+    return mbm_case("bookshelf_tall", 2)
+
+
+def test_differentiated_call_plans_like_a_plain_call():
+    """A differentiated default call races like a plain one (same success), then continues from
+    its valid point to a KKT point (TrajOpt's converging loop, the polish): converged, polished
+    to round-off, still valid, and an exact gradient (OK, or WEAKLY_ACTIVE where a row sits on
+    its boundary with a zero multiplier: measured WEAKLY_ACTIVE alone, OK in the batch of
+    benchmarks/backward.py --status-counts 3; NOT_CONVERGED before, the converging loop from the
+    straight line ending at the penalty limit)."""
+    from torchtraj.planner import KKT_TOL
+
+    start, goal, world = _race_then_converge_case()
+    pl = torchtraj.Planner(default_planner().robot)
+    with torch.no_grad():
+        plain = pl(start, goal, world)
+    res = pl(start.clone().requires_grad_(True), goal, world)
+    assert bool(plain.success[0]) and bool(res.success[0])
+    assert int(res.status[0]) == torchtraj.Status.CONVERGED
+    assert bool(res.polished[0]) and float(res.kkt_residual[0]) <= KKT_TOL
+    assert int(res.gradient[0]) in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE)
+    assert res.validation.valid.all()
+
+
+@pytest.mark.slow
+def test_gradient_after_the_race_matches_finite_differences():
+    """The point a differentiated call reaches after its race is a KKT point whose gradient
+    (start, obstacle position) agrees with central differences of converging re-solves warm-
+    started there (`check_gradients`, steps 1e-4 and 1e-5)."""
+    start, goal, world = _race_then_converge_case()
+    pl = default_planner()
+    rep = check_gradients(pl, start, goal, world, inputs=["start", "world.position"], loss=_loss(pl.n_steps),
+                          eps=1e-4, directions=1, rtol=RTOL)
+    assert int(rep.gradient[0]) == GradientStatus.OK
+    assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()

@@ -173,14 +173,18 @@ def _polished(planner, start: Tensor, goal, world, init, theta_inputs=None):
 
 
 @contextlib.contextmanager
-def _tight(planner, on: bool):
-    """During the check: the FD settings when asked, and always ``search="converge"``, so that the
-    no-grad re-solves run the same search as the differentiated call (one start polished to a KKT
-    point; a racing call would stop at the first valid point of whichever seed wins)."""
+def _tight(planner, on: bool, converge: bool = True):
+    """During the check: the FD settings when asked, and ``search="converge"`` (unless
+    ``converge`` is False: the user's own call, whose search is the planner's), so that the no-grad
+    re-solves, warm-started at the differentiated call's KKT point, converge from there to the
+    perturbed problem's one (a racing call would stop at the first valid point of whichever seed
+    wins). A default differentiated call races and then converges from its valid point
+    (`Planner.search`)."""
     saved, saved_search = planner.settings, planner.search
     if on:
         planner.settings = fd_settings(saved)
-    planner.search = "converge"
+    if converge:
+        planner.search = "converge"
     try:
         yield
     finally:
@@ -270,7 +274,7 @@ def check_gradients(planner, start: Tensor, goal, world=None, init: Tensor | Non
     residual, smooth_all = None, True
     if source == "planner":
         # the user's call: the planner at its own settings (one solve, one backward)
-        with _tight(planner, False):
+        with _tight(planner, False, converge=False):
             res = planner(*build(leaves), init=init)
             grads = torch.autograd.grad(loss(res.traj), wanted, allow_unused=True)
         status = res.backward_status
