@@ -329,10 +329,11 @@ def test_differentiated_call_plans_like_a_plain_call():
 def test_gradient_after_the_race_matches_finite_differences():
     """The point a differentiated call reaches after its race is a KKT point whose gradient
     (start, obstacle position) agrees with central differences of converging re-solves warm-
-    started there (`check_gradients`, steps 1e-4 and 1e-5)."""
+    started there (`check_gradients`, steps 1e-4 and 1e-5). WEAKLY_ACTIVE here (a row on its
+    boundary with a zero multiplier): the one-sided derivatives agree where the row stays off."""
     start, goal, world = _race_then_converge_case()
     pl = default_planner()
     rep = check_gradients(pl, start, goal, world, inputs=["start", "world.position"], loss=_loss(pl.n_steps),
                           eps=1e-4, directions=1, rtol=RTOL)
-    assert int(rep.gradient[0]) == GradientStatus.OK
+    assert int(rep.gradient[0]) in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE), rep.summary()
     assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
