@@ -21,7 +21,9 @@ one random direction per input), the smoothness verdict and the gradient status.
 
 Table 4 (``--status-counts N --half first|second``, alone): gradient statuses of one differentiated
 default call on N problems of every family of that half (problem numbers 1.. / 51..), with
-``newton_polish="refine"`` and True side by side (results in backward_status_<half>.json).
+``newton_polish="refine"`` and True side by side (results in backward_status_<half>.json). A
+default differentiated call races like a plain one, then continues from its valid point to a KKT
+point (`Planner._forward`), so its successes are a plain call's.
 
 Run: ``python -m benchmarks.backward`` (``--quick`` for B = 1, 4 only, ``--repeats``, ``--out``).
 Writes benchmarks/results/backward.json (table 3: backward_accuracy.json) with the machine's

@@ -700,8 +700,9 @@ class Planner(nn.Module):
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
         wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
         # a differentiated call plans like a plain one (the race: same successes) and then goes on
-        # from its kept valid point to a KKT point (`_converge_grad`, in the polish block below),
-        # except for unrolled gradients, which replay one start's own iterations
+        # from its kept valid point to a KKT point (TrajOpt's converging loop, then the polish and
+        # `_refine`: the polish block below), except for unrolled gradients, which replay one
+        # start's own iterations
         racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
         settings = self.settings
         if settings.polish_iters is None and racing:
@@ -1043,8 +1044,11 @@ class Planner(nn.Module):
         box, problem 0: from 0.1 the continued point was one the polish could not finish, from
         1e-3 it polished to 2e-15); the final rows and multipliers of the whole batch at the new
         trajectories. ``accept(idx (k,), traj (k, T, n)) -> (k,) bool`` decides which converged
-        continued points replace the SCO's (default all). Returns (sco, refined (B,) bool: rows
-        whose continued solve converged and was accepted)."""
+        continued points replace the SCO's (default all). ``settings``: the continued solve's
+        SCO settings instead (then with the given terms as they are; a differentiated racing
+        call continues its valid points with TrajOpt's own settings first). A continuation that
+        converged marks its row CONVERGED. Returns (sco, refined (B,) bool: rows whose continued
+        solve converged and was accepted)."""
         dev = sco.traj.device
         idx = torch.nonzero(rows).flatten()
         if settings is None:
