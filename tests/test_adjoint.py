@@ -361,6 +361,11 @@ def test_term_coeff_is_honoured(kind):
         W = loss_weights(T)
         extra = UserTerm(fn, kind=kind, coeff=100.0)
         pl = make_planner(T, user_term=False, extra_terms=[extra])
+        # one converging start: the race's valid point here is a seed that needed no step, and
+        # the optimum TrajOpt's loop converges to from it fails the exact validator, so the
+        # default call keeps the valid point and says NOT_CONVERGED (zero gradient); the coeff's
+        # gradient is checked at the converged point
+        pl.search = "converge"
         rep = check_gradients(pl, start, goal, world, inputs=["start"], loss=lambda traj: (W * traj[0]).sum(),
                               eps=1e-5, directions=1, rtol=RTOL)
         assert rep.ok, rep.summary()
