@@ -128,13 +128,18 @@ def test_defaults_stop_valid_and_polish(kwargs):
     assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
 
 
-def test_a_differentiated_call_converges_one_start():
+def test_a_differentiated_call_ends_converged():
+    """A differentiated default call races like a plain one, then converges from its valid point
+    (status CONVERGED, a graph to differentiate); ``search="converge"`` runs TrajOpt's loop from
+    one start alone."""
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
     start = start.clone().requires_grad_(True)
     res = Planner(robot)(start, goal, world)
-    assert res.traj.grad_fn is not None and res.sco.status[0] == Status.CONVERGED
-    assert res.start_index[0] == 0
+    assert res.traj.grad_fn is not None and res.sco.status[0] == Status.CONVERGED and bool(res.success[0])
+    one = Planner(robot, search="converge")(start, goal, world)
+    assert one.traj.grad_fn is not None and one.sco.status[0] == Status.CONVERGED
+    assert one.start_index[0] == 0
 
 
 def test_user_inequality_term():
