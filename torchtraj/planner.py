@@ -44,10 +44,9 @@ POLISH_ITERS = 10
 # problem 11.9 -> 6.1 (box), 11.3 -> 6.6 (table_under_pick), 10.2 -> 5.5 (cage), median path length
 # 3.98 -> 4.00, 6.14 -> 6.14, 5.65 -> 5.64 rad
 POLISH_TOL = 0.01
-# (n_starts, max_starts) of a call that is not differentiated ("race"). A differentiated call
-# ("converge") defaults to one start (the straight line or the given init) polished to
-# convergence, so that its solution is a continuous function of the inputs, which is what the
-# adjoint differentiates (a race between seeds is not, and a first-feasible stop is no KKT point).
+# (n_starts, max_starts) of a racing call (every call of search="auto" but unrolled gradients; a
+# differentiated one then converges from its valid point, `Planner.search`). search="converge"
+# defaults to one start (the straight line or the given init) polished to convergence.
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
 # which seed of a problem is the roadmap's path (`torchtraj.optim.roadmap`): with the racing
@@ -322,10 +321,16 @@ class Planner(nn.Module):
             ``d_safe``) is checked too, and the winner polishes its smoothness up to `POLISH_ITERS`
             accepted steps, until a step gains less than `POLISH_TOL` (with
             ``SCOSettings.polish_iters=None``): the fastest and most successful way to plan.
-            "converge": one start (by default) polished to a KKT point, which the adjoint needs.
-            "auto": "converge" when the call builds a backward graph (``backward`` is not "none",
-            grad mode is on and an input, world tensor or term parameter requires grad), else
-            "race". `check_gradients` re-solves in "converge" mode.
+            "converge": one start (by default) run by TrajOpt's loop to convergence.
+            "auto": "race"; when the call builds a backward graph (``backward="adjoint"``, grad
+            mode on and an input, world tensor or term parameter requiring grad) the race's valid
+            point is then continued by TrajOpt's loop to convergence, polished to a KKT point and
+            differentiated there (the continued point replaces the race's only where the exact
+            validator passes it; else the race's point is kept with gradient status
+            NOT_CONVERGED), so a differentiated call solves what a plain call solves. Unrolled
+            gradients (``backward="unroll"``) use "converge". `check_gradients` differentiates
+            the user's call at its own search and re-solves the perturbed problems converging,
+            warm-started at that call's point.
         n_starts: initial trajectories per problem solved at once (the straight line, or
             `init`, first; the others are via-point seeds ranked on the problem's own scene,
             `torchtraj.optim.seeds`). Default (None): 2 when racing, 1 when converging
@@ -349,8 +354,8 @@ class Planner(nn.Module):
             "unroll" (autograd through the accepted iterations), or "none" (detached output).
         adjoint: `AdjointSettings` of the backward pass (active-set tolerances, solver choice,
             the policy for unconverged problems); default `AdjointSettings()`.
-        newton_polish: a converging call (``search="converge"``, or "auto" with a backward graph)
-            finishes each converged kept solution with Newton steps on the KKT conditions of its
+        newton_polish: a differentiated call (``search="auto"`` with a backward graph, after its
+            continuation) or a converging one (``search="converge"``) finishes each converged kept solution with Newton steps on the KKT conditions of its
             active set (`torchtraj._backward.polish`), so that the returned point is a KKT point
             to round-off and the adjoint's gradient is the exact derivative there, rather than at
             the SCO's stopping point (TrajOpt's loop stops where its model stops improving: at
@@ -376,7 +381,8 @@ class Planner(nn.Module):
             520-580 s against 250-260 s, OK 14 of 42 against 7, APPROXIMATE 10 against 18,
             `benchmarks/backward.py --status-counts 3`). Chosen as the default: a differentiated
             call is for its gradient, which is exact only at a KKT point.
-            Racing calls and ``backward="unroll"`` gradients are never polished.
+            Racing calls without a backward graph and ``backward="unroll"`` gradients are never
+            polished.
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
