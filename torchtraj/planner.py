@@ -726,7 +726,7 @@ class Planner(nn.Module):
         racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
         settings = self.settings
         if settings.polish_iters is None and racing:
-            # a call that is not differentiated: a valid start polishes a bounded number of steps
+            # a racing call: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS,
                                            polish_tol=max(settings.polish_tol, POLISH_TOL))
         if settings.check_violation is None and racing and coll is not None:
@@ -739,6 +739,9 @@ class Planner(nn.Module):
             # QPs per problem (the model's violation stalls at 1e-3 to 1e-2 on exactly valid
             # points, where the starts used to run on until abandoned), with the same successes
             settings = dataclasses.replace(settings, check_violation=coll.d_safe)
+        if settings.refill_stall_after is None and racing and REFILL_STALL_AFTER:
+            # a problem's later seeds (its refills) stop at a stall of their violation
+            settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the
@@ -749,9 +752,6 @@ class Planner(nn.Module):
             # call and its backward (read again by loss.backward()), the bisection when racing
             coll.model.exact_sweep = not racing
         solver = SCOSolver(settings)
-        if racing and settings.refill_stall_after is None and REFILL_STALL_AFTER:
-            # a problem's later seeds (its refills) stop at a stall of their violation (REFILL_STALL_AFTER)
-            solver.settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
         K, max_starts = self.starts(racing)
         # R rows per problem: its K first starts, then R - K spare rows (Status.WAITING) that its
@@ -861,8 +861,9 @@ class Planner(nn.Module):
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
             work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
         gradient, report, polished, kkt_res = None, None, None, None
-        if (not racing or wants_grad) and (wants_grad and self.backward == "adjoint" or self.newton_polish) \
-                and not (wants_grad and self.backward == "unroll"):
+        # ends at a KKT point: every adjoint-differentiated call, and a converging one without a
+        # graph when newton_polish asks (racing calls without a graph and unrolled ones: never)
+        if (wants_grad and self.backward == "adjoint") or (not racing and not wants_grad and self.newton_polish):
             # a converging call ends at a KKT point: the kept solutions Newton-polished on their
             # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
             # perturbed problem must reach); unrolled gradients replay the SCO's own iterates

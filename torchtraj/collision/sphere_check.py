@@ -5,8 +5,8 @@ sd, normal, witness points and Jacobian row); a sampling planner asks only wheth
 configuration collides. `StateCheck` computes that verdict from the model's own tensors, with
 the same broad phase one level at a time and no Jacobians, normals, rows or argmins:
 
-1. sphere centres, group and link balls from forward kinematics (`sphere_kinematics` without
-   the joint axes);
+1. group and link balls from forward kinematics (`Robot.link_poses`; no joint axes), the sphere
+   centres later and only for the groups a level keeps;
 2. obstacles: link ball against each slot's enclosing ball (centre distances), then the exact sd
    of the link ball, then of its group balls, then of the spheres of the groups still within
    the margin; a configuration collides when a sphere's ``sd(c_i) - r_i < d_obs``;
@@ -26,6 +26,8 @@ Everything is batched torch on the model's device; the only host syncs are the s
 candidate sets (``nonzero``).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -53,7 +55,7 @@ class StateCheck:
             raise TypeError(f"world: expected a World, got {type(world).__name__}")
         d_obs, d_self = float(d_obs), float(d_self)
         for name, v in (("d_obs", d_obs), ("d_self", d_self)):
-            if v != v or abs(v) == float("inf"):
+            if not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         self.model, self.world, self.d_obs, self.d_self = model, world, d_obs, d_self
         self.K = world.num_slots
