@@ -150,6 +150,10 @@ class Collision(Term):
         keep = torch.nonzero(keep).flatten()
         return part.select(keep), t[keep], jac[keep]
 
+    # how much closer than its fixed end pose a relaxed end-segment row lets the segment come (m):
+    # see `_endpoint_caps`
+    end_slack: float = 1e-5
+
     def _endpoint_caps(self, traj: Tensor, problem: Problem, part, t: Tensor, margin: Tensor):
         """Rows of the first and last segment whose margin is relaxed to the clearance that the
         same pair has at an end pose the problem itself fixes.
@@ -175,6 +179,21 @@ class Collision(Term):
           success (at distance 0), d_safe is a margin. The arm's other links, the self pairs and
           a position-only target (the hand may still turn away from an obstacle) keep d_safe.
 
+        The relaxed margin is the end pose's clearance less ``end_slack`` (1e-5 m). Without it the
+        row of the sub-segment that ends at the fixed pose is degenerate: the swept minimum over
+        that sub-segment is at most the end pose's own distance, so ``cap - sd_swept >= 0``
+        everywhere, 0 exactly where the sweep's closest point is the end pose (there its
+        Jacobian on the free waypoints is 0: a zero row of the KKT system) and, where the sweep
+        dips before the end, a value quadratic in the approach slope with a gradient that
+        vanishes at the boundary (no constraint qualification). TrajOpt's loop then halves the
+        dip per step and stops on its tolerances with the row violated (measured on cage 3: a
+        dip of 4.4e-6 at the tight continuation, the polish could not reach a KKT point, the
+        gradient APPROXIMATE). With the slack such a row is inactive (value ``-end_slack``) or,
+        where the optimum dips ``end_slack`` below the end pose, active with a regular
+        Jacobian. The slack is above the backward's activity tolerance at a KKT point (1e-6)
+        and far below anything the exact validator could see (it checks distance 0 on the
+        meshes; the sphere cover is conservative).
+
         Returns:
             end_rows (discrete `CollisionRows` of the end poses, time 0 = start, 1 = the last
             waypoint, or None), end_index (R,) long (the end pair of each relaxed row, -1
@@ -197,8 +216,10 @@ class Collision(Term):
             return None, end_index, end_times
         # one query for both end poses: waypoint index 0 = start, 1 = the last waypoint
         # (a self pair's end row relaxes only below its own margin d_self: none beyond it is asked for)
-        own = {"d_self_max": self.d_self + 1e-9} if self._own_self_cutoff and self.self_collision else {}
-        ends = self.model.rows(traj[:, list(end_times)], problem.world, float(margin.max()) + 1e-9,
+        # (and a pair relaxes where its cap less end_slack is below its margin: the relaxed margin
+        # min(margin, cap - end_slack) is continuous in the cap)
+        own = {"d_self_max": self.d_self + self.end_slack + 1e-9} if self._own_self_cutoff and self.self_collision else {}
+        ends = self.model.rows(traj[:, list(end_times)], problem.world, float(margin.max()) + self.end_slack + 1e-9,
                                continuous=False, self_collision=self.self_collision, **own)
         if len(ends) == 0:
             return None, end_index, end_times
@@ -208,7 +229,7 @@ class Collision(Term):
         for i, (_, seg, rows) in enumerate(fixed):
             j = table[i, part.batch, part.link, part.other + L]  # (R,)
             cap = ends.sd.to(margin)[j.clamp_min(0)]
-            end_index = torch.where((t == seg) & rows & (j >= 0) & (cap < margin), j, end_index)
+            end_index = torch.where((t == seg) & rows & (j >= 0) & (cap - self.end_slack < margin), j, end_index)
         return ends, end_index, end_times
 
     def linearize(self, traj: Tensor, problem: Problem) -> "CollisionTermRows":
@@ -243,7 +264,7 @@ class Collision(Term):
                 r = (e >= 0) & (end_rows.time[e.clamp_min(0)] == 1)
                 jac = jac.clone()
                 jac[r, 1] -= end_rows.jac[e[r], 0]
-            eff = m if end_rows is None else torch.where(e >= 0, end_rows.sd.to(m)[e.clamp_min(0)], m)
+            eff = m if end_rows is None else torch.where(e >= 0, end_rows.sd.to(m)[e.clamp_min(0)] - self.end_slack, m)
             batches.append(cont.batch)
             times.append(torch.stack([t, t + 1], -1))
             jacs.append(jac)
@@ -271,7 +292,7 @@ class Collision(Term):
         relaxed = torch.nonzero(e >= 0).flatten()
         if relaxed.numel():
             cap = self.model.distance(traj[:, list(rows.end_times)], world, rows.end_rows.select(e[relaxed]))
-            margin = margin.index_put((relaxed,), cap)
+            margin = margin.index_put((relaxed,), cap - self.end_slack)
         sd = traj.new_zeros(R)
         i = torch.nonzero(key < Rd).flatten()
         if i.numel():
