@@ -337,3 +337,92 @@ def test_gradient_after_the_race_matches_finite_differences():
                           eps=1e-4, directions=1, rtol=RTOL)
     assert int(rep.gradient[0]) in (GradientStatus.OK, GradientStatus.WEAKLY_ACTIVE), rep.summary()
     assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
+
+
+# ---------------------------------------------------------------- relaxed end-segment rows
+def _goal_beside_a_ball(clearance: float, behind: float | None = None):
+    """The Panda's straight line from READY swinging its base joint, ending with the hand
+    ``clearance`` (m, sphere model) from a ball: ahead of the hand along its motion (the sweep
+    approaches the ball up to the goal), or, with ``behind``, beside the path ``behind`` m before
+    the goal (the sweep passes closest there, closer than at the goal)."""
+    from tests.helpers.problems import READY, panda64
+
+    from torchtraj import World
+    from torchtraj.optim.problem import Problem
+
+    robot = panda64()
+    start = torch.tensor([READY], dtype=torch.float64)
+    goal = start.clone()
+    goal[0, 0] += 0.6
+    hand = robot.link_index("panda_hand")
+    p_goal = robot.link_poses(goal)[0, hand, :3, 3]
+    before = goal.clone()
+    before[0, 0] -= 0.02
+    ahead = p_goal - robot.link_poses(before)[0, hand, :3, 3]
+    ahead = ahead / ahead.norm()
+    side = torch.linalg.cross(ahead, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    pl = torchtraj.Planner(robot)
+    coll = pl.collision
+    radius = 0.05
+
+    base, move = (0.0 * ahead, ahead) if behind is None else (-behind * ahead, side)
+
+    def world_at(d):
+        centre = p_goal + base + d * move
+        return World.from_obstacles([{"kind": "sphere", "size": [radius], "position": centre.tolist()}],
+                                    dtype=torch.float64)
+
+    def end_clearance(d):
+        rows = coll.model.rows(goal[:, None], world_at(d), 1.0, continuous=False, self_collision=False)
+        return float(rows.sd[rows.link == hand].min()) if bool((rows.link == hand).any()) else float(rows.sd.min())
+
+    lo, hi = 0.0, 0.5  # the offset giving that clearance (bisection: monotone in d)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if end_clearance(mid) < clearance else (lo, mid)
+    world = world_at(hi)
+    problem = Problem(robot, start, goal, None, world, pl.n_steps)
+    return coll, problem, problem.straight_line()
+
+
+def test_relaxed_end_row_is_inactive_where_the_sweep_is_closest_at_the_goal():
+    """A last-segment row relaxed to the goal pose's clearance asks ``cap - sd_swept <= 0``; on the
+    sub-segment that ends at the goal the swept minimum is at most the goal's own distance, so
+    without a slack the row is 0 exactly where the sweep's closest point is the goal (a row with a
+    zero Jacobian on the free waypoints: a zero row of the KKT system, no KKT point to polish to;
+    measured on MBM cage 3: APPROXIMATE). With `Collision.end_slack` it is inactive there: its
+    value is ``-end_slack``, outside the backward's activity tolerance (1e-6) at a KKT point."""
+    coll, problem, traj = _goal_beside_a_ball(0.004)
+    rows = coll.linearize(traj, problem)
+    Rd = 0 if rows.discrete is None else len(rows.discrete)
+    cont = rows.continuous
+    k = rows.key[Rd:] - Rd
+    T = traj.shape[1]
+    at_goal = (rows.end_index[Rd:] >= 0) & (cont.time[k] == (T - 1) * coll.substeps - 1) & (cont.alpha[k] <= 0)
+    assert bool(at_goal.any())
+    v = rows.value[Rd:][at_goal]
+    torch.testing.assert_close(v, torch.full_like(v, -coll.end_slack), rtol=0, atol=1e-12)
+    assert float(v.max()) < -1e-6  # inactive at the activity tolerance of a KKT point
+    # its Jacobian on the free waypoint q_{T-2} is 0: the row could only be a degenerate active one
+    assert float(rows.jac[Rd:][at_goal][:, 0].abs().max()) < 1e-12
+    torch.testing.assert_close(coll.row_values(traj, problem, rows), rows.value, rtol=0, atol=1e-12)
+
+
+def test_relaxed_end_row_is_regular_where_the_sweep_dips_before_the_goal():
+    """Where the sweep passes closer than the goal pose just before it, the relaxed row's value
+    is the dip less `end_slack` and its Jacobian on q_{T-2} is not 0 (a regular row), and
+    `row_values` recomputes it (the margin at the moved goal: the cap moves with it)."""
+    coll, problem, traj = _goal_beside_a_ball(0.004, behind=0.005)
+    rows = coll.linearize(traj, problem)
+    Rd = 0 if rows.discrete is None else len(rows.discrete)
+    cont = rows.continuous
+    k = rows.key[Rd:] - Rd
+    relaxed = rows.end_index[Rd:] >= 0
+    dip = relaxed & (cont.alpha[k] > 0) & (rows.time[Rd:, 0] == traj.shape[1] - 2)
+    assert bool(dip.any())
+    cap = rows.end_rows.sd[rows.end_index[Rd:][dip]]
+    torch.testing.assert_close(rows.value[Rd:][dip], cap - coll.end_slack - cont.sd[k[dip]], rtol=0, atol=1e-12)
+    assert float(rows.jac[Rd:][dip][:, 0].norm(dim=-1).min()) > 0
+    torch.testing.assert_close(coll.row_values(traj, problem, rows), rows.value, rtol=0, atol=1e-12)
+    # the dip is deeper than the slack here: a violated row the SCO can act on
+    assert bool((rows.value[Rd:][dip] > 0).any())
