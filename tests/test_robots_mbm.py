@@ -113,6 +113,27 @@ def test_validate_states_accepts_limit_goals(fetch, mbm64):
     assert validate(fetch, w, traj, self_collision=False).in_limits.all()
 
 
+@pytest.mark.parametrize("name", ["ur5", "fetch"])
+def test_srdf_disabled_pairs_are_never_checked(name, ur5, fetch):
+    """Every SRDF disable_collisions pair between links the URDF has is absent from the robot's
+    self pairs and from the sphere model's (read from the SRDF here, apart from the loader)."""
+    import xml.etree.ElementTree as ET
+
+    from torchtraj.collision.spheres import SphereCollisionModel
+
+    robot, srdf = (ur5, UR5_SRDF) if name == "ur5" else (fetch, FETCH_SRDF)
+    have = set(robot.link_names)
+    disabled = {frozenset((e.get("link1"), e.get("link2"))) for e in ET.parse(srdf).getroot().iter("disable_collisions")}
+    known = {p for p in disabled if p <= have}
+    assert len(known) > 20 and known < disabled if name == "fetch" else len(known) > 10
+    checked = {frozenset((robot.link_names[a], robot.link_names[b])) for a, b in robot.self_collision_pairs.tolist()}
+    assert checked and not checked & known
+    model = SphereCollisionModel(robot)
+    links = model.link_ids.tolist()
+    sphere_pairs = {frozenset((robot.link_names[links[a]], robot.link_names[links[b]])) for a, b in model.self_pairs.tolist()}
+    assert sphere_pairs and not sphere_pairs & known and sphere_pairs <= checked
+
+
 def _mesh_distance(robot_plain, q, la, lb, urdf_dir):
     """Distance of the real (non-convex) collision meshes of links la, lb at q, with fcl BVH models."""
     poses = robot_plain.link_poses(q[None])[0].numpy()
