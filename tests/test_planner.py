@@ -126,6 +126,10 @@ def test_defaults_stop_valid_and_polish(kwargs):
     assert res.success[0] and res.status[0] in (Status.CONVERGED, Status.FEASIBLE)
     assert res.validation.valid[0] and res.iterations[0] == len(res.sco.steps[0])
     assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
+    # no graph: no final convexification and QP at the kept point (nothing reads its rows); its
+    # merit and violation are the SCO's own there
+    assert res.sco.rows == [] and res.sco.multipliers == []
+    assert torch.isfinite(res.merit).all() and float(res.violation[0]) <= planner.collision.d_safe
 
 
 def test_a_differentiated_call_ends_converged():
@@ -137,6 +141,8 @@ def test_a_differentiated_call_ends_converged():
     start = start.clone().requires_grad_(True)
     res = Planner(robot)(start, goal, world)
     assert res.traj.grad_fn is not None and res.sco.status[0] == Status.CONVERGED and bool(res.success[0])
+    # the backward's rows and multipliers at the solution, one list entry per term
+    assert len(res.sco.rows) == len(res.sco.multipliers) > 0
     one = Planner(robot, search="converge")(start, goal, world)
     assert one.traj.grad_fn is not None and one.sco.status[0] == Status.CONVERGED
     assert one.start_index[0] == 0

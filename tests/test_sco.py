@@ -385,3 +385,20 @@ def test_work_counts_add_up():
                                                       check=_Recorder(lambda c, i: True))
     assert (ok.work["qps_search"] + ok.work["qps_polish"]).equal(ok.qp_solves_all)
     assert ok.work["steps_polish"].equal(ok.iterations) and (ok.work["checks_search"] == 1).all()
+
+
+@pytest.mark.parametrize("ratio", [None, 0.5])
+def test_polish_shrink_ratio_applies_to_polishing_starts_only(ratio):
+    """A rejected step shrinks the trust box by trust_shrink_ratio while searching and by
+    polish_shrink_ratio (None: the same) once the start has a point that passed `check`."""
+    from torchtraj.optim.sco import _Start
+
+    solver = SCOSolver(SCOSettings(polish_shrink_ratio=ratio))
+    searching = _Start(status=Status.RUNNING, s=0.1, mu=10.0)
+    polishing = _Start(status=Status.RUNNING, s=0.1, mu=10.0, kept=(None, 0.0, 0, None))
+    solver._shrink(searching)
+    solver._shrink(polishing)
+    assert searching.s == pytest.approx(0.1 * 0.1) and searching.running
+    assert polishing.s == pytest.approx(0.1 * (0.1 if ratio is None else ratio)) and polishing.running
+    with pytest.raises(ValueError, match="polish_shrink_ratio"):
+        SCOSettings(polish_shrink_ratio=1.0)

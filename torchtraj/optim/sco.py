@@ -129,6 +129,8 @@ class SCOSettings:
             `torchtraj.planner.REFILL_STALL_AFTER` for None in its racing calls).
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
+        polish_shrink_ratio: the trust box factor of a rejected step while polishing (after the
+            first point that passed `check`); None: trust_shrink_ratio, as in the search.
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -164,6 +166,14 @@ class SCOSettings:
     refill_stall_after: Optional[int] = None
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
+    # None (trust_shrink_ratio, TrajOpt's 0.1) by default. Measured with the planner's defaults on
+    # MBM box, cage, bookshelf_small (10 problems each, numbers 1..49; QPs per problem and median /
+    # mean path of the successes, the same 28 of 30 valid): None 22.5 QPs, 4.97 / 5.17 rad; 0.3:
+    # 24.2, 4.98 / 5.04; 0.5: 27.7, 4.79 / 4.94 (polish QPs box 6.4 -> 14.5, SCO steps per call box
+    # 15 -> 22, bookshelf_small 31 -> 40). With 0.1 about 40% of the polish QPs are rejected steps
+    # and the step after one is 10x smaller, so polish_tol mostly ends the polish there; ending the
+    # polish at its first rejected step instead gave 18.5 QPs, 4.99 / 5.35 rad.
+    polish_shrink_ratio: Optional[float] = None
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -192,6 +202,8 @@ class SCOSettings:
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SCOSettings.{name}: expected > 0, got {getattr(self, name)}")
+        if self.polish_shrink_ratio is not None and not 0 < self.polish_shrink_ratio < 1:
+            raise ValueError(f"SCOSettings.polish_shrink_ratio: expected None or in (0, 1), got {self.polish_shrink_ratio}")
         if not 0 < self.trust_shrink_ratio < 1 or not self.trust_expand_ratio >= 1:
             raise ValueError("SCOSettings: expected 0 < trust_shrink_ratio < 1 <= trust_expand_ratio")
 
@@ -431,7 +443,8 @@ class SCOSolver:
     def _shrink(self, p: _Start) -> None:
         """Reject the step: a smaller trust box (the inner loop ends below its minimum)."""
         st = self.settings
-        p.s *= st.trust_shrink_ratio
+        polishing = p.kept is not None and st.polish_shrink_ratio is not None
+        p.s *= st.polish_shrink_ratio if polishing else st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
             self._inner_converged(p)
 
