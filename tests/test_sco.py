@@ -402,3 +402,46 @@ def test_polish_shrink_ratio_applies_to_polishing_starts_only(ratio):
     assert polishing.s == pytest.approx(0.1 * (0.1 if ratio is None else ratio)) and polishing.running
     with pytest.raises(ValueError, match="polish_shrink_ratio"):
         SCOSettings(polish_shrink_ratio=1.0)
+
+
+@pytest.mark.parametrize("limit", [None, 1, 2])
+def test_polish_rejects_ends_the_polish_at_a_rejected_step(limit):
+    """With polish_rejects = k a polishing start stops (FEASIBLE) at its k-th rejected step, at its
+    last accepted point; a searching start's rejections never count."""
+    from torchtraj.optim.sco import _Start
+
+    solver = SCOSolver(SCOSettings(polish_rejects=limit))
+    searching = _Start(status=Status.RUNNING, s=0.1, mu=10.0)
+    polishing = _Start(status=Status.RUNNING, s=0.1, mu=10.0, kept=(None, 0.0, 0, None))
+    for k in range(1, 4):
+        solver._shrink(searching)
+        solver._shrink(polishing)
+        assert searching.running and searching.rejects == 0
+        assert polishing.running == (limit is None or k < limit)
+        if not polishing.running:
+            assert polishing.status == Status.FEASIBLE and polishing.s == pytest.approx(0.1 * 0.1 ** (k - 1))
+            break
+    with pytest.raises(ValueError, match="polish_rejects"):
+        SCOSettings(polish_rejects=0)
+
+
+def test_polish_rejects_on_an_obstacle_problem():
+    """On a problem whose polish has rejected steps: with polish_rejects=1 the polish runs no more
+    QPs, each start keeps a valid point (the stopped polish is checked) and takes at most one
+    rejected step after it passed."""
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    problem = Problem(robot, start, goal, None, world, 10)
+    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
+    terms = [JointVelocity(1.0, n=robot.n), coll]
+    init = problem.straight_line()
+    full = SCOSolver(SCOSettings(polish_iters=30)).solve(problem, terms, init, check=_Recorder(lambda c, i: True))
+    assert full.valid.all()
+    rejected = int(full.work["qps_polish"][0] - full.work["steps_polish"][0])
+    cut = SCOSolver(SCOSettings(polish_iters=30, polish_rejects=1)).solve(problem, terms, init,
+                                                                         check=_Recorder(lambda c, i: True))
+    assert rejected >= 2  # the polish has rejected steps (and the QP that found it converged)
+    assert cut.valid.all() and int(cut.work["qps_polish"][0]) < int(full.work["qps_polish"][0])
+    # a rejected step ends it: its QPs are its accepted steps and that one
+    assert int(cut.work["qps_polish"][0] - cut.work["steps_polish"][0]) == 1 and cut.status[0] == Status.FEASIBLE
+    assert cut.work["qps_search"].equal(full.work["qps_search"])

@@ -131,6 +131,9 @@ class SCOSettings:
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         polish_shrink_ratio: the trust box factor of a rejected step while polishing (after the
             first point that passed `check`); None: trust_shrink_ratio, as in the search.
+        polish_rejects: a polishing start also stops (`Status.FEASIBLE`, at its last accepted
+            point) at its this-many-th rejected step (a QP and a convexification that gained
+            nothing); None: no such limit.
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -174,6 +177,8 @@ class SCOSettings:
     # and the step after one is 10x smaller, so polish_tol mostly ends the polish there; ending the
     # polish at its first rejected step instead gave 18.5 QPs, 4.99 / 5.35 rad.
     polish_shrink_ratio: Optional[float] = None
+    # None (no limit) by default; measured with polish_shrink_ratio above
+    polish_rejects: Optional[int] = None
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -192,7 +197,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                     "refill_stall_after"):
+                     "refill_stall_after", "polish_rejects"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -202,6 +207,8 @@ class SCOSettings:
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SCOSettings.{name}: expected > 0, got {getattr(self, name)}")
+        if self.polish_rejects is not None and int(self.polish_rejects) < 1:
+            raise ValueError(f"SCOSettings.polish_rejects: expected None or >= 1, got {self.polish_rejects}")
         if self.polish_shrink_ratio is not None and not 0 < self.polish_shrink_ratio < 1:
             raise ValueError(f"SCOSettings.polish_shrink_ratio: expected None or in (0, 1), got {self.polish_shrink_ratio}")
         if not 0 < self.trust_shrink_ratio < 1 or not self.trust_expand_ratio >= 1:
@@ -304,6 +311,7 @@ class _Start:
     refused: float = float("inf")  # model violation at its last point that failed `check`
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
     refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
+    rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
 
     @property
     def running(self) -> bool:
@@ -443,6 +451,11 @@ class SCOSolver:
     def _shrink(self, p: _Start) -> None:
         """Reject the step: a smaller trust box (the inner loop ends below its minimum)."""
         st = self.settings
+        if p.kept is not None:
+            p.rejects += 1
+            if st.polish_rejects is not None and p.rejects >= st.polish_rejects:
+                self._finish(p, Status.FEASIBLE)  # at its last accepted point, checked next
+                return
         polishing = p.kept is not None and st.polish_shrink_ratio is not None
         p.s *= st.polish_shrink_ratio if polishing else st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
