@@ -244,7 +244,7 @@ def test_state_dict_holds_the_robot_once_and_loads_into_both_references():
 
 def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminishing_returns(monkeypatch):
     """Planner(robot) racing defaults: check_violation = d_safe (the sphere cover is conservative,
-    the exact validator decides) and polish_tol = POLISH_TOL; settings the user gives are kept, and
+    the exact validator decides), polish_tol = POLISH_TOL and abandon_raises = ABANDON_RAISES; settings the user gives are kept, and
     a converging call gets neither."""
     import torchtraj.planner as plan_mod
 
@@ -260,11 +260,15 @@ def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminis
     start, goal, world = sphere_obstacle_problem(robot)
     res = Planner(robot, d_safe=0.015)(start, goal, world)
     assert res.success[0] and seen[-1].check_violation == 0.015 and seen[-1].polish_tol == plan_mod.POLISH_TOL
-    assert seen[-1].polish_iters == plan_mod.POLISH_ITERS
-    Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3))(start, goal, world)
+    assert seen[-1].polish_iters == plan_mod.POLISH_ITERS and seen[-1].abandon_raises == plan_mod.ABANDON_RAISES
+    assert (seen[-1].polish_shrink_ratio, seen[-1].polish_rejects) == (plan_mod.POLISH_SHRINK, plan_mod.POLISH_REJECTS)
+    Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3, abandon_raises=0))(start, goal, world)
     assert seen[-1].check_violation == 0.0 and seen[-1].polish_iters == 3 and seen[-1].polish_tol == 0.0
+    assert seen[-1].abandon_raises == 0
     Planner(robot, search="converge", backward="none")(start, goal, world)
     assert seen[-1].check_violation is None and seen[-1].polish_tol == 0.0
+    assert seen[-1].polish_shrink_ratio is None and seen[-1].polish_rejects is None
+    assert seen[-1].abandon_after == 0  # a converging call abandons nothing (abandon_raises included)
 
 
 def test_a_problem_that_needs_refills_runs_its_spare_rows_at_once(monkeypatch):

@@ -445,3 +445,26 @@ def test_polish_rejects_on_an_obstacle_problem():
     # a rejected step ends it: its QPs are its accepted steps and that one
     assert int(cut.work["qps_polish"][0] - cut.work["steps_polish"][0]) == 1 and cut.status[0] == Status.FEASIBLE
     assert cut.work["qps_search"].equal(full.work["qps_search"])
+
+
+@pytest.mark.parametrize("limit, patient, abandon_after, stops", [
+    (2, False, 10, True), (3, False, 10, False), (None, False, 10, False), (0, False, 10, False),
+    (2, True, 10, False), (2, False, 0, False)])
+def test_abandon_raises_stops_a_start_whose_trust_box_keeps_collapsing(limit, patient, abandon_after, stops):
+    """A searching start whose trust box collapses at an infeasible point raises its penalty; with
+    abandon_raises = k it is ABANDONED where it would raise it for the k-th time. Exempt: patient
+    starts (refills given with stall False), starts that passed `check`, abandonment off."""
+    from torchtraj.optim.sco import _Start
+
+    solver = SCOSolver(SCOSettings(abandon_raises=limit, abandon_after=abandon_after))
+    lin = type("Lin", (), {"violation": lambda self: 1.0, "merit": lambda self, mu: mu})()
+    p = _Start(status=Status.RUNNING, s=1e-5, mu=10.0, lin=lin, patient=patient)
+    solver._inner_converged(p)  # the first collapse: a penalty increase, whatever the limit
+    assert p.running and p.increases == 1
+    solver._inner_converged(p)  # the second
+    assert (p.status == Status.ABANDONED) == stops and p.increases == (1 if stops else 2)
+    kept = _Start(status=Status.RUNNING, s=1e-5, mu=10.0, lin=lin, kept=(None, 0.0, 0, None), increases=1)
+    solver._inner_converged(kept)
+    assert kept.running and kept.increases == 2  # a polishing start is never abandoned
+    with pytest.raises(ValueError, match="abandon_raises"):
+        SCOSettings(abandon_raises=-1)

@@ -44,6 +44,19 @@ POLISH_ITERS = 10
 # problem 11.9 -> 6.1 (box), 11.3 -> 6.6 (table_under_pick), 10.2 -> 5.5 (cage), median path length
 # 3.98 -> 4.00, 6.14 -> 6.14, 5.65 -> 5.64 rad
 POLISH_TOL = 0.01
+# ... and its rejected steps shrink the trust box by POLISH_SHRINK (SCOSettings.polish_shrink_ratio;
+# the search keeps TrajOpt's 0.1), and its POLISH_REJECTS-th rejected step ends it
+# (SCOSettings.polish_rejects). With TrajOpt's 0.1 about 40% of the polish QPs were rejected steps,
+# and the 10x smaller step after one mostly ended the polish through POLISH_TOL. Measured with the
+# planner's defaults (benchmarks.mbm's counts, box + cage + bookshelf_small, 10 problems each, the
+# same successes: 28/30 on numbers 1..49, 29/30 on 51..99), QPs per problem / median / mean path
+# of the successes (rad), 1..49 then 51..99: before 22.5 / 4.97 / 5.17 and 26.1 / 4.59 / 4.82;
+# with 0.5 and 3: 20.8 / 4.85 / 5.18 and 22.7 / 4.59 / 4.84. Other pairs (1..49): 0.5 and no
+# limit 27.7 / 4.79 / 4.94 (51..99: 30.7 / 4.59 / 4.71, SCO steps per call box 20 -> 32); 0.1 and
+# 1 18.5 / 4.99 / 5.35 (51..99: 19.9 / 4.59 / 4.97); 0.1 and 2 20.5 / 4.98 / 5.20; 0.3, no limit
+# 24.2 / 4.98 / 5.04; 0.5 and 2 19.6 / 4.99 / 5.30 (51..99: 21.3 / 4.59 / 4.90).
+POLISH_SHRINK = 0.5
+POLISH_REJECTS = 3
 # (n_starts, max_starts) of a racing call (every call of search="auto" but unrolled gradients; a
 # differentiated one then converges from its valid point, `Planner.search`). search="converge"
 # defaults to one start (the straight line or the given init) polished to convergence.
@@ -98,6 +111,11 @@ REFILL_WIDTH = 2
 # 74.5 and 89 -> 73. With REFILL_WIDTH 4 and the retry at seed 6 as well (no exemption): 69/70 on
 # 1..49 but 67/70 on 51..99.
 REFILL_STALL_AFTER = 5
+# SCOSettings.abandon_raises of a racing call (for None; 0: off): a start that has not passed the
+# exact check stops as ABANDONED where it would raise its penalty for the second time (its trust
+# box collapsed twice at a point the sphere model calls infeasible); the roadmap's seeds are exempt
+# (as from REFILL_STALL_AFTER). See `SCOSolver._collapsed` and the measurements in the report.
+ABANDON_RAISES = 2
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -730,6 +748,9 @@ class Planner(nn.Module):
             # a racing call: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS,
                                            polish_tol=max(settings.polish_tol, POLISH_TOL))
+        if racing and settings.polish_shrink_ratio is None and settings.polish_rejects is None:
+            # ... shrinking its trust box less on a rejected step, and stopping at its third one
+            settings = dataclasses.replace(settings, polish_shrink_ratio=POLISH_SHRINK, polish_rejects=POLISH_REJECTS)
         if settings.check_violation is None and racing and coll is not None:
             # the exact validator is the whole acceptance test of a racing call, and the sphere
             # cover is conservative (its distances are at most the meshes'): a point whose model
@@ -743,6 +764,9 @@ class Planner(nn.Module):
         if settings.refill_stall_after is None and racing and REFILL_STALL_AFTER:
             # a problem's later seeds (its refills) stop at a stall of their violation
             settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
+        if settings.abandon_raises is None and racing and ABANDON_RAISES:
+            # a start whose trust box keeps collapsing at infeasible points stops
+            settings = dataclasses.replace(settings, abandon_raises=ABANDON_RAISES)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the

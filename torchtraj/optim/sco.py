@@ -127,6 +127,11 @@ class SCOSettings:
             initial trajectories of a problem whose first ones stopped without a valid point);
             where both apply, the smaller positive one counts; 0 or None: off (`Planner` uses
             `torchtraj.planner.REFILL_STALL_AFTER` for None in its racing calls).
+        abandon_raises: a start that has not passed `check` also stops (`Status.ABANDONED`) where
+            it would raise its penalty for the abandon_raises-th time (its trust box collapsed that
+            often at a point the model calls infeasible); 0 or None: off (and with abandon_after=0).
+            Exempt: the starts a `solve` refill gives with stall False (`Planner`: the roadmap's
+            paths). `Planner` uses `torchtraj.planner.ABANDON_RAISES` for None in its racing calls.
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         polish_shrink_ratio: the trust box factor of a rejected step while polishing (after the
@@ -167,6 +172,8 @@ class SCOSettings:
     # the stall rule (as stall_after) for the starts a refill gave (a problem's later seeds); None:
     # off here, the planner's racing calls use planner.REFILL_STALL_AFTER for None
     refill_stall_after: Optional[int] = None
+    # None: off here; the planner's racing calls use planner.ABANDON_RAISES for None
+    abandon_raises: Optional[int] = None
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
     # None (trust_shrink_ratio, TrajOpt's 0.1) by default. Measured with the planner's defaults on
@@ -197,7 +204,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                     "refill_stall_after", "polish_rejects"):
+                     "refill_stall_after", "polish_rejects", "abandon_raises"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -311,6 +318,7 @@ class _Start:
     refused: float = float("inf")  # model violation at its last point that failed `check`
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
     refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
+    patient: bool = False  # given by a refill with stall False: exempt from `SCOSettings.abandon_raises`
     rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
 
     @property
@@ -428,6 +436,8 @@ class SCOSolver:
             self._finish(p, Status.CONVERGED)
         elif p.increases >= st.max_merit_increases:
             self._finish(p, Status.PENALTY_LIMIT)
+        elif self._collapsed(p):
+            self._finish(p, Status.ABANDONED)
         else:
             self._raise_penalty(p)
 
@@ -475,6 +485,17 @@ class SCOSolver:
             return True
         limit = st.cnt_tolerance if st.check_violation is None else st.check_violation
         return v <= limit and v <= 0.5 * p.refused
+
+    def _collapsed(self, p: _Start) -> bool:
+        """Not passed `check`, and its next penalty increase would be its abandon_raises-th
+        (`SCOSettings.abandon_raises`). Measured with the planner's defaults on MBM box, cage and
+        bookshelf_small (10 problems each, numbers 1..49): of the 29 starts that passed, 27 did
+        without a penalty increase and 2 after one; of the 60 that never passed, 15 raised their
+        penalty 2-4 times, a collapse every ~2 QPs (the trust box reopened at 1.5e-3), and ran 155
+        of the failed attempts' 393 QPs."""
+        k = self.settings.abandon_raises
+        return bool(k) and self.settings.abandon_after > 0 and p.kept is None and not p.patient \
+            and p.increases + 1 >= k
 
     def _hopeless(self, p: _Start) -> bool:
         """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
@@ -726,7 +747,7 @@ class SCOSolver:
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
                         P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
-                                      refilled=stall[b])
+                                      refilled=stall[b], patient=not stall[b])
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
                     solver.reset(rows_new)
