@@ -130,6 +130,10 @@ def test_defaults_stop_valid_and_polish(kwargs):
     # merit and violation are the SCO's own there
     assert res.sco.rows == [] and res.sco.multipliers == []
     assert torch.isfinite(res.merit).all() and float(res.violation[0]) <= planner.collision.d_safe
+    # ... but where the inputs require grad (grad mode off): `differentiable_traj` may read them later
+    with torch.no_grad():
+        later = planner(start.clone().requires_grad_(True), goal, world)
+    assert len(later.sco.rows) == len(later.sco.multipliers) > 0 and later.traj.equal(res.traj)
 
 
 def test_a_differentiated_call_ends_converged():

@@ -271,8 +271,8 @@ class PlanResult:
             (after the polish; 0 for problems that did not converge), None where not measured.
         validation: the `ValidationResult` of the kept trajectories.
         sco: the `SCOResult` of the kept starts (B rows: final rows and QP multipliers at the
-            kept trajectories, for the backward pass; empty lists in a racing call that is not
-            differentiated, which reads neither).
+            kept trajectories, for the backward pass; empty lists in a racing call where no input
+            and no weight requires grad, which reads neither).
         timings: seconds for the whole batch: "total", "sco" (the SCO loops), inside it "terms"
             (term rows: kinematics and collision), "qp_build", "qp" (solves), "check" (exact
             validation of candidates); "seeds"; "validate" (all exact validation, "check" included);
@@ -860,16 +860,18 @@ class Planner(nn.Module):
         src = [kept[b]["res"] for b in range(B)]
         take = lambda name: torch.stack([getattr(src[b], name)[pick[b]] for b in range(B)])  # noqa: E731
         traj, mu, trust = take("traj"), take("mu"), take("trust")
-        if wants_grad or not racing:
+        if wants_grad or not racing or self._needs_grad(start, goal, world, terms):
             # the rows and final-QP multipliers at the kept points: what the backward, the
-            # continuation and the Newton polish read (one more convexification and QP per problem)
+            # continuation and the Newton polish read (one more convexification and QP per problem);
+            # also where the call could be differentiated but is not (grad mode off, inputs or
+            # weights that require grad): `differentiable_traj` may be given its `sco` later
             t0 = time.perf_counter()
             rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
             t_sco += time.perf_counter() - t0
             for key in ("terms", "qp_build", "qp"):
                 timings[key] += t_fin[key]
         else:
-            # a racing call without a graph reads no rows or multipliers: the kept points' merit and
+            # a racing call where nothing requires grad reads no rows or multipliers: the kept points' merit and
             # violation are those of the SCO's own convexification there (measured: the final
             # convexification and QP were ~1 QP and 1 linearization per problem, 2-3% of a call)
             rows, multipliers, merit, violation = [], [], take("merit"), take("violation")
