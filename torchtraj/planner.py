@@ -112,10 +112,15 @@ REFILL_WIDTH = 2
 # 1..49 but 67/70 on 51..99.
 REFILL_STALL_AFTER = 5
 # SCOSettings.abandon_raises of a racing call (for None; 0: off): a start that has not passed the
-# exact check stops as ABANDONED where it would raise its penalty for the second time (its trust
-# box collapsed twice at a point the sphere model calls infeasible); the roadmap's seeds are exempt
-# (as from REFILL_STALL_AFTER). See `SCOSolver._collapsed` and the measurements in the report.
-ABANDON_RAISES = 2
+# exact check stops as ABANDONED where it would raise its penalty for the k-th time (its trust box
+# collapsed k times at a point the sphere model calls infeasible); the roadmap's seeds are exempt
+# (as from REFILL_STALL_AFTER). Off: measured with k = 2 (benchmarks.mbm, box + cage +
+# bookshelf_small, 10 problems each, side by side with main): the same successes (28/30 on numbers
+# 1..49, 29/30 on 51..99) and failed-attempt QPs per problem 13.1 -> 12.5 and 14.0 -> 12.2, but on
+# 51..99 box/0051, solved by its via-point seed after two penalty increases, lost that start and
+# paid one more roadmap attempt (13 -> 15 attempts; box roadmap time per problem 377 -> 820 ms,
+# side by side): a time gain only once the roadmap costs no more than a few SCO steps.
+ABANDON_RAISES = 0
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -764,8 +769,8 @@ class Planner(nn.Module):
         if settings.refill_stall_after is None and racing and REFILL_STALL_AFTER:
             # a problem's later seeds (its refills) stop at a stall of their violation
             settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
-        if settings.abandon_raises is None and racing and ABANDON_RAISES:
-            # a start whose trust box keeps collapsing at infeasible points stops
+        if settings.abandon_raises is None and racing:
+            # a start whose trust box keeps collapsing at infeasible points stops (0: off)
             settings = dataclasses.replace(settings, abandon_raises=ABANDON_RAISES)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
