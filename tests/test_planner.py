@@ -268,7 +268,7 @@ def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminis
     assert (seen[-1].polish_shrink_ratio, seen[-1].polish_rejects) == (plan_mod.POLISH_SHRINK, plan_mod.POLISH_REJECTS)
     Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3, abandon_raises=0))(start, goal, world)
     assert seen[-1].check_violation == 0.0 and seen[-1].polish_iters == 3 and seen[-1].polish_tol == 0.0
-    assert seen[-1].abandon_raises == 0
+    assert seen[-1].abandon_raises == 0 and seen[-1].polish_shrink_ratio is None and seen[-1].polish_rejects is None
     Planner(robot, search="converge", backward="none")(start, goal, world)
     assert seen[-1].check_violation is None and seen[-1].polish_tol == 0.0
     assert seen[-1].polish_shrink_ratio is None and seen[-1].polish_rejects is None

@@ -753,9 +753,10 @@ class Planner(nn.Module):
             # a racing call: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS,
                                            polish_tol=max(settings.polish_tol, POLISH_TOL))
-        if racing and settings.polish_shrink_ratio is None and settings.polish_rejects is None:
-            # ... shrinking its trust box less on a rejected step, and stopping at its third one
-            settings = dataclasses.replace(settings, polish_shrink_ratio=POLISH_SHRINK, polish_rejects=POLISH_REJECTS)
+            if settings.polish_shrink_ratio is None and settings.polish_rejects is None:
+                # ... shrinking its trust box less on a rejected step, and stopping at its third one
+                # (a polish budget the user gives is run with TrajOpt's own trust region rules)
+                settings = dataclasses.replace(settings, polish_shrink_ratio=POLISH_SHRINK, polish_rejects=POLISH_REJECTS)
         if settings.check_violation is None and racing and coll is not None:
             # the exact validator is the whole acceptance test of a racing call, and the sphere
             # cover is conservative (its distances are at most the meshes'): a point whose model
