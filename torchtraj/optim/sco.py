@@ -34,12 +34,14 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
-  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default).
+  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default),
+  or that would raise its penalty for the `abandon_raises`-th time (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
 a refused one is re-checked only after its violation halved), and `polish_tol` ends the polish
-at the first accepted step that gains less than that fraction of the merit. `SCOResult.work`
+at the first accepted step that gains less than that fraction of the merit (`polish_rejects` at
+its k-th rejected step; `polish_shrink_ratio` is its trust box factor on a rejection). `SCOResult.work`
 counts, per problem, the QPs, convexifications, checks and accepted steps of the search to the
 first valid point, of the polish after it, and of the attempts that failed.
 
