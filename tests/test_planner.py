@@ -126,6 +126,14 @@ def test_defaults_stop_valid_and_polish(kwargs):
     assert res.success[0] and res.status[0] in (Status.CONVERGED, Status.FEASIBLE)
     assert res.validation.valid[0] and res.iterations[0] == len(res.sco.steps[0])
     assert res.iterations[0] <= res.qp_solves[0] <= res.qp_solves_all[0]
+    # no graph: no final convexification and QP at the kept point (nothing reads its rows); its
+    # merit and violation are the SCO's own there
+    assert res.sco.rows == [] and res.sco.multipliers == []
+    assert torch.isfinite(res.merit).all() and float(res.violation[0]) <= planner.collision.d_safe
+    # ... but where the inputs require grad (grad mode off): `differentiable_traj` may read them later
+    with torch.no_grad():
+        later = planner(start.clone().requires_grad_(True), goal, world)
+    assert len(later.sco.rows) == len(later.sco.multipliers) > 0 and later.traj.equal(res.traj)
 
 
 def test_a_differentiated_call_ends_converged():
@@ -137,6 +145,8 @@ def test_a_differentiated_call_ends_converged():
     start = start.clone().requires_grad_(True)
     res = Planner(robot)(start, goal, world)
     assert res.traj.grad_fn is not None and res.sco.status[0] == Status.CONVERGED and bool(res.success[0])
+    # the backward's rows and multipliers at the solution, one list entry per term
+    assert len(res.sco.rows) == len(res.sco.multipliers) > 0
     one = Planner(robot, search="converge")(start, goal, world)
     assert one.traj.grad_fn is not None and one.sco.status[0] == Status.CONVERGED
     assert one.start_index[0] == 0
@@ -238,7 +248,7 @@ def test_state_dict_holds_the_robot_once_and_loads_into_both_references():
 
 def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminishing_returns(monkeypatch):
     """Planner(robot) racing defaults: check_violation = d_safe (the sphere cover is conservative,
-    the exact validator decides) and polish_tol = POLISH_TOL; settings the user gives are kept, and
+    the exact validator decides), polish_tol = POLISH_TOL and abandon_raises = ABANDON_RAISES; settings the user gives are kept, and
     a converging call gets neither."""
     import torchtraj.planner as plan_mod
 
@@ -254,11 +264,15 @@ def test_racing_calls_check_nearly_feasible_points_and_stop_polishing_at_diminis
     start, goal, world = sphere_obstacle_problem(robot)
     res = Planner(robot, d_safe=0.015)(start, goal, world)
     assert res.success[0] and seen[-1].check_violation == 0.015 and seen[-1].polish_tol == plan_mod.POLISH_TOL
-    assert seen[-1].polish_iters == plan_mod.POLISH_ITERS
-    Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3))(start, goal, world)
+    assert seen[-1].polish_iters == plan_mod.POLISH_ITERS and seen[-1].abandon_raises == plan_mod.ABANDON_RAISES
+    assert (seen[-1].polish_shrink_ratio, seen[-1].polish_rejects) == (plan_mod.POLISH_SHRINK, plan_mod.POLISH_REJECTS)
+    Planner(robot, settings=SCOSettings(check_violation=0.0, polish_iters=3, abandon_raises=0))(start, goal, world)
     assert seen[-1].check_violation == 0.0 and seen[-1].polish_iters == 3 and seen[-1].polish_tol == 0.0
+    assert seen[-1].abandon_raises == 0 and seen[-1].polish_shrink_ratio is None and seen[-1].polish_rejects is None
     Planner(robot, search="converge", backward="none")(start, goal, world)
     assert seen[-1].check_violation is None and seen[-1].polish_tol == 0.0
+    assert seen[-1].polish_shrink_ratio is None and seen[-1].polish_rejects is None
+    assert seen[-1].abandon_after == 0  # a converging call abandons nothing (abandon_raises included)
 
 
 def test_a_problem_that_needs_refills_runs_its_spare_rows_at_once(monkeypatch):

@@ -44,6 +44,19 @@ POLISH_ITERS = 10
 # problem 11.9 -> 6.1 (box), 11.3 -> 6.6 (table_under_pick), 10.2 -> 5.5 (cage), median path length
 # 3.98 -> 4.00, 6.14 -> 6.14, 5.65 -> 5.64 rad
 POLISH_TOL = 0.01
+# ... and its rejected steps shrink the trust box by POLISH_SHRINK (SCOSettings.polish_shrink_ratio;
+# the search keeps TrajOpt's 0.1), and its POLISH_REJECTS-th rejected step ends it
+# (SCOSettings.polish_rejects). With TrajOpt's 0.1 about 40% of the polish QPs were rejected steps,
+# and the 10x smaller step after one mostly ended the polish through POLISH_TOL. Measured with the
+# planner's defaults (benchmarks.mbm's counts, box + cage + bookshelf_small, 10 problems each, the
+# same successes: 28/30 on numbers 1..49, 29/30 on 51..99), QPs per problem / median / mean path
+# of the successes (rad), 1..49 then 51..99: before 22.5 / 4.97 / 5.17 and 26.1 / 4.59 / 4.82;
+# with 0.5 and 3: 20.8 / 4.85 / 5.18 and 22.7 / 4.59 / 4.84. Other pairs (1..49): 0.5 and no
+# limit 27.7 / 4.79 / 4.94 (51..99: 30.7 / 4.59 / 4.71, SCO steps per call box 20 -> 32); 0.1 and
+# 1 18.5 / 4.99 / 5.35 (51..99: 19.9 / 4.59 / 4.97); 0.1 and 2 20.5 / 4.98 / 5.20; 0.3, no limit
+# 24.2 / 4.98 / 5.04; 0.5 and 2 19.6 / 4.99 / 5.30 (51..99: 21.3 / 4.59 / 4.90).
+POLISH_SHRINK = 0.5
+POLISH_REJECTS = 3
 # (n_starts, max_starts) of a racing call (every call of search="auto" but unrolled gradients; a
 # differentiated one then converges from its valid point, `Planner.search`). search="converge"
 # defaults to one start (the straight line or the given init) polished to convergence.
@@ -98,6 +111,16 @@ REFILL_WIDTH = 2
 # 74.5 and 89 -> 73. With REFILL_WIDTH 4 and the retry at seed 6 as well (no exemption): 69/70 on
 # 1..49 but 67/70 on 51..99.
 REFILL_STALL_AFTER = 5
+# SCOSettings.abandon_raises of a racing call (for None; 0: off): a start that has not passed the
+# exact check stops as ABANDONED where it would raise its penalty for the k-th time (its trust box
+# collapsed k times at a point the sphere model calls infeasible); the roadmap's seeds are exempt
+# (as from REFILL_STALL_AFTER). Off: measured with k = 2 (benchmarks.mbm, box + cage +
+# bookshelf_small, 10 problems each, side by side with main): the same successes (28/30 on numbers
+# 1..49, 29/30 on 51..99) and failed-attempt QPs per problem 13.1 -> 12.5 and 14.0 -> 12.2, but on
+# 51..99 box/0051, solved by its via-point seed after two penalty increases, lost that start and
+# paid one more roadmap attempt (13 -> 15 attempts; box roadmap time per problem 377 -> 820 ms,
+# side by side): a time gain only once the roadmap costs no more than a few SCO steps.
+ABANDON_RAISES = 0
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -253,7 +276,8 @@ class PlanResult:
             (after the polish; 0 for problems that did not converge), None where not measured.
         validation: the `ValidationResult` of the kept trajectories.
         sco: the `SCOResult` of the kept starts (B rows: final rows and QP multipliers at the
-            kept trajectories, for the backward pass).
+            kept trajectories, for the backward pass; empty lists in a racing call where no input
+            and no weight requires grad, which reads neither).
         timings: seconds for the whole batch: "total", "sco" (the SCO loops), inside it "terms"
             (term rows: kinematics and collision), "qp_build", "qp" (solves), "check" (exact
             validation of candidates); "seeds"; "validate" (all exact validation, "check" included);
@@ -729,6 +753,10 @@ class Planner(nn.Module):
             # a racing call: a valid start polishes a bounded number of steps
             settings = dataclasses.replace(settings, polish_iters=POLISH_ITERS,
                                            polish_tol=max(settings.polish_tol, POLISH_TOL))
+            if settings.polish_shrink_ratio is None and settings.polish_rejects is None:
+                # ... shrinking its trust box less on a rejected step, and stopping at its third one
+                # (a polish budget the user gives is run with TrajOpt's own trust region rules)
+                settings = dataclasses.replace(settings, polish_shrink_ratio=POLISH_SHRINK, polish_rejects=POLISH_REJECTS)
         if settings.check_violation is None and racing and coll is not None:
             # the exact validator is the whole acceptance test of a racing call, and the sphere
             # cover is conservative (its distances are at most the meshes'): a point whose model
@@ -742,6 +770,9 @@ class Planner(nn.Module):
         if settings.refill_stall_after is None and racing and REFILL_STALL_AFTER:
             # a problem's later seeds (its refills) stop at a stall of their violation
             settings = dataclasses.replace(settings, refill_stall_after=REFILL_STALL_AFTER)
+        if settings.abandon_raises is None and racing:
+            # a start whose trust box keeps collapsing at infeasible points stops (0: off)
+            settings = dataclasses.replace(settings, abandon_raises=ABANDON_RAISES)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the
@@ -835,11 +866,21 @@ class Planner(nn.Module):
         src = [kept[b]["res"] for b in range(B)]
         take = lambda name: torch.stack([getattr(src[b], name)[pick[b]] for b in range(B)])  # noqa: E731
         traj, mu, trust = take("traj"), take("mu"), take("trust")
-        t0 = time.perf_counter()
-        rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
-        t_sco += time.perf_counter() - t0
-        for key in ("terms", "qp_build", "qp"):
-            timings[key] += t_fin[key]
+        if wants_grad or not racing or self._needs_grad(start, goal, world, terms):
+            # the rows and final-QP multipliers at the kept points: what the backward, the
+            # continuation and the Newton polish read (one more convexification and QP per problem);
+            # also where the call could be differentiated but is not (grad mode off, inputs or
+            # weights that require grad): `differentiable_traj` may be given its `sco` later
+            t0 = time.perf_counter()
+            rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
+            t_sco += time.perf_counter() - t0
+            for key in ("terms", "qp_build", "qp"):
+                timings[key] += t_fin[key]
+        else:
+            # a racing call where nothing requires grad reads no rows or multipliers: the kept points' merit and
+            # violation are those of the SCO's own convexification there (measured: the final
+            # convexification and QP were ~1 QP and 1 linearization per problem, 2-3% of a call)
+            rows, multipliers, merit, violation = [], [], take("merit"), take("violation")
         verdicts = [cache.get(kept[b]["id"]) for b in range(B)]
         success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
         success &= valid_start.to(dev) & valid_goal.to(dev)

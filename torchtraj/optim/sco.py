@@ -34,12 +34,14 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
-  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default).
+  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default),
+  or that would raise its penalty for the `abandon_raises`-th time (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
 a refused one is re-checked only after its violation halved), and `polish_tol` ends the polish
-at the first accepted step that gains less than that fraction of the merit. `SCOResult.work`
+at the first accepted step that gains less than that fraction of the merit (`polish_rejects` at
+its k-th rejected step; `polish_shrink_ratio` is its trust box factor on a rejection). `SCOResult.work`
 counts, per problem, the QPs, convexifications, checks and accepted steps of the search to the
 first valid point, of the polish after it, and of the attempts that failed.
 
@@ -127,8 +129,18 @@ class SCOSettings:
             initial trajectories of a problem whose first ones stopped without a valid point);
             where both apply, the smaller positive one counts; 0 or None: off (`Planner` uses
             `torchtraj.planner.REFILL_STALL_AFTER` for None in its racing calls).
+        abandon_raises: a start that has not passed `check` also stops (`Status.ABANDONED`) where
+            it would raise its penalty for the abandon_raises-th time (its trust box collapsed that
+            often at a point the model calls infeasible); 0 or None: off (and with abandon_after=0).
+            Exempt: the starts a `solve` refill gives with stall False (`Planner`: the roadmap's
+            paths). `Planner` uses `torchtraj.planner.ABANDON_RAISES` for None in its racing calls.
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
+        polish_shrink_ratio: the trust box factor of a rejected step while polishing (after the
+            first point that passed `check`); None: trust_shrink_ratio, as in the search.
+        polish_rejects: a polishing start also stops (`Status.FEASIBLE`, at its last accepted
+            point) at its this-many-th rejected step (a QP and a convexification that gained
+            nothing); None: no such limit.
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -162,8 +174,20 @@ class SCOSettings:
     # the stall rule (as stall_after) for the starts a refill gave (a problem's later seeds); None:
     # off here, the planner's racing calls use planner.REFILL_STALL_AFTER for None
     refill_stall_after: Optional[int] = None
+    # None: off here; the planner's racing calls use planner.ABANDON_RAISES for None
+    abandon_raises: Optional[int] = None
     check_violation: Optional[float] = None
     polish_tol: float = 0.0
+    # None (trust_shrink_ratio, TrajOpt's 0.1) by default. Measured with the planner's defaults on
+    # MBM box, cage, bookshelf_small (10 problems each, numbers 1..49; QPs per problem and median /
+    # mean path of the successes, the same 28 of 30 valid): None 22.5 QPs, 4.97 / 5.17 rad; 0.3:
+    # 24.2, 4.98 / 5.04; 0.5: 27.7, 4.79 / 4.94 (polish QPs box 6.4 -> 14.5, SCO steps per call box
+    # 15 -> 22, bookshelf_small 31 -> 40). With 0.1 about 40% of the polish QPs are rejected steps
+    # and the step after one is 10x smaller, so polish_tol mostly ends the polish there; ending the
+    # polish at its first rejected step instead gave 18.5 QPs, 4.99 / 5.35 rad.
+    polish_shrink_ratio: Optional[float] = None
+    # None (no limit) by default; measured with polish_shrink_ratio above
+    polish_rejects: Optional[int] = None
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -182,7 +206,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                     "refill_stall_after"):
+                     "refill_stall_after", "polish_rejects", "abandon_raises"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -192,6 +216,10 @@ class SCOSettings:
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SCOSettings.{name}: expected > 0, got {getattr(self, name)}")
+        if self.polish_rejects is not None and int(self.polish_rejects) < 1:
+            raise ValueError(f"SCOSettings.polish_rejects: expected None or >= 1, got {self.polish_rejects}")
+        if self.polish_shrink_ratio is not None and not 0 < self.polish_shrink_ratio < 1:
+            raise ValueError(f"SCOSettings.polish_shrink_ratio: expected None or in (0, 1), got {self.polish_shrink_ratio}")
         if not 0 < self.trust_shrink_ratio < 1 or not self.trust_expand_ratio >= 1:
             raise ValueError("SCOSettings: expected 0 < trust_shrink_ratio < 1 <= trust_expand_ratio")
 
@@ -292,6 +320,8 @@ class _Start:
     refused: float = float("inf")  # model violation at its last point that failed `check`
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
     refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
+    patient: bool = False  # given by a refill with stall False: exempt from `SCOSettings.abandon_raises`
+    rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
 
     @property
     def running(self) -> bool:
@@ -408,6 +438,8 @@ class SCOSolver:
             self._finish(p, Status.CONVERGED)
         elif p.increases >= st.max_merit_increases:
             self._finish(p, Status.PENALTY_LIMIT)
+        elif self._collapsed(p):
+            self._finish(p, Status.ABANDONED)
         else:
             self._raise_penalty(p)
 
@@ -431,7 +463,13 @@ class SCOSolver:
     def _shrink(self, p: _Start) -> None:
         """Reject the step: a smaller trust box (the inner loop ends below its minimum)."""
         st = self.settings
-        p.s *= st.trust_shrink_ratio
+        if p.kept is not None:
+            p.rejects += 1
+            if st.polish_rejects is not None and p.rejects >= st.polish_rejects:
+                self._finish(p, Status.FEASIBLE)  # at its last accepted point, checked next
+                return
+        polishing = p.kept is not None and st.polish_shrink_ratio is not None
+        p.s *= st.polish_shrink_ratio if polishing else st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
             self._inner_converged(p)
 
@@ -449,6 +487,17 @@ class SCOSolver:
             return True
         limit = st.cnt_tolerance if st.check_violation is None else st.check_violation
         return v <= limit and v <= 0.5 * p.refused
+
+    def _collapsed(self, p: _Start) -> bool:
+        """Not passed `check`, and its next penalty increase would be its abandon_raises-th
+        (`SCOSettings.abandon_raises`). Measured with the planner's defaults on MBM box, cage and
+        bookshelf_small (10 problems each, numbers 1..49): of the 29 starts that passed, 27 did
+        without a penalty increase and 2 after one; of the 60 that never passed, 15 raised their
+        penalty 2-4 times, a collapse every ~2 QPs (the trust box reopened at 1.5e-3), and ran 155
+        of the failed attempts' 393 QPs."""
+        k = self.settings.abandon_raises
+        return bool(k) and self.settings.abandon_after > 0 and p.kept is None and not p.patient \
+            and p.increases + 1 >= k
 
     def _hopeless(self, p: _Start) -> bool:
         """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
@@ -700,7 +749,7 @@ class SCOSolver:
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
                         P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
-                                      refilled=stall[b])
+                                      refilled=stall[b], patient=not stall[b])
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
                     solver.reset(rows_new)
