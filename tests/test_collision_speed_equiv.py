@@ -117,6 +117,9 @@ def test_linearize_equals_the_base_term(base_classes):
             self.world, self.robot, self.fixed_end = world, robot, True
 
     new = Collision(make_collision_model(robot, "spheres"), d_self=-0.02)
+    # deliberate change (issue 12): relaxed end rows sit end_slack below the end pose's clearance;
+    # the reference has no slack, so it is compared with the slack off
+    new.end_slack = 0.0
     old = old_term_cls(model_cls(robot), d_self=-0.02)
     dropped = 0
     for name, traj in trajs.items():

@@ -371,10 +371,11 @@ def test_pose_goal_relaxes_the_end_rows_of_the_links_fixed_to_the_target(orienta
         assert not bool((relaxed & last).any())
         return
     assert bool(relaxed[hand_last].any()) and not bool((relaxed & last & ~hand_last).any())
-    # the relaxed margin is the pair's clearance at the last waypoint (5 mm for the nearest pair),
-    # below d_safe; the rows of pairs that are farther than d_safe at the end keep d_safe
+    # the relaxed margin is the pair's clearance at the last waypoint (5 mm for the nearest pair)
+    # less the term's end_slack, below d_safe; the rows of pairs that are farther than d_safe at the
+    # end keep d_safe
     eff = rows.value[Rd:] + cont.sd[rows.key[Rd:] - Rd]  # value = margin_eff - sd
-    assert float(eff[relaxed & last].min()) == pytest.approx(0.005, abs=1e-6)
+    assert float(eff[relaxed & last].min()) == pytest.approx(0.005 - coll.end_slack, abs=1e-6)
     assert bool((eff[relaxed] < coll.d_safe).all())
     torch.testing.assert_close(eff[~relaxed], rows.margin[Rd:][~relaxed])
     hand_last = hand_last & relaxed
@@ -387,4 +388,4 @@ def test_pose_goal_relaxes_the_end_rows_of_the_links_fixed_to_the_target(orienta
     end = rows.end_rows.select(rows.end_index[Rd:][hand_last])
     cap2 = coll.model.distance(moved_traj[:, [0, 11]], world, end)
     sd2 = coll.model.distance(coll._fine(moved_traj), world, cont.select(rows.key[Rd:][hand_last] - Rd))
-    torch.testing.assert_close(v2[Rd:][hand_last], cap2 - sd2)
+    torch.testing.assert_close(v2[Rd:][hand_last], cap2 - coll.end_slack - sd2)
