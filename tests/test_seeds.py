@@ -1,5 +1,6 @@
 """Seeds: via-point paths, batch independence of the draws, scene ranking; seeds from elsewhere
 are never trusted without the exact validator."""
+import pytest
 import torch
 from tests.helpers.problems import free_space_problem, make_robot, sphere_obstacle_problem
 
@@ -178,19 +179,20 @@ def test_exit_nodes_translate_the_tip_and_hold_its_orientation():
     assert exit_nodes(robot, q, 0, h).shape == (2, 0, robot.n)
 
 
-def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_only():
+@pytest.mark.parametrize("task", [{}, {"task_kids": 4}, {"task_kids": 4, "task_hold": True}])
+def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_only(task):
     from torchtraj.optim import roadmap as rm
     from torchtraj.optim.seeds import problem_generators
 
     robot = make_robot("panda")
     start, goal, world = _wall_problem(robot)
     model = make_collision_model(robot, "spheres")
-    cfg = rm.RoadmapSettings(exit_steps=2, tree_rounds=4, tree_kids=8)
+    cfg = rm.RoadmapSettings(exit_steps=2, tree_rounds=4, tree_kids=8, **task)
     check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
     problem = Problem(robot, start, goal, None, world, 12)
     lo, span = robot.lower, robot.upper - robot.lower
     nodes, ok, parent, join, checks = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
-    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * cfg.tree_kids
+    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * (cfg.tree_kids + cfg.task_kids)
     assert nodes.shape == (1, C, robot.n) and ok.shape == parent.shape == join.shape == (1, C)
     assert ok.sum() > 0 and int(checks[0]) >= C
     assert (nodes >= lo - 1e-12).all() and (nodes <= robot.upper + 1e-12).all()
@@ -210,6 +212,45 @@ def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_
     check2 = rm._StateChecker(model, both, cfg.d_obs, cfg.d_self)
     out = rm._grow_trees(check2, robot, pair.start, pair.goal, cfg, problem_generators(pair, 0, 3), lo, span)
     assert out[0][1].equal(nodes[0]) and out[1][1].equal(ok[0]) and out[2][1].equal(parent[0]) and out[4][1] == checks[0]
+
+
+@pytest.mark.parametrize("hold", [False, True])
+def test_task_space_children_step_the_tip_toward_workspace_targets(hold):
+    """The trees' task-space children (RoadmapSettings.task_kids): each kept one moves the tip of
+    its parent (the tree node whose tip is nearest to a workspace target) by at most about
+    task_step m, with the tip's orientation held when task_hold; they reach farther from the
+    roots in the workspace than task_step (the tree grows), and every one is free with its edge."""
+    from torchtraj.optim import roadmap as rm
+    from torchtraj.optim.seeds import problem_generators
+
+    robot = make_robot("panda")
+    start, goal = free_space_problem(robot, batch=2, seed=4)
+    world = World.empty(2, dtype=robot.dtype)
+    model = make_collision_model(robot, "spheres")
+    cfg = rm.RoadmapSettings(tree_rounds=6, tree_kids=0, task_kids=6, task_step=0.04, task_hold=hold)
+    check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    problem = Problem(robot, start, goal, None, world, 12)
+    lo, span = robot.lower, robot.upper - robot.lower
+    nodes, ok, parent, join, _ = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
+    assert nodes.shape == (2, 2 * 6 * 6, robot.n) and (join < 0).all()
+    li = rm.tip_link(robot)
+    for b in range(2):
+        full = torch.cat([start[b:b + 1], goal[b:b + 1], nodes[b]])
+        kept = ok[b].nonzero().flatten()
+        assert len(kept) > 0.5 * nodes.shape[1]  # free space: most steps are kept (joint limits clip a few)
+        T = robot.link_poses(full)[:, li]  # (V, 4, 4)
+        par = parent[b, kept]
+        assert ((par < 2) | ok[b, (par - 2).clamp(min=0)]).all() and (par < kept + 2).all()
+        step = (T[kept + 2, :3, 3] - T[par, :3, 3]).norm(dim=-1)
+        assert (step <= 1.25 * cfg.task_step).all(), step.max()  # a linearized step: within 25%
+        assert (step > 0.2 * cfg.task_step).float().mean() > 0.8
+        if hold:
+            rel = T[par, :3, :3].transpose(-1, -2) @ T[kept + 2, :3, :3]
+            assert (rel - torch.eye(3, dtype=robot.dtype)).abs().amax() < 0.05
+        root = T[:2, :3, 3]
+        side = torch.arange(nodes.shape[1]) // 6 % 2  # per round: 6 children of the start, then 6 of the goal
+        reach = (T[kept + 2, :3, 3] - root[side[kept]]).norm(dim=-1)
+        assert reach.max() > 2.5 * cfg.task_step
 
 
 def test_roadmap_trees_reach_a_goal_in_a_pocket(mbm_panda):

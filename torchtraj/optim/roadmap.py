@@ -114,15 +114,19 @@ class RoadmapSettings:
     tree_rounds: int = 24
     tree_kids: int = 32
     tree_step: float = 0.3
+    task_kids: int = 0
+    task_step: float = 0.05
+    task_margin: float = 0.3
+    task_hold: bool = False
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
-                 "tree_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
+                 "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
         for name, low in least.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
-        for name in ("step", "local_std", "exit_step", "tree_step"):
+        for name in ("step", "local_std", "exit_step", "tree_step", "task_step", "task_margin"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -267,7 +271,9 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     S, R, K = cfg.exit_steps, cfg.tree_rounds, cfg.tree_kids
     ends = torch.stack([start, goal], 1)  # (B, 2, n)
     E = 12 * S
-    C = 2 * E + 2 * R * K
+    Kt = cfg.task_kids if R else 0
+    W = 2 * K + 2 * Kt  # slots per round: K joint-space children per end, then Kt task-space ones per end
+    C = 2 * E + R * W
     nodes = start[:, None].expand(B, C, n).clone()
     ok = torch.zeros(B, C, dtype=torch.bool, device=dev)
     parent = torch.zeros(B, C, dtype=torch.long, device=dev)
@@ -288,11 +294,21 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
     side = torch.arange(C, device=dev) // E if S else torch.zeros(C, dtype=torch.long, device=dev)
-    side[2 * E:] = (torch.arange(2 * R * K, device=dev) // K) % 2  # the end of each grown slot
+    per_round = torch.cat([torch.arange(2 * K, device=dev) // max(K, 1), torch.arange(2 * Kt, device=dev) // max(Kt, 1)])
+    side[2 * E:] = per_round.repeat(R)  # the end of each grown slot
     side_np = side.cpu().numpy()
     ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
+    if Kt:
+        tip = tip_link(robot)
+        with torch.no_grad():
+            tips = robot.link_poses(nodes)[..., tip, :3, 3]  # (B, C, 3) the tip of every slot (kept or not)
+            tip_ends = robot.link_poses(ends)[..., tip, :3, 3]  # (B, 2, 3)
+        # the workspace the task-space targets are drawn from: the box of the two ends' tips,
+        # `task_margin` m wider on every side
+        box_lo = tip_ends.amin(1) - cfg.task_margin  # (B, 3)
+        box_span = tip_ends.amax(1) + cfg.task_margin - box_lo
     for r in range(R):
-        base = 2 * E + 2 * r * K
+        base = 2 * E + r * W
         # RRT extension: each child extends its end's tree node nearest (joint-space Euclidean) to
         # a uniform target by at most tree_step toward it (Voronoi bias: the tree's frontier grows)
         target = torch.as_tensor(np.stack([g.random((2 * K, n)) for g in gens])).to(start) * span + lo  # (B, 2K, n)
@@ -338,6 +354,49 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
         parent[:, base:base + 2 * K] = pick_t + 2  # slot c is node 2 + c; the roots -2, -1 are nodes 0, 1
         join[:, base:base + 2 * K] = torch.where(L[..., 0] <= cfg.tree_step, other_id, -1)
+        if Kt:
+            tips[:, base:base + 2 * K] = robot.link_poses(kid)[..., tip, :3, 3]
+            # task-space children (a task-space Voronoi bias, Shkolnik & Tedrake 2009): a uniform
+            # target point in the workspace box; the end's tree node whose tip is nearest to it
+            # moves its tip by at most `task_step` m toward it (a damped least-squares step of the
+            # tip's positional Jacobian, its orientation free). A hand in a pocket (inside a cage,
+            # under a shelf) leaves it only where its tip moves out through the opening: joint-space
+            # steps of `tree_step` rad move the tip by decimetres and mostly collide there, and on
+            # MBM cage the goal tree's kept nodes all had their tip inside the cage
+            tb = base + 2 * K
+            pt = torch.as_tensor(np.stack([g.random((2 * Kt, 3)) for g in gens])).to(start) * box_span[:, None] + box_lo[:, None]
+            end_t = torch.arange(2 * Kt, device=dev) // Kt  # (2Kt,)
+            dt_ = torch.cdist(pt, tips[:, :tb])  # (B, 2Kt, tb)
+            mine_t = ok[:, None, :tb] & (side[:tb][None, None, :] == end_t[None, :, None])
+            dt_ = dt_.masked_fill(~mine_t, float("inf"))
+            droot = (pt - tip_ends[:, end_t]).norm(dim=-1)  # (B, 2Kt)
+            if tb:
+                dmin_t, arg_t = dt_.min(-1)
+            else:
+                dmin_t, arg_t = torch.full_like(droot, float("inf")), torch.zeros(B, 2 * Kt, dtype=torch.long, device=dev)
+            root_t = droot <= dmin_t
+            src_t = torch.where(root_t[..., None], ends[:, end_t], torch.gather(nodes, 1, arg_t[..., None].expand(B, 2 * Kt, n)))
+            ptip = torch.where(root_t[..., None], tip_ends[:, end_t], torch.gather(tips, 1, arg_t[..., None].expand(B, 2 * Kt, 3)))
+            v = pt - ptip
+            v = v * (cfg.task_step / v.norm(dim=-1, keepdim=True).clamp(min=cfg.task_step))
+            _, J = robot.link_pose_and_jacobian(src_t.reshape(-1, n), tip)
+            if cfg.task_hold:  # the orientation held: J's angular rows asked for no rotation
+                vv = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1)
+                Jp = J
+            else:
+                vv, Jp = v.reshape(-1, 3, 1), J[:, :3]  # (B*2Kt, 3, n)
+            lam = _EXIT_DAMPING * torch.eye(Jp.shape[1], dtype=start.dtype, device=dev)
+            dq = (Jp.transpose(-1, -2) @ torch.linalg.solve(Jp @ Jp.transpose(-1, -2) + lam, vv))[..., 0]
+            dq = dq * (cfg.tree_step / dq.norm(dim=-1, keepdim=True).clamp(min=cfg.tree_step))  # at most a joint-space step
+            kid_t = robot.clamp_to_limits(src_t.reshape(-1, n) + dq).reshape(B, 2 * Kt, n)
+            o = own.repeat_interleave(2 * Kt)
+            free = check(kid_t.reshape(-1, n), o).reshape(B, 2 * Kt)
+            efree, cnt = _edges_free(check, src_t.reshape(-1, n), kid_t.reshape(-1, n), o, cfg, free.reshape(-1))
+            checks += 2 * Kt + cnt.reshape(B, -1).sum(1).cpu()
+            nodes[:, tb:tb + 2 * Kt] = kid_t
+            tips[:, tb:tb + 2 * Kt] = robot.link_poses(kid_t)[..., tip, :3, 3]
+            ok[:, tb:tb + 2 * Kt] = free & efree.reshape(B, 2 * Kt)
+            parent[:, tb:tb + 2 * Kt] = torch.where(root_t, end_t[None].expand(B, -1) - 2, arg_t) + 2
     return nodes, ok, parent, join, checks
 
 
