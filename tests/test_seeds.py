@@ -253,22 +253,73 @@ def test_task_space_children_step_the_tip_toward_workspace_targets(hold):
         assert reach.max() > 2.5 * cfg.task_step
 
 
-def test_roadmap_trees_reach_a_goal_in_a_pocket(mbm_panda):
-    """A goal grasping an object inside a cage (MBM cage): the plain lazy PRM (no trees) finds no
-    path, its samples never land in the pocket's exit; with the trees grown from start and goal
-    the roadmap finds one, free on the sphere model."""
-    from torchtraj.optim.roadmap import RoadmapSettings, free_states, roadmap_paths
+def test_roadmap_trees_reach_goals_in_a_pocket(mbm_panda):
+    """Goals grasping an object inside a cage (MBM cage, the first six problems, numbers 1..11):
+    the plain lazy PRM (no trees) finds at most one path, its samples rarely land in the pocket's
+    exit; with the trees (task-space children included, the default) the roadmap finds half of
+    them or more (the slow test below: the task-space children's gain on 25), and each path's T waypoints keep its vertices (`_fit`): every segment
+    between two waypoints is free on the sphere model, as the path's edges were."""
+    from torchtraj.optim.roadmap import RoadmapSettings, _edges_free, _StateChecker, free_states, roadmap_paths
 
     robot = make_robot("panda")
-    p = [q for q in mbm_panda if q.family == "cage"][1]
-    model = make_collision_model(robot, "spheres")
-    problem = Problem(robot, p.start[None], p.goal[None], None, p.world, 12)
-    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0))
-    assert not plain.found[0]
-    r = roadmap_paths(problem, model, seed=0, salt=2)
-    assert r.found[0] and r.checks[0] > plain.checks[0]  # the plain pass, then the trees
-    cfg = RoadmapSettings()
-    assert free_states(model, p.world, r.traj, cfg.d_obs, cfg.d_self).all()
+    cage = [q for q in mbm_panda if q.family == "cage"][:6]
+    coll = Planner(robot, backward="none").collision  # the planner's sphere model and self margin
+    model = coll.model
+    world = World.stack([q.world for q in cage])
+    problem = Problem(robot, torch.stack([q.start for q in cage]), torch.stack([q.goal for q in cage]), None, world, 12)
+    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0, d_self=coll.d_self))
+    joint = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, d_self=coll.d_self))
+    r = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(d_self=coll.d_self))
+    assert int(plain.found.sum()) <= 1
+    assert int(r.found.sum()) >= 3 and int(r.found.sum()) >= int(joint.found.sum())
+    # the plain pass, then the trees where it found none
+    assert (r.checks[~plain.found] > plain.checks[~plain.found]).all() and r.found[plain.found].all()
+    cfg = RoadmapSettings(d_self=coll.d_self)
+    ok = r.found.nonzero().flatten()
+    assert free_states(model, world[ok], r.traj[ok], cfg.d_obs, cfg.d_self).all()
+    check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    a, b = r.traj[ok, :-1].reshape(-1, robot.n), r.traj[ok, 1:].reshape(-1, robot.n)
+    free, _ = _edges_free(check, a, b, ok.repeat_interleave(11), cfg)
+    assert free.all()
+
+
+@pytest.mark.slow
+def test_task_space_children_find_more_paths_into_cages(mbm_panda):
+    """MBM cage, numbers 1..49 (25 problems, the half the roadmap was tuned on): the default trees
+    (with task-space children) find at least 1.5 times as many paths as joint-space children
+    alone (measured here 19 against 11; 21 against 7 on the benchmark's float32-parsed problems,
+    whose draws differ)."""
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+
+    robot = make_robot("panda")
+    cage = [q for q in mbm_panda if q.family == "cage" and q.index < 50]
+    coll = Planner(robot, backward="none").collision
+    world = World.stack([q.world for q in cage])
+    problem = Problem(robot, torch.stack([q.start for q in cage]), torch.stack([q.goal for q in cage]), None, world, 12)
+    joint = roadmap_paths(problem, coll.model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, d_self=coll.d_self))
+    r = roadmap_paths(problem, coll.model, seed=0, salt=2, settings=RoadmapSettings(d_self=coll.d_self))
+    print("found: joint-space trees", int(joint.found.sum()), "default", int(r.found.sum()), "of", len(cage))
+    assert int(r.found.sum()) >= 1.5 * int(joint.found.sum()) and int(r.found.sum()) >= 0.6 * len(cage)
+
+
+def test_fit_keeps_the_vertices_of_a_short_polyline():
+    import numpy as np
+
+    from torchtraj.optim.roadmap import _fit, _resample
+
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0], [0.5, 3.0]])
+    out = _fit(path, 10)
+    assert out.shape == (10, 2)
+    for v in path:  # every vertex is a waypoint
+        assert np.abs(out - v).sum(1).min() < 1e-12
+    assert np.allclose(out[0], path[0]) and np.allclose(out[-1], path[-1])
+    # the waypoints run along the polyline in order: the same length as the polyline
+    length = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()  # noqa: E731
+    assert abs(length(out) - length(path)) < 1e-12
+    # the 6 extra points go to the long segment mostly (lengths 1, 3, 0.5)
+    assert ((out[:, 0] == 1.0) & (out[:, 1] > 0) & (out[:, 1] < 3)).sum() >= 3
+    many = np.stack([np.linspace(0, 1, 20), np.linspace(0, 1, 20) ** 2], 1)
+    assert np.allclose(_fit(many, 10), _resample(many, 10))  # more vertices than waypoints
 
 
 def test_roadmap_grows_trees_only_where_the_plain_roadmap_finds_no_path():

@@ -17,7 +17,14 @@ RRT check collisions only where a candidate path needs them, which is what makes
    roadmap. On MBM cage the goal grasps an object inside the cage: on a 256-sample roadmap the
    goal's free component held only the goal (its nearest uniform samples 1.3-2.1 rad away, no free
    edge to them), and the roadmap found 0 of 37 paths in the planner; a tree grows out of such a
-   pocket because each new node extends a free one. Optionally, exit chains of the tip link
+   pocket because each new node extends a free one. Besides the joint-space children, each
+   round grows `task_kids` task-space children per end (a workspace Voronoi bias, Shkolnik &
+   Tedrake 2009): the node whose tip is nearest to a uniform workspace target moves its tip 5 cm
+   toward it, orientation held (a damped least-squares step of the tip's Jacobian). Joint-space
+   steps of 0.3 rad move the hand by decimetres: on MBM cage (Panda, numbers 1..49) the goal
+   tree's kept nodes all had their tip inside the cage, and the roadmap found paths for 7 of 25
+   problems; with 16 task-space children per end and round, 21 of 25 (the retry's budget: 16 ->
+   24 of 25). Optionally, exit chains of the tip link
    (`exit_nodes`: Cartesian retreats in 12 directions) seed the trees; measured on 20 cage
    problems they added nothing to the trees (8 of 20 paths with and without), so they are off by
    default (``exit_steps=0``).
@@ -96,6 +103,10 @@ class RoadmapSettings:
         tree_rounds, tree_kids, tree_step: the RRTs grown from start and goal (`_grow_trees`):
             rounds, children per end and round, and the largest joint-space (Euclidean) length
             of an extension (0 rounds: exit chains only).
+        task_kids, task_step, task_margin, task_hold: the trees' task-space children per end
+            and round (`_grow_trees`): a tree node moves its tip (`tip_link`) by at most
+            `task_step` m toward a uniform target in the box of the two ends' tips widened by
+            `task_margin` m, with the tip's orientation held when `task_hold` (0 kids: none).
     """
 
     samples: int = 256
@@ -114,10 +125,10 @@ class RoadmapSettings:
     tree_rounds: int = 24
     tree_kids: int = 32
     tree_step: float = 0.3
-    task_kids: int = 0
+    task_kids: int = 16
     task_step: float = 0.05
     task_margin: float = 0.3
-    task_hold: bool = False
+    task_hold: bool = True
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
@@ -254,7 +265,10 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     """Trees rooted at start (node 0) and goal (node 1) of each problem: their exit chains, then
     `tree_rounds` rounds of RRT extension (LaValle 1998), all problems and both ends batched: per
     round and end, `tree_kids` uniform targets, each extending the tree's nearest node by at most
-    `tree_step` toward it; a child is kept when it and the edge from its parent are free.
+    `tree_step` toward it, then `task_kids` task-space children (the loop's comment); a child is
+    kept when it and the edge from its parent are free. Slots of round r: 2 * E + r * W + i,
+    W = 2 * (tree_kids + task_kids): the joint-space children of the start, of the goal, then the
+    task-space children of the start, of the goal.
 
     Why: on MBM cage the goal's free component on a 256-sample roadmap held only the goal and its
     exit chains; the nearest uniform samples were 1.3-2.1 rad away and no edge to them was free. A
@@ -451,6 +465,64 @@ def _resample(path: np.ndarray, T: int) -> np.ndarray:
     return np.stack([np.interp(u, s, path[:, j]) for j in range(path.shape[1])], 1)
 
 
+def _fit(path: np.ndarray, T: int) -> np.ndarray:
+    """(T, n) waypoints on the polyline ``path (L, n)`` that keep its vertices where it has at most
+    T of them: every vertex, and the T - L others spread over its segments in proportion to their
+    lengths (largest remainders), equally spaced on each. The segments between the waypoints then
+    lie on the polyline's checked edges, so the seed is as free as the path. (Resampled at equal
+    arc length instead, the 12 waypoints of a roadmap path that winds through a cage's opening cut
+    its corners: on MBM cage/0001, 5 of the 11 segments collided and the SCO abandoned the seed.)
+    With more than T vertices: `_resample` (equal arc length)."""
+    L = len(path)
+    if L > T or L < 2:
+        return _resample(path, T)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)  # (L-1,)
+    extra = T - L
+    share = seg / seg.sum() * extra if seg.sum() > 0 else np.full(L - 1, extra / (L - 1))
+    k = np.floor(share).astype(np.int64)
+    rest = extra - int(k.sum())
+    k[np.argsort(-(share - k), kind="stable")[:rest]] += 1
+    pts = []
+    for i in range(L - 1):
+        u = np.arange(k[i] + 1) / (k[i] + 1)  # the vertex, then k[i] interior points
+        pts.append(path[i] + u[:, None] * (path[i + 1] - path[i]))
+    pts.append(path[-1:])
+    return np.concatenate(pts)
+
+
+def _prune(check: _StateChecker, polys: list, T: int, cfg: RoadmapSettings, checks: Tensor, dt, dev) -> list:
+    """Polylines with at most T vertices where free chords allow: while a polyline has more than
+    T, every second interior vertex (odd ones, then even ones, alternating) whose chord from its
+    predecessor to its successor is free is dropped (non-adjacent: the chords stay valid
+    together), all problems' chords in one batched check per pass; at most 16 passes, or until a
+    pass drops none. (`_fit` keeps the vertices of a polyline of at most T.)"""
+    polys = list(polys)
+    for rnd in range(16):
+        cand = []  # (b, i) vertex i of problem b
+        for b, p in enumerate(polys):
+            if p is not None and len(p) > T:
+                cand += [(b, i) for i in range(1 + rnd % 2, len(p) - 1, 2)]
+        if not cand:
+            break
+        owner = torch.tensor([c[0] for c in cand], device=dev)
+        a = torch.as_tensor(np.stack([polys[b][i - 1] for b, i in cand])).to(dtype=dt, device=dev)
+        c_ = torch.as_tensor(np.stack([polys[b][i + 1] for b, i in cand])).to(dtype=dt, device=dev)
+        with torch.no_grad():
+            ok, cnt = _edges_free(check, a, c_, owner, cfg)
+        checks.index_add_(0, owner.cpu(), cnt.cpu())
+        drop: dict = {}
+        for (b, i), f in zip(cand, ok.tolist()):
+            if f:
+                drop.setdefault(b, []).append(i)
+        if not drop and rnd % 2:
+            break
+        for b, idx in drop.items():
+            # no more than needed: the vertices beyond T, the first ones found free
+            idx = idx[: len(polys[b]) - T]
+            polys[b] = np.delete(polys[b], idx, axis=0)
+    return polys
+
+
 def _at(path: np.ndarray, s: np.ndarray, u: float) -> np.ndarray:
     """The point at arc length u of the polyline with cumulative lengths s."""
     return np.stack([np.interp(u, s, path[:, j]) for j in range(path.shape[1])])
@@ -636,9 +708,10 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     nodes_np = nodes.double().cpu().numpy()
     polys = [nodes_np[b][paths[b]] if found[b] else None for b in range(B)]
     polys = _shortcut(check, polys, problem, seed, salt, cfg, checks, dt, dev)
+    polys = _prune(check, polys, T, cfg, checks, dt, dev)
     out = []
     for b in range(B):
-        out.append(_resample(polys[b], T) if found[b] else np.linspace(s0[b], g0[b], T))
+        out.append(_fit(polys[b], T) if found[b] else np.linspace(s0[b], g0[b], T))
     traj = torch.as_tensor(np.stack(out)).to(start)
     traj[:, 0], traj[:, -1] = start, goal  # exactly the problem's ends
     return RoadmapResult(traj=traj, found=torch.as_tensor(found, device=dev), checks=checks.to(dev))
