@@ -491,35 +491,44 @@ def _fit(path: np.ndarray, T: int) -> np.ndarray:
 
 
 def _prune(check: _StateChecker, polys: list, T: int, cfg: RoadmapSettings, checks: Tensor, dt, dev) -> list:
-    """Polylines with at most T vertices where free chords allow: while a polyline has more than
-    T, every second interior vertex (odd ones, then even ones, alternating) whose chord from its
-    predecessor to its successor is free is dropped (non-adjacent: the chords stay valid
-    together), all problems' chords in one batched check per pass; at most 16 passes, or until a
-    pass drops none. (`_fit` keeps the vertices of a polyline of at most T.)"""
+    """Polylines of more than T vertices reduced to their fewest vertices joined by free chords:
+    every chord between two of a polyline's vertices (its edges are free already) in one batched
+    check for all such problems, then the path over the vertices, in order, with the fewest
+    chords (a shortest path in hops; dynamic programming over the vertex order). `_fit` then
+    keeps the vertices of a polyline of at most T. (Chords of one skipped vertex only, the
+    vertex-by-vertex pruning, left MBM cage/0001's retry path above T, and resampled at equal arc
+    length it collided.)"""
     polys = list(polys)
-    for rnd in range(16):
-        cand = []  # (b, i) vertex i of problem b
-        for b, p in enumerate(polys):
-            if p is not None and len(p) > T:
-                cand += [(b, i) for i in range(1 + rnd % 2, len(p) - 1, 2)]
-        if not cand:
-            break
-        owner = torch.tensor([c[0] for c in cand], device=dev)
-        a = torch.as_tensor(np.stack([polys[b][i - 1] for b, i in cand])).to(dtype=dt, device=dev)
-        c_ = torch.as_tensor(np.stack([polys[b][i + 1] for b, i in cand])).to(dtype=dt, device=dev)
-        with torch.no_grad():
-            ok, cnt = _edges_free(check, a, c_, owner, cfg)
-        checks.index_add_(0, owner.cpu(), cnt.cpu())
-        drop: dict = {}
-        for (b, i), f in zip(cand, ok.tolist()):
-            if f:
-                drop.setdefault(b, []).append(i)
-        if not drop and rnd % 2:
-            break
-        for b, idx in drop.items():
-            # no more than needed: the vertices beyond T, the first ones found free
-            idx = idx[: len(polys[b]) - T]
-            polys[b] = np.delete(polys[b], idx, axis=0)
+    cand = []  # (b, i, j): the chord from vertex i to vertex j > i + 1 of problem b
+    for b, p in enumerate(polys):
+        if p is not None and len(p) > T:
+            L = len(p)
+            cand += [(b, i, j) for i in range(L - 2) for j in range(i + 2, L)]
+    if not cand:
+        return polys
+    owner = torch.tensor([c[0] for c in cand], device=dev)
+    a = torch.as_tensor(np.stack([polys[b][i] for b, i, _ in cand])).to(dtype=dt, device=dev)
+    c_ = torch.as_tensor(np.stack([polys[b][j] for b, _, j in cand])).to(dtype=dt, device=dev)
+    with torch.no_grad():
+        ok, cnt = _edges_free(check, a, c_, owner, cfg)
+    checks.index_add_(0, owner.cpu(), cnt.cpu())
+    free: dict = {}
+    for (b, i, j), f in zip(cand, ok.tolist()):
+        if f:
+            free.setdefault(b, set()).add((i, j))
+    for b in {c[0] for c in cand}:
+        p, fb = polys[b], free.get(b, set())
+        L = len(p)
+        hops, prev = [0] + [L] * (L - 1), [-1] * L
+        for j in range(1, L):
+            for i in range(j):
+                if (i == j - 1 or (i, j) in fb) and hops[i] + 1 < hops[j]:
+                    hops[j], prev[j] = hops[i] + 1, i
+        keep, x = [L - 1], L - 1
+        while x > 0:
+            x = prev[x]
+            keep.append(x)
+        polys[b] = p[keep[::-1]]
     return polys
 
 
