@@ -40,7 +40,10 @@ RRT check collisions only where a candidate path needs them, which is what makes
    found a path within 64 rounds; with 8 per round, 10 of 10 within 24.)
 4. shortcut: a few rounds in which each problem tries chords between random pairs of points of
    its path (one batched check), keeping the free chord that saves the most length.
-5. resample to T waypoints at equal arc length.
+5. waypoints: a path of more than T vertices is cut to its fewest vertices joined by free chords
+   (`_prune`); the T waypoints then keep every vertex, the others spread over the segments by
+   length (`_fit`), so each segment between two waypoints lies on a checked edge (equal arc-length
+   resampling, `_resample`, only for a path still above T).
 
 The check is the verdict of the sphere model's discrete rows at configurations: obstacle pairs
 below ``d_obs`` and self pairs below ``d_self`` collide (`free_states`), computed by
