@@ -362,33 +362,28 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         v = target - src
         L = v.norm(dim=-1, keepdim=True)
         kid = src + v * (cfg.tree_step / L.clamp(min=cfg.tree_step))
-        o = own.repeat_interleave(2 * K)
-        free = check(kid.reshape(-1, n), o).reshape(B, 2 * K)
-        # the edges of the free children only (a child in collision is dropped whatever its edge)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg, free.reshape(-1))
-        checks += 2 * K + cnt.reshape(B, -1).sum(1).cpu()
         nodes[:, base:base + 2 * K] = kid
-        ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
         parent[:, base:base + 2 * K] = pick_t + 2  # slot c is node 2 + c; the roots -2, -1 are nodes 0, 1
         join[:, base:base + 2 * K] = torch.where(L[..., 0] <= cfg.tree_step, other_id, -1)
+        srcs = [src]
         if Kt:
-            tips[:, base:base + 2 * K] = robot.link_poses(kid)[..., tip, :3, 3]
             # task-space children (a task-space Voronoi bias, Shkolnik & Tedrake 2009): a uniform
-            # target point in the workspace box; the end's tree node whose tip is nearest to it
-            # moves its tip by at most `task_step` m toward it (a damped least-squares step of the
-            # tip's positional Jacobian, its orientation free). A hand in a pocket (inside a cage,
-            # under a shelf) leaves it only where its tip moves out through the opening: joint-space
-            # steps of `tree_step` rad move the tip by decimetres and mostly collide there, and on
-            # MBM cage the goal tree's kept nodes all had their tip inside the cage
+            # target point in the workspace box; the end's tree node (of the earlier rounds) whose
+            # tip is nearest to it moves its tip by at most `task_step` m toward it (a damped
+            # least-squares step of the tip's Jacobian, its orientation held with `task_hold`). A
+            # hand in a pocket (inside a cage, under a shelf) leaves it only where its tip moves
+            # out through the opening: joint-space steps of `tree_step` rad move the tip by
+            # decimetres and mostly collide there, and on MBM cage the goal tree's kept nodes all
+            # had their tip inside the cage. Checked with the round's joint-space children (one
+            # call: a check's cost is mostly its fixed number of tensor operations)
             tb = base + 2 * K
             pt = torch.as_tensor(np.stack([g.random((2 * Kt, 3)) for g in gens])).to(start) * box_span[:, None] + box_lo[:, None]
             end_t = torch.arange(2 * Kt, device=dev) // Kt  # (2Kt,)
-            dt_ = torch.cdist(pt, tips[:, :tb])  # (B, 2Kt, tb)
-            mine_t = ok[:, None, :tb] & (side[:tb][None, None, :] == end_t[None, :, None])
-            dt_ = dt_.masked_fill(~mine_t, float("inf"))
             droot = (pt - tip_ends[:, end_t]).norm(dim=-1)  # (B, 2Kt)
-            if tb:
-                dmin_t, arg_t = dt_.min(-1)
+            if base:
+                dt_ = torch.cdist(pt, tips[:, :base])  # (B, 2Kt, base)
+                mine_t = ok[:, None, :base] & (side[:base][None, None, :] == end_t[None, :, None])
+                dmin_t, arg_t = dt_.masked_fill(~mine_t, float("inf")).min(-1)
             else:
                 dmin_t, arg_t = torch.full_like(droot, float("inf")), torch.zeros(B, 2 * Kt, dtype=torch.long, device=dev)
             root_t = droot <= dmin_t
@@ -398,22 +393,24 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
             v = v * (cfg.task_step / v.norm(dim=-1, keepdim=True).clamp(min=cfg.task_step))
             _, J = robot.link_pose_and_jacobian(src_t.reshape(-1, n), tip)
             if cfg.task_hold:  # the orientation held: J's angular rows asked for no rotation
-                vv = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1)
-                Jp = J
+                vv, Jp = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1), J
             else:
                 vv, Jp = v.reshape(-1, 3, 1), J[:, :3]  # (B*2Kt, 3, n)
             lam = _EXIT_DAMPING * torch.eye(Jp.shape[1], dtype=start.dtype, device=dev)
             dq = (Jp.transpose(-1, -2) @ torch.linalg.solve(Jp @ Jp.transpose(-1, -2) + lam, vv))[..., 0]
             dq = dq * (cfg.tree_step / dq.norm(dim=-1, keepdim=True).clamp(min=cfg.tree_step))  # at most a joint-space step
-            kid_t = robot.clamp_to_limits(src_t.reshape(-1, n) + dq).reshape(B, 2 * Kt, n)
-            o = own.repeat_interleave(2 * Kt)
-            free = check(kid_t.reshape(-1, n), o).reshape(B, 2 * Kt)
-            efree, cnt = _edges_free(check, src_t.reshape(-1, n), kid_t.reshape(-1, n), o, cfg, free.reshape(-1))
-            checks += 2 * Kt + cnt.reshape(B, -1).sum(1).cpu()
-            nodes[:, tb:tb + 2 * Kt] = kid_t
-            tips[:, tb:tb + 2 * Kt] = robot.link_poses(kid_t)[..., tip, :3, 3]
-            ok[:, tb:tb + 2 * Kt] = free & efree.reshape(B, 2 * Kt)
+            nodes[:, tb:tb + 2 * Kt] = robot.clamp_to_limits(src_t.reshape(-1, n) + dq).reshape(B, 2 * Kt, n)
             parent[:, tb:tb + 2 * Kt] = torch.where(root_t, end_t[None].expand(B, -1) - 2, arg_t) + 2
+            srcs.append(src_t)
+        kids, src = nodes[:, base:base + W], torch.cat(srcs, 1)  # (B, W, n) the round's children and parents
+        o = own.repeat_interleave(W)
+        free = check(kids.reshape(-1, n), o).reshape(B, W)
+        # the edges of the free children only (a child in collision is dropped whatever its edge)
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1))
+        checks += W + cnt.reshape(B, -1).sum(1).cpu()
+        ok[:, base:base + W] = free & efree.reshape(B, W)
+        if Kt:
+            tips[:, base:base + W] = robot.link_poses(kids)[..., tip, :3, 3]
     return nodes, ok, parent, join, checks
 
 
