@@ -290,7 +290,7 @@ def test_roadmap_trees_reach_goals_in_a_pocket(mbm_panda):
 def test_task_space_children_find_more_paths_into_cages(mbm_panda):
     """MBM cage, numbers 1..49 (25 problems, the half the roadmap was tuned on): the default trees
     (with task-space children) find at least 1.5 times as many paths as joint-space children
-    alone (measured here 19 against 11; 21 against 7 on the benchmark's float32-parsed problems,
+    alone (measured here 17 against 11; 21 against 7 on the benchmark's float32-parsed problems,
     whose draws differ)."""
     from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
 
