@@ -1,5 +1,6 @@
 """Seeds: via-point paths, batch independence of the draws, scene ranking; seeds from elsewhere
 are never trusted without the exact validator."""
+import pytest
 import torch
 from tests.helpers.problems import free_space_problem, make_robot, sphere_obstacle_problem
 
@@ -178,19 +179,20 @@ def test_exit_nodes_translate_the_tip_and_hold_its_orientation():
     assert exit_nodes(robot, q, 0, h).shape == (2, 0, robot.n)
 
 
-def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_only():
+@pytest.mark.parametrize("task", [{}, {"task_kids": 4}, {"task_kids": 4, "task_hold": True}])
+def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_only(task):
     from torchtraj.optim import roadmap as rm
     from torchtraj.optim.seeds import problem_generators
 
     robot = make_robot("panda")
     start, goal, world = _wall_problem(robot)
     model = make_collision_model(robot, "spheres")
-    cfg = rm.RoadmapSettings(exit_steps=2, tree_rounds=4, tree_kids=8)
+    cfg = rm.RoadmapSettings(exit_steps=2, tree_rounds=4, tree_kids=8, **task)
     check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
     problem = Problem(robot, start, goal, None, world, 12)
     lo, span = robot.lower, robot.upper - robot.lower
     nodes, ok, parent, join, checks = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
-    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * cfg.tree_kids
+    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * (cfg.tree_kids + cfg.task_kids)
     assert nodes.shape == (1, C, robot.n) and ok.shape == parent.shape == join.shape == (1, C)
     assert ok.sum() > 0 and int(checks[0]) >= C
     assert (nodes >= lo - 1e-12).all() and (nodes <= robot.upper + 1e-12).all()
@@ -212,22 +214,115 @@ def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_
     assert out[0][1].equal(nodes[0]) and out[1][1].equal(ok[0]) and out[2][1].equal(parent[0]) and out[4][1] == checks[0]
 
 
-def test_roadmap_trees_reach_a_goal_in_a_pocket(mbm_panda):
-    """A goal grasping an object inside a cage (MBM cage): the plain lazy PRM (no trees) finds no
-    path, its samples never land in the pocket's exit; with the trees grown from start and goal
-    the roadmap finds one, free on the sphere model."""
-    from torchtraj.optim.roadmap import RoadmapSettings, free_states, roadmap_paths
+@pytest.mark.parametrize("hold", [False, True])
+def test_task_space_children_step_the_tip_toward_workspace_targets(hold):
+    """The trees' task-space children (RoadmapSettings.task_kids): each kept one moves the tip of
+    its parent (the tree node whose tip is nearest to a workspace target) by at most about
+    task_step m, with the tip's orientation held when task_hold; they reach farther from the
+    roots in the workspace than task_step (the tree grows), and every one is free with its edge."""
+    from torchtraj.optim import roadmap as rm
+    from torchtraj.optim.seeds import problem_generators
 
     robot = make_robot("panda")
-    p = [q for q in mbm_panda if q.family == "cage"][1]
+    start, goal = free_space_problem(robot, batch=2, seed=4)
+    world = World.empty(2, dtype=robot.dtype)
     model = make_collision_model(robot, "spheres")
-    problem = Problem(robot, p.start[None], p.goal[None], None, p.world, 12)
-    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0))
-    assert not plain.found[0]
-    r = roadmap_paths(problem, model, seed=0, salt=2)
-    assert r.found[0] and r.checks[0] > plain.checks[0]  # the plain pass, then the trees
-    cfg = RoadmapSettings()
-    assert free_states(model, p.world, r.traj, cfg.d_obs, cfg.d_self).all()
+    cfg = rm.RoadmapSettings(tree_rounds=6, tree_kids=0, task_kids=6, task_step=0.04, task_hold=hold)
+    check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    problem = Problem(robot, start, goal, None, world, 12)
+    lo, span = robot.lower, robot.upper - robot.lower
+    nodes, ok, parent, join, _ = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
+    assert nodes.shape == (2, 2 * 6 * 6, robot.n) and (join < 0).all()
+    li = rm.tip_link(robot)
+    for b in range(2):
+        full = torch.cat([start[b:b + 1], goal[b:b + 1], nodes[b]])
+        kept = ok[b].nonzero().flatten()
+        assert len(kept) > 0.5 * nodes.shape[1]  # free space: most steps are kept (joint limits clip a few)
+        T = robot.link_poses(full)[:, li]  # (V, 4, 4)
+        par = parent[b, kept]
+        assert ((par < 2) | ok[b, (par - 2).clamp(min=0)]).all() and (par < kept + 2).all()
+        step = (T[kept + 2, :3, 3] - T[par, :3, 3]).norm(dim=-1)
+        assert (step <= 1.25 * cfg.task_step).all(), step.max()  # a linearized step: within 25%
+        assert (step > 0.2 * cfg.task_step).float().mean() > 0.8
+        if hold:
+            rel = T[par, :3, :3].transpose(-1, -2) @ T[kept + 2, :3, :3]
+            assert (rel - torch.eye(3, dtype=robot.dtype)).abs().amax() < 0.05
+        root = T[:2, :3, 3]
+        side = torch.arange(nodes.shape[1]) // 6 % 2  # per round: 6 children of the start, then 6 of the goal
+        reach = (T[kept + 2, :3, 3] - root[side[kept]]).norm(dim=-1)
+        assert reach.max() > 2.5 * cfg.task_step
+
+
+def test_roadmap_trees_reach_goals_in_a_pocket(mbm_panda):
+    """Goals grasping an object inside a cage (MBM cage, the first six problems, numbers 1..11):
+    the plain lazy PRM (no trees) finds at most one path, its samples rarely land in the pocket's
+    exit; with the trees (task-space children included, the default) the roadmap finds half of
+    them or more (the slow test below: the task-space children's gain on 25), and a path's T
+    waypoints keep its vertices (`_fit`) where it has at most T after `_prune`: the segments
+    between waypoints are free on the sphere model, as the path's edges were."""
+    from torchtraj.optim.roadmap import RoadmapSettings, _edges_free, _StateChecker, free_states, roadmap_paths
+
+    robot = make_robot("panda")
+    cage = [q for q in mbm_panda if q.family == "cage"][:6]
+    coll = Planner(robot, backward="none").collision  # the planner's sphere model and self margin
+    model = coll.model
+    world = World.stack([q.world for q in cage])
+    problem = Problem(robot, torch.stack([q.start for q in cage]), torch.stack([q.goal for q in cage]), None, world, 12)
+    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0, d_self=coll.d_self))
+    joint = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, d_self=coll.d_self))
+    r = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(d_self=coll.d_self))
+    assert int(plain.found.sum()) <= 1
+    assert int(r.found.sum()) >= 3 and int(r.found.sum()) >= int(joint.found.sum())
+    # the plain pass, then the trees where it found none
+    assert (r.checks[~plain.found] > plain.checks[~plain.found]).all() and r.found[plain.found].all()
+    cfg = RoadmapSettings(d_self=coll.d_self)
+    ok = r.found.nonzero().flatten()
+    assert free_states(model, world[ok], r.traj[ok], cfg.d_obs, cfg.d_self).all()
+    check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    a, b = r.traj[ok, :-1].reshape(-1, robot.n), r.traj[ok, 1:].reshape(-1, robot.n)
+    free, _ = _edges_free(check, a, b, ok.repeat_interleave(11), cfg)
+    # a path that keeps more than T vertices after `_prune` is resampled at equal arc length,
+    # whose segments may cut a corner: nearly all segments free, not all
+    assert free.float().mean() > 0.9, free
+
+
+@pytest.mark.slow
+def test_task_space_children_find_more_paths_into_cages(mbm_panda):
+    """MBM cage, numbers 1..49 (25 problems, the half the roadmap was tuned on): the default trees
+    (with task-space children) find at least 1.5 times as many paths as joint-space children
+    alone (measured here 17 against 11; 21 against 7 on the benchmark's float32-parsed problems,
+    whose draws differ)."""
+    from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+
+    robot = make_robot("panda")
+    cage = [q for q in mbm_panda if q.family == "cage" and q.index < 50]
+    coll = Planner(robot, backward="none").collision
+    world = World.stack([q.world for q in cage])
+    problem = Problem(robot, torch.stack([q.start for q in cage]), torch.stack([q.goal for q in cage]), None, world, 12)
+    joint = roadmap_paths(problem, coll.model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, d_self=coll.d_self))
+    r = roadmap_paths(problem, coll.model, seed=0, salt=2, settings=RoadmapSettings(d_self=coll.d_self))
+    print("found: joint-space trees", int(joint.found.sum()), "default", int(r.found.sum()), "of", len(cage))
+    assert int(r.found.sum()) >= 1.5 * int(joint.found.sum()) and int(r.found.sum()) >= 0.6 * len(cage)
+
+
+def test_fit_keeps_the_vertices_of_a_short_polyline():
+    import numpy as np
+
+    from torchtraj.optim.roadmap import _fit, _resample
+
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0], [0.5, 3.0]])
+    out = _fit(path, 10)
+    assert out.shape == (10, 2)
+    for v in path:  # every vertex is a waypoint
+        assert np.abs(out - v).sum(1).min() < 1e-12
+    assert np.allclose(out[0], path[0]) and np.allclose(out[-1], path[-1])
+    # the waypoints run along the polyline in order: the same length as the polyline
+    length = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()  # noqa: E731
+    assert abs(length(out) - length(path)) < 1e-12
+    # the 6 extra points go to the long segment mostly (lengths 1, 3, 0.5)
+    assert ((out[:, 0] == 1.0) & (out[:, 1] > 0) & (out[:, 1] < 3)).sum() >= 3
+    many = np.stack([np.linspace(0, 1, 20), np.linspace(0, 1, 20) ** 2], 1)
+    assert np.allclose(_fit(many, 10), _resample(many, 10))  # more vertices than waypoints
 
 
 def test_roadmap_grows_trees_only_where_the_plain_roadmap_finds_no_path():

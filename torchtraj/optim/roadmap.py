@@ -17,7 +17,14 @@ RRT check collisions only where a candidate path needs them, which is what makes
    roadmap. On MBM cage the goal grasps an object inside the cage: on a 256-sample roadmap the
    goal's free component held only the goal (its nearest uniform samples 1.3-2.1 rad away, no free
    edge to them), and the roadmap found 0 of 37 paths in the planner; a tree grows out of such a
-   pocket because each new node extends a free one. Optionally, exit chains of the tip link
+   pocket because each new node extends a free one. Besides the joint-space children, each
+   round grows `task_kids` task-space children per end (a workspace Voronoi bias, Shkolnik &
+   Tedrake 2009): the node whose tip is nearest to a uniform workspace target moves its tip 5 cm
+   toward it, orientation held (a damped least-squares step of the tip's Jacobian). Joint-space
+   steps of 0.3 rad move the hand by decimetres: on MBM cage (Panda, numbers 1..49) the goal
+   tree's kept nodes all had their tip inside the cage, and the roadmap found paths for 7 of 25
+   problems; with 16 task-space children per end and round, 21 of 25 (the retry's budget: 16 ->
+   24 of 25). Optionally, exit chains of the tip link
    (`exit_nodes`: Cartesian retreats in 12 directions) seed the trees; measured on 20 cage
    problems they added nothing to the trees (8 of 20 paths with and without), so they are off by
    default (``exit_steps=0``).
@@ -33,7 +40,10 @@ RRT check collisions only where a candidate path needs them, which is what makes
    found a path within 64 rounds; with 8 per round, 10 of 10 within 24.)
 4. shortcut: a few rounds in which each problem tries chords between random pairs of points of
    its path (one batched check), keeping the free chord that saves the most length.
-5. resample to T waypoints at equal arc length.
+5. waypoints: a path of more than T vertices is cut to its fewest vertices joined by free chords
+   (`_prune`); the T waypoints then keep every vertex, the others spread over the segments by
+   length (`_fit`), so each segment between two waypoints lies on a checked edge (equal arc-length
+   resampling, `_resample`, only for a path still above T).
 
 The check is the verdict of the sphere model's discrete rows at configurations: obstacle pairs
 below ``d_obs`` and self pairs below ``d_self`` collide (`free_states`), computed by
@@ -96,6 +106,10 @@ class RoadmapSettings:
         tree_rounds, tree_kids, tree_step: the RRTs grown from start and goal (`_grow_trees`):
             rounds, children per end and round, and the largest joint-space (Euclidean) length
             of an extension (0 rounds: exit chains only).
+        task_kids, task_step, task_margin, task_hold: the trees' task-space children per end
+            and round (`_grow_trees`): a tree node moves its tip (`tip_link`) by at most
+            `task_step` m toward a uniform target in the box of the two ends' tips widened by
+            `task_margin` m, with the tip's orientation held when `task_hold` (0 kids: none).
     """
 
     samples: int = 256
@@ -114,15 +128,19 @@ class RoadmapSettings:
     tree_rounds: int = 24
     tree_kids: int = 32
     tree_step: float = 0.3
+    task_kids: int = 16
+    task_step: float = 0.05
+    task_margin: float = 0.3
+    task_hold: bool = True
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
-                 "tree_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
+                 "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
         for name, low in least.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
-        for name in ("step", "local_std", "exit_step", "tree_step"):
+        for name in ("step", "local_std", "exit_step", "tree_step", "task_step", "task_margin"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -250,7 +268,10 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     """Trees rooted at start (node 0) and goal (node 1) of each problem: their exit chains, then
     `tree_rounds` rounds of RRT extension (LaValle 1998), all problems and both ends batched: per
     round and end, `tree_kids` uniform targets, each extending the tree's nearest node by at most
-    `tree_step` toward it; a child is kept when it and the edge from its parent are free.
+    `tree_step` toward it, then `task_kids` task-space children (the loop's comment); a child is
+    kept when it and the edge from its parent are free. Slots of round r: 2 * E + r * W + i,
+    W = 2 * (tree_kids + task_kids): the joint-space children of the start, of the goal, then the
+    task-space children of the start, of the goal.
 
     Why: on MBM cage the goal's free component on a 256-sample roadmap held only the goal and its
     exit chains; the nearest uniform samples were 1.3-2.1 rad away and no edge to them was free. A
@@ -267,7 +288,9 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     S, R, K = cfg.exit_steps, cfg.tree_rounds, cfg.tree_kids
     ends = torch.stack([start, goal], 1)  # (B, 2, n)
     E = 12 * S
-    C = 2 * E + 2 * R * K
+    Kt = cfg.task_kids if R else 0
+    W = 2 * K + 2 * Kt  # slots per round: K joint-space children per end, then Kt task-space ones per end
+    C = 2 * E + R * W
     nodes = start[:, None].expand(B, C, n).clone()
     ok = torch.zeros(B, C, dtype=torch.bool, device=dev)
     parent = torch.zeros(B, C, dtype=torch.long, device=dev)
@@ -288,11 +311,21 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
     side = torch.arange(C, device=dev) // E if S else torch.zeros(C, dtype=torch.long, device=dev)
-    side[2 * E:] = (torch.arange(2 * R * K, device=dev) // K) % 2  # the end of each grown slot
+    per_round = torch.cat([torch.arange(2 * K, device=dev) // max(K, 1), torch.arange(2 * Kt, device=dev) // max(Kt, 1)])
+    side[2 * E:] = per_round.repeat(R)  # the end of each grown slot
     side_np = side.cpu().numpy()
     ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
+    if Kt:
+        tip = tip_link(robot)
+        with torch.no_grad():
+            tips = robot.link_poses(nodes)[..., tip, :3, 3]  # (B, C, 3) the tip of every slot (kept or not)
+            tip_ends = robot.link_poses(ends)[..., tip, :3, 3]  # (B, 2, 3)
+        # the workspace the task-space targets are drawn from: the box of the two ends' tips,
+        # `task_margin` m wider on every side
+        box_lo = tip_ends.amin(1) - cfg.task_margin  # (B, 3)
+        box_span = tip_ends.amax(1) + cfg.task_margin - box_lo
     for r in range(R):
-        base = 2 * E + 2 * r * K
+        base = 2 * E + r * W
         # RRT extension: each child extends its end's tree node nearest (joint-space Euclidean) to
         # a uniform target by at most tree_step toward it (Voronoi bias: the tree's frontier grows)
         target = torch.as_tensor(np.stack([g.random((2 * K, n)) for g in gens])).to(start) * span + lo  # (B, 2K, n)
@@ -329,15 +362,55 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         v = target - src
         L = v.norm(dim=-1, keepdim=True)
         kid = src + v * (cfg.tree_step / L.clamp(min=cfg.tree_step))
-        o = own.repeat_interleave(2 * K)
-        free = check(kid.reshape(-1, n), o).reshape(B, 2 * K)
-        # the edges of the free children only (a child in collision is dropped whatever its edge)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kid.reshape(-1, n), o, cfg, free.reshape(-1))
-        checks += 2 * K + cnt.reshape(B, -1).sum(1).cpu()
         nodes[:, base:base + 2 * K] = kid
-        ok[:, base:base + 2 * K] = free & efree.reshape(B, 2 * K)
         parent[:, base:base + 2 * K] = pick_t + 2  # slot c is node 2 + c; the roots -2, -1 are nodes 0, 1
         join[:, base:base + 2 * K] = torch.where(L[..., 0] <= cfg.tree_step, other_id, -1)
+        srcs = [src]
+        if Kt:
+            # task-space children (a task-space Voronoi bias, Shkolnik & Tedrake 2009): a uniform
+            # target point in the workspace box; the end's tree node (of the earlier rounds) whose
+            # tip is nearest to it moves its tip by at most `task_step` m toward it (a damped
+            # least-squares step of the tip's Jacobian, its orientation held with `task_hold`). A
+            # hand in a pocket (inside a cage, under a shelf) leaves it only where its tip moves
+            # out through the opening: joint-space steps of `tree_step` rad move the tip by
+            # decimetres and mostly collide there, and on MBM cage the goal tree's kept nodes all
+            # had their tip inside the cage. Checked with the round's joint-space children (one
+            # call: a check's cost is mostly its fixed number of tensor operations)
+            tb = base + 2 * K
+            pt = torch.as_tensor(np.stack([g.random((2 * Kt, 3)) for g in gens])).to(start) * box_span[:, None] + box_lo[:, None]
+            end_t = torch.arange(2 * Kt, device=dev) // Kt  # (2Kt,)
+            droot = (pt - tip_ends[:, end_t]).norm(dim=-1)  # (B, 2Kt)
+            if base:
+                dt_ = torch.cdist(pt, tips[:, :base])  # (B, 2Kt, base)
+                mine_t = ok[:, None, :base] & (side[:base][None, None, :] == end_t[None, :, None])
+                dmin_t, arg_t = dt_.masked_fill(~mine_t, float("inf")).min(-1)
+            else:
+                dmin_t, arg_t = torch.full_like(droot, float("inf")), torch.zeros(B, 2 * Kt, dtype=torch.long, device=dev)
+            root_t = droot <= dmin_t
+            src_t = torch.where(root_t[..., None], ends[:, end_t], torch.gather(nodes, 1, arg_t[..., None].expand(B, 2 * Kt, n)))
+            ptip = torch.where(root_t[..., None], tip_ends[:, end_t], torch.gather(tips, 1, arg_t[..., None].expand(B, 2 * Kt, 3)))
+            v = pt - ptip
+            v = v * (cfg.task_step / v.norm(dim=-1, keepdim=True).clamp(min=cfg.task_step))
+            _, J = robot.link_pose_and_jacobian(src_t.reshape(-1, n), tip)
+            if cfg.task_hold:  # the orientation held: J's angular rows asked for no rotation
+                vv, Jp = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1), J
+            else:
+                vv, Jp = v.reshape(-1, 3, 1), J[:, :3]  # (B*2Kt, 3, n)
+            lam = _EXIT_DAMPING * torch.eye(Jp.shape[1], dtype=start.dtype, device=dev)
+            dq = (Jp.transpose(-1, -2) @ torch.linalg.solve(Jp @ Jp.transpose(-1, -2) + lam, vv))[..., 0]
+            dq = dq * (cfg.tree_step / dq.norm(dim=-1, keepdim=True).clamp(min=cfg.tree_step))  # at most a joint-space step
+            nodes[:, tb:tb + 2 * Kt] = robot.clamp_to_limits(src_t.reshape(-1, n) + dq).reshape(B, 2 * Kt, n)
+            parent[:, tb:tb + 2 * Kt] = torch.where(root_t, end_t[None].expand(B, -1) - 2, arg_t) + 2
+            srcs.append(src_t)
+        kids, src = nodes[:, base:base + W], torch.cat(srcs, 1)  # (B, W, n) the round's children and parents
+        o = own.repeat_interleave(W)
+        free = check(kids.reshape(-1, n), o).reshape(B, W)
+        # the edges of the free children only (a child in collision is dropped whatever its edge)
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1))
+        checks += W + cnt.reshape(B, -1).sum(1).cpu()
+        ok[:, base:base + W] = free & efree.reshape(B, W)
+        if Kt:
+            tips[:, base:base + W] = robot.link_poses(kids)[..., tip, :3, 3]
     return nodes, ok, parent, join, checks
 
 
@@ -390,6 +463,73 @@ def _resample(path: np.ndarray, T: int) -> np.ndarray:
         return np.repeat(path[:1], T, 0)
     u = np.linspace(0, s[-1], T)
     return np.stack([np.interp(u, s, path[:, j]) for j in range(path.shape[1])], 1)
+
+
+def _fit(path: np.ndarray, T: int) -> np.ndarray:
+    """(T, n) waypoints on the polyline ``path (L, n)`` that keep its vertices where it has at most
+    T of them: every vertex, and the T - L others spread over its segments in proportion to their
+    lengths (largest remainders), equally spaced on each. The segments between the waypoints then
+    lie on the polyline's checked edges, so the seed is as free as the path. (Resampled at equal
+    arc length instead, the 12 waypoints of a roadmap path that winds through a cage's opening cut
+    its corners: on MBM cage/0001, 5 of the 11 segments collided and the SCO abandoned the seed.)
+    With more than T vertices: `_resample` (equal arc length)."""
+    L = len(path)
+    if L > T or L < 2:
+        return _resample(path, T)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)  # (L-1,)
+    extra = T - L
+    share = seg / seg.sum() * extra if seg.sum() > 0 else np.full(L - 1, extra / (L - 1))
+    k = np.floor(share).astype(np.int64)
+    rest = extra - int(k.sum())
+    k[np.argsort(-(share - k), kind="stable")[:rest]] += 1
+    pts = []
+    for i in range(L - 1):
+        u = np.arange(k[i] + 1) / (k[i] + 1)  # the vertex, then k[i] interior points
+        pts.append(path[i] + u[:, None] * (path[i + 1] - path[i]))
+    pts.append(path[-1:])
+    return np.concatenate(pts)
+
+
+def _prune(check: _StateChecker, polys: list, T: int, cfg: RoadmapSettings, checks: Tensor, dt, dev) -> list:
+    """Polylines of more than T vertices reduced to their fewest vertices joined by free chords:
+    every chord between two of a polyline's vertices (its edges are free already) in one batched
+    check for all such problems, then the path over the vertices, in order, with the fewest
+    chords (a shortest path in hops; dynamic programming over the vertex order). `_fit` then
+    keeps the vertices of a polyline of at most T. (Chords of one skipped vertex only, the
+    vertex-by-vertex pruning, left MBM cage/0001's retry path above T, and resampled at equal arc
+    length it collided.)"""
+    polys = list(polys)
+    cand = []  # (b, i, j): the chord from vertex i to vertex j > i + 1 of problem b
+    for b, p in enumerate(polys):
+        if p is not None and len(p) > T:
+            L = len(p)
+            cand += [(b, i, j) for i in range(L - 2) for j in range(i + 2, L)]
+    if not cand:
+        return polys
+    owner = torch.tensor([c[0] for c in cand], device=dev)
+    a = torch.as_tensor(np.stack([polys[b][i] for b, i, _ in cand])).to(dtype=dt, device=dev)
+    c_ = torch.as_tensor(np.stack([polys[b][j] for b, _, j in cand])).to(dtype=dt, device=dev)
+    with torch.no_grad():
+        ok, cnt = _edges_free(check, a, c_, owner, cfg)
+    checks.index_add_(0, owner.cpu(), cnt.cpu())
+    free: dict = {}
+    for (b, i, j), f in zip(cand, ok.tolist()):
+        if f:
+            free.setdefault(b, set()).add((i, j))
+    for b in {c[0] for c in cand}:
+        p, fb = polys[b], free.get(b, set())
+        L = len(p)
+        hops, prev = [0] + [L] * (L - 1), [-1] * L
+        for j in range(1, L):
+            for i in range(j):
+                if (i == j - 1 or (i, j) in fb) and hops[i] + 1 < hops[j]:
+                    hops[j], prev[j] = hops[i] + 1, i
+        keep, x = [L - 1], L - 1
+        while x > 0:
+            x = prev[x]
+            keep.append(x)
+        polys[b] = p[keep[::-1]]
+    return polys
 
 
 def _at(path: np.ndarray, s: np.ndarray, u: float) -> np.ndarray:
@@ -577,9 +717,10 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     nodes_np = nodes.double().cpu().numpy()
     polys = [nodes_np[b][paths[b]] if found[b] else None for b in range(B)]
     polys = _shortcut(check, polys, problem, seed, salt, cfg, checks, dt, dev)
+    polys = _prune(check, polys, T, cfg, checks, dt, dev)
     out = []
     for b in range(B):
-        out.append(_resample(polys[b], T) if found[b] else np.linspace(s0[b], g0[b], T))
+        out.append(_fit(polys[b], T) if found[b] else np.linspace(s0[b], g0[b], T))
     traj = torch.as_tensor(np.stack(out)).to(start)
     traj[:, 0], traj[:, -1] = start, goal  # exactly the problem's ends
     return RoadmapResult(traj=traj, found=torch.as_tensor(found, device=dev), checks=checks.to(dev))
