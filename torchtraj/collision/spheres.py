@@ -29,6 +29,7 @@ product. Everything is batched torch on the inputs' device.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,6 +207,8 @@ class SphereCollisionModel(CollisionModel):
 
     _CULL_MARGIN = 1e-4  # m: far above the round-off of the bounds it guards (float32 included)
     _GROUPS = 4  # sphere groups per link (the padded layout is (Lc, G, Mg))
+    _MEMO_WAYPOINTS = 2  # discrete calls of at most this many waypoints are memoized (`_memo_rows`)
+    _MEMO_SIZE = 4096  # problems kept in the memo (cleared when full)
 
     def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14,
                  cull_self_pairs: bool = True, **fit_options) -> None:
@@ -228,6 +231,7 @@ class SphereCollisionModel(CollisionModel):
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
         self._table_cache = None  # (key, ObstacleTable) of the last world (`_table`)
+        self._memo = {}  # discrete rows of few waypoints per problem (`_memo_rows`)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -282,6 +286,10 @@ class SphereCollisionModel(CollisionModel):
         if self.cull_self_pairs and pairs:
             floor = self_pair_floor(self)
         self.register_buffer("self_pair_floor", floor.to(dt), persistent=False)  # (P,)
+
+    def _apply(self, fn, *args, **kwargs):
+        self._memo = {}  # rows of the buffers before (a move or conversion makes new ones)
+        return super()._apply(fn, *args, **kwargs)
 
     # ------------------------------------------------------------------ public pieces
     def sphere_kinematics(self, q: Tensor, jacobian: bool) -> SphereKinematics:
@@ -363,6 +371,12 @@ class SphereCollisionModel(CollisionModel):
         d_self_max = float(d_self_max)
         if continuous and T < 2:
             return CollisionRows.empty(n, traj.dtype, traj.device, True)
+        if not continuous and T <= self._MEMO_WAYPOINTS:
+            return self._memo_rows(traj, world, d_max, self_collision, d_self_max)
+        return self._rows(traj, world, d_max, continuous, self_collision, d_self_max)
+
+    def _rows(self, traj, world, d_max, continuous, self_collision, d_self_max) -> CollisionRows:
+        B, T, n = traj.shape
         with torch.no_grad():
             q = traj.detach().reshape(B * T, n)  # (BT, n)
             kin = self.sphere_kinematics(q, jacobian=True)
@@ -382,6 +396,67 @@ class SphereCollisionModel(CollisionModel):
         if not parts:
             return CollisionRows.empty(n, traj.dtype, traj.device, continuous)
         return CollisionRows.cat(parts)
+
+    def _memo_rows(self, traj: Tensor, world: World, d_max: float, self_collision: bool,
+                   d_self_max: float) -> CollisionRows:
+        """`_rows` of a discrete call of few waypoints, problem by problem from the memo of earlier
+        calls (`_memo`), measured only for the problems not seen before.
+
+        The SCO linearizes the sub-batches of still running problems again and again, and each
+        linearization asks for the discrete rows of the problems' fixed end poses (the start, a joint
+        goal): the same configurations in the same scenes every time. A problem's rows depend only on
+        its own configurations and scene (every stage of `_rows` works per candidate of one problem),
+        so they are kept per problem, keyed by the bytes of its configurations and of its scene's
+        tensors (and its meshes by identity; the memo holds them, so an identity is never reused) and
+        the call's settings, and assembled in the order `_rows` gives: obstacle rows before self
+        rows, each by problem. Values: those of the call that first measured the problem.
+        """
+        B, T, n = traj.shape
+        settings = (T, d_max, d_self_max, bool(self_collision), self.cull_self_pairs, str(traj.dtype), str(traj.device))
+        q = traj.detach().reshape(B, -1).cpu().numpy()
+        w = [x.detach().reshape(B, -1).cpu().numpy() for x in (world.kind, world.size, world.position,
+                                                              world.quaternion, world.mask)]
+        keys = [(settings, q[b].tobytes()) + tuple(x[b].tobytes() for x in w)
+                + tuple(id(v) for v in world.mesh_vertices[b]) for b in range(B)]
+        memo = self._memo
+        miss = [b for b in range(B) if keys[b] not in memo]
+        if miss:
+            sub = miss if len(miss) < B else None
+            idx = None if sub is None else torch.tensor(sub, dtype=torch.long, device=traj.device)
+            got = self._rows(traj if sub is None else traj.index_select(0, idx), world if sub is None else world[idx],
+                             d_max, False, self_collision, d_self_max)
+            gb = got.batch.cpu().numpy()
+            gs = (got.other < 0).cpu().numpy()
+            if len(memo) + len(miss) > self._MEMO_SIZE:
+                memo.clear()
+            for j, b in enumerate(miss):
+                mine = gb == j
+                memo[keys[b]] = (got, np.flatnonzero(mine & ~gs), np.flatnonzero(mine & gs),
+                                 list(world.mesh_vertices[b]))
+            if sub is None:  # every problem measured now: `_rows`'s own result
+                return dataclasses.replace(got)
+        # the rows of each source call in the order of the answer: obstacle rows, then self rows, by problem
+        order, new_batch, srcs = [], [], {}
+        for part in (1, 2):
+            for b in range(B):
+                entry = memo[keys[b]]
+                ix = entry[part]
+                if ix.shape[0] == 0:
+                    continue
+                src = srcs.setdefault(id(entry[0]), (entry[0], []))
+                src[1].append((len(new_batch), ix))
+                new_batch.append(np.full(ix.shape[0], b, dtype=np.int64))
+        if not new_batch:
+            return CollisionRows.empty(n, traj.dtype, traj.device, False)
+        pieces, pos = [], []
+        for rows, segs in srcs.values():
+            pieces.append(rows.select(torch.as_tensor(np.concatenate([ix for _, ix in segs]), device=traj.device)))
+            pos.append(np.concatenate([np.full(ix.shape[0], k, dtype=np.int64) for k, ix in segs]))
+        out = pieces[0] if len(pieces) == 1 else CollisionRows.cat(pieces)
+        if len(pieces) > 1:  # the segments from several calls back into the answer's order
+            out = out.select(torch.as_tensor(np.argsort(np.concatenate(pos), kind="stable"), device=traj.device))
+        out.batch = torch.as_tensor(np.concatenate(new_batch), device=traj.device)
+        return out
 
     def _table(self, world: World) -> ObstacleTable:
         """`ObstacleTable.from_world`, kept for the last world seen: the SCO linearizes one world
