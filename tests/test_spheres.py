@@ -649,3 +649,57 @@ def test_model_refuses_robots_without_joint_axes():
         dtype = F64
     with pytest.raises(TypeError, match="robot"):
         make_collision_model(Bare(), "spheres", fit=object())
+
+
+_ROW_FIELDS = ("batch", "time", "link", "other", "sd", "normal", "point_robot", "point_other", "alpha", "jac")
+
+
+def _same_rows(a, b, atol=0.0):
+    """Rows equal field by field: the integer fields exactly, the floats within ``atol`` (0: bitwise)."""
+    for f in _ROW_FIELDS:
+        x, y = getattr(a, f), getattr(b, f)
+        if x.shape != y.shape or not (torch.equal(x, y) if atol == 0 or not x.is_floating_point()
+                                      else torch.allclose(x, y, rtol=0, atol=atol)):
+            return False
+    return True
+
+
+def _rows_of(rows, idx):
+    """The rows of problems ``idx`` (in that order, renumbered 0..) in `rows`'s own order: obstacle rows
+    before self rows, each by problem."""
+    sel = [torch.nonzero((rows.batch == j) & (rows.other >= 0 if part else rows.other < 0)).flatten()
+           for part in (1, 0) for j in idx]
+    out = rows.select(torch.cat(sel))
+    out.batch = torch.cat([torch.full_like(x, k) for part in (1, 0) for k, x in enumerate(sel[:len(idx)] if part
+                           else sel[len(idx):])])
+    return out
+
+
+@pytest.mark.parametrize("T", [1, 2])
+def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mbm64, T):
+    """`SphereCollisionModel._memo_rows`: a discrete call of few waypoints (the SCO's end poses) gives each
+    problem the rows of the call that first measured it, in `_rows`'s order, in any sub-batch; a
+    problem measured in another sub-batch has the same rows up to the last bits (sin and cos of
+    vectorized and scalar loops differ in the last bit, so a batch's composition reaches the floats)."""
+    model = make_collision_model(robot64, "spheres")  # an empty memo
+    world, start, goal = stack_problems(mbm64)
+    ends = torch.stack([start, goal], 1)[:, :T]  # (3, T, n) the fixed end poses
+    fresh = lambda q, w, d=0.05: model._rows(q, w, d, False, True, -0.01)  # noqa: E731  (no memo)
+    first = model.rows(ends, world, 0.05, d_self_max=-0.01)  # all measured, remembered
+    assert first.num_rows > 0 and _same_rows(first, fresh(ends, world))
+    for idx in ([2, 0], [1], [0, 1, 2], [2, 1, 0]):  # sub-batches in other orders: from the memo
+        i = torch.tensor(idx)
+        got = model.rows(ends[i], world[i], 0.05, d_self_max=-0.01)
+        assert _same_rows(got, _rows_of(first, idx)), idx
+        assert _same_rows(got, fresh(ends[i], world[i]), atol=1e-12), idx
+    mixed = torch.stack([ends[0], ends[1] + 0.05, ends[2]])  # one problem new: measured, the others remembered
+    ref = fresh(mixed, world)
+    got = model.rows(mixed, world, 0.05, d_self_max=-0.01)
+    assert _same_rows(got, ref, atol=1e-12) and _same_rows(_rows_of(got, [0, 2]), _rows_of(first, [0, 2]))
+    assert not _same_rows(_rows_of(got, [1]), _rows_of(first, [1]), atol=1e-12)
+    # other settings, or a scene changed in place, are measured again
+    assert _same_rows(model.rows(ends, world, 0.02, d_self_max=-0.01), fresh(ends, world, 0.02))
+    moved = world[[0, 1, 2]]
+    moved.position.add_(0.03)
+    assert _same_rows(model.rows(ends, moved, 0.05, d_self_max=-0.01), fresh(ends, moved))
+    assert not _same_rows(fresh(ends, moved), first, atol=1e-12)
