@@ -678,8 +678,8 @@ def _rows_of(rows, idx):
 @pytest.mark.parametrize("T", [1, 2])
 def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mbm64, T):
     """`SphereCollisionModel._memo_rows`: a discrete call of few waypoints (the SCO's end poses) gives each
-    problem the rows of the call that first measured it, in `_rows`'s order, in any sub-batch; a
-    problem measured in another sub-batch has the same rows up to the last bits (sin and cos of
+    configuration the rows of the call that first measured it, in `_rows`'s order, in any sub-batch; a
+    configuration measured in another sub-batch has the same rows up to the last bits (sin and cos of
     vectorized and scalar loops differ in the last bit, so a batch's composition reaches the floats)."""
     model = make_collision_model(robot64, "spheres")  # an empty memo
     world, start, goal = stack_problems(mbm64)
@@ -697,6 +697,10 @@ def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mb
     got = model.rows(mixed, world, 0.05, d_self_max=-0.01)
     assert _same_rows(got, ref, atol=1e-12) and _same_rows(_rows_of(got, [0, 2]), _rows_of(first, [0, 2]))
     assert not _same_rows(_rows_of(got, [1]), _rows_of(first, [1]), atol=1e-12)
+    # a configuration known at another waypoint (the goal of a pose target moves, the start stays)
+    swap = torch.stack([ends[:, -1], ends[:, 0] + 0.01], 1)[:, :T]  # (3, T, n)
+    got = model.rows(swap, world, 0.05, d_self_max=-0.01)
+    assert _same_rows(got, fresh(swap, world), atol=1e-12)
     # other settings, or a scene changed in place, are measured again
     assert _same_rows(model.rows(ends, world, 0.02, d_self_max=-0.01), fresh(ends, world, 0.02))
     moved = world[[0, 1, 2]]

@@ -208,7 +208,7 @@ class SphereCollisionModel(CollisionModel):
     _CULL_MARGIN = 1e-4  # m: far above the round-off of the bounds it guards (float32 included)
     _GROUPS = 4  # sphere groups per link (the padded layout is (Lc, G, Mg))
     _MEMO_WAYPOINTS = 2  # discrete calls of at most this many waypoints are memoized (`_memo_rows`)
-    _MEMO_SIZE = 4096  # problems kept in the memo (cleared when full)
+    _MEMO_SIZE = 4096  # configurations kept in the memo (cleared when full)
 
     def __init__(self, robot, fit: SphereFit | None = None, bisection_iterations: int = 14,
                  cull_self_pairs: bool = True, **fit_options) -> None:
@@ -231,7 +231,7 @@ class SphereCollisionModel(CollisionModel):
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
         self._table_cache = None  # (key, ObstacleTable) of the last world (`_table`)
-        self._memo = {}  # discrete rows of few waypoints per problem (`_memo_rows`)
+        self._memo = {}  # discrete rows of few waypoints per configuration (`_memo_rows`)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -399,54 +399,61 @@ class SphereCollisionModel(CollisionModel):
 
     def _memo_rows(self, traj: Tensor, world: World, d_max: float, self_collision: bool,
                    d_self_max: float) -> CollisionRows:
-        """`_rows` of a discrete call of few waypoints, problem by problem from the memo of earlier
-        calls (`_memo`), measured only for the problems not seen before.
+        """`_rows` of a discrete call of few waypoints, configuration by configuration from the memo of
+        earlier calls (`_memo`), measured only for the configurations not seen before.
 
         The SCO linearizes the sub-batches of still running problems again and again, and each
         linearization asks for the discrete rows of the problems' fixed end poses (the start, a joint
-        goal): the same configurations in the same scenes every time. A problem's rows depend only on
-        its own configurations and scene (every stage of `_rows` works per candidate of one problem),
-        so they are kept per problem, keyed by the bytes of its configurations and of its scene's
-        tensors (and its meshes by identity; the memo holds them, so an identity is never reused) and
-        the call's settings, and assembled in the order `_rows` gives: obstacle rows before self
-        rows, each by problem. Values: those of the call that first measured the problem.
+        goal): the same configurations in the same scenes every time. The rows of a configuration
+        depend only on it and its problem's scene (every stage of `_rows` works per candidate), so
+        they are kept per configuration, keyed by its bytes, the bytes of its scene's tensors (its
+        meshes by identity; the memo holds them, so an identity is never reused) and the call's
+        settings, and assembled in the order `_rows` gives: obstacle rows before self rows, each by
+        problem, then waypoint. Values: those of the call that first measured the configuration
+        (the last bits of a batch's sin and cos depend on its size: `_rows` of another sub-batch
+        may differ there).
         """
         B, T, n = traj.shape
-        settings = (T, d_max, d_self_max, bool(self_collision), self.cull_self_pairs, str(traj.dtype), str(traj.device))
-        q = traj.detach().reshape(B, -1).cpu().numpy()
+        settings = (d_max, d_self_max, bool(self_collision), self.cull_self_pairs, str(traj.dtype), str(traj.device))
+        q = traj.detach().reshape(B, T, -1).cpu().numpy()
         w = [x.detach().reshape(B, -1).cpu().numpy() for x in (world.kind, world.size, world.position,
                                                               world.quaternion, world.mask)]
-        keys = [(settings, q[b].tobytes()) + tuple(x[b].tobytes() for x in w)
-                + tuple(id(v) for v in world.mesh_vertices[b]) for b in range(B)]
+        scene = [tuple(x[b].tobytes() for x in w) + tuple(id(v) for v in world.mesh_vertices[b]) for b in range(B)]
+        keys = [(settings, q[b, t].tobytes()) + scene[b] for b in range(B) for t in range(T)]  # (b, t) at b * T + t
         memo = self._memo
-        miss = [b for b in range(B) if keys[b] not in memo]
+        miss = [f for f in range(B * T) if keys[f] not in memo]
         if miss:
-            sub = miss if len(miss) < B else None
-            idx = None if sub is None else torch.tensor(sub, dtype=torch.long, device=traj.device)
-            got = self._rows(traj if sub is None else traj.index_select(0, idx), world if sub is None else world[idx],
-                             d_max, False, self_collision, d_self_max)
-            gb = got.batch.cpu().numpy()
-            gs = (got.other < 0).cpu().numpy()
             if len(memo) + len(miss) > self._MEMO_SIZE:
                 memo.clear()
-            for j, b in enumerate(miss):
-                mine = gb == j
-                memo[keys[b]] = (got, np.flatnonzero(mine & ~gs), np.flatnonzero(mine & gs),
-                                 list(world.mesh_vertices[b]))
-            if sub is None:  # every problem measured now: `_rows`'s own result
+            if len(miss) == B * T:  # nothing known: `_rows` of the call itself
+                got = self._rows(traj, world, d_max, False, self_collision, d_self_max)
+                at = (got.batch * T + got.time).cpu().numpy()  # (R,) the configuration of each row
+            else:  # the configurations not known, as problems of one waypoint each
+                f = torch.tensor(miss, dtype=torch.long, device=traj.device)
+                got = self._rows(traj.reshape(B * T, 1, n).index_select(0, f),
+                                 world[torch.div(f, T, rounding_mode="floor")], d_max, False, self_collision, d_self_max)
+                at = np.asarray(miss, dtype=np.int64)[got.batch.cpu().numpy()]
+            own = (got.other < 0).cpu().numpy()
+            for fm in miss:
+                mine = at == fm
+                memo[keys[fm]] = (got, np.flatnonzero(mine & ~own), np.flatnonzero(mine & own),
+                                  list(world.mesh_vertices[fm // T]))
+            if len(miss) == B * T:
                 return dataclasses.replace(got)
-        # the rows of each source call in the order of the answer: obstacle rows, then self rows, by problem
-        order, new_batch, srcs = [], [], {}
+        # the rows of each source call in the order of the answer: obstacle rows, then self rows,
+        # each by problem, then waypoint
+        new_b, new_t, srcs = [], [], {}
         for part in (1, 2):
-            for b in range(B):
-                entry = memo[keys[b]]
+            for fq in range(B * T):
+                entry = memo[keys[fq]]
                 ix = entry[part]
                 if ix.shape[0] == 0:
                     continue
                 src = srcs.setdefault(id(entry[0]), (entry[0], []))
-                src[1].append((len(new_batch), ix))
-                new_batch.append(np.full(ix.shape[0], b, dtype=np.int64))
-        if not new_batch:
+                src[1].append((len(new_b), ix))
+                new_b.append(np.full(ix.shape[0], fq // T, dtype=np.int64))
+                new_t.append(np.full(ix.shape[0], fq % T, dtype=np.int64))
+        if not new_b:
             return CollisionRows.empty(n, traj.dtype, traj.device, False)
         pieces, pos = [], []
         for rows, segs in srcs.values():
@@ -455,7 +462,8 @@ class SphereCollisionModel(CollisionModel):
         out = pieces[0] if len(pieces) == 1 else CollisionRows.cat(pieces)
         if len(pieces) > 1:  # the segments from several calls back into the answer's order
             out = out.select(torch.as_tensor(np.argsort(np.concatenate(pos), kind="stable"), device=traj.device))
-        out.batch = torch.as_tensor(np.concatenate(new_batch), device=traj.device)
+        bt = torch.as_tensor(np.stack([np.concatenate(new_b), np.concatenate(new_t)]), device=traj.device)
+        out.batch, out.time = bt[0], bt[1]
         return out
 
     def _table(self, world: World) -> ObstacleTable:
