@@ -1,6 +1,7 @@
 """Signed distances of primitives, the sphere fit, and the ``spheres`` collision backend."""
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -707,3 +708,7 @@ def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mb
     moved.position.add_(0.03)
     assert _same_rows(model.rows(ends, moved, 0.05, d_self_max=-0.01), fresh(ends, moved))
     assert not _same_rows(fresh(ends, moved), first, atol=1e-12)
+    # a copy (the planner's dtype copies) or a conversion starts empty and measures the same rows
+    twin = copy.deepcopy(model)
+    assert model._memo and not twin._memo and _same_rows(twin.rows(ends, world, 0.05, d_self_max=-0.01), first)
+    assert twin._memo and not twin.to(torch.float32)._memo  # (the twin's own robot converted)

@@ -291,6 +291,11 @@ class SphereCollisionModel(CollisionModel):
         self._memo = {}  # rows of the buffers before (a move or conversion makes new ones)
         return super()._apply(fn, *args, **kwargs)
 
+    def __getstate__(self):
+        state = dict(super().__getstate__())
+        state["_memo"] = {}  # a copy or pickle starts with an empty memo (rows are cheap to measure again)
+        return state
+
     # ------------------------------------------------------------------ public pieces
     def sphere_kinematics(self, q: Tensor, jacobian: bool) -> SphereKinematics:
         """World sphere centres and link balls at configurations ``q (BT, n)``; with
