@@ -708,6 +708,11 @@ def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mb
     moved.position.add_(0.03)
     assert _same_rows(model.rows(ends, moved, 0.05, d_self_max=-0.01), fresh(ends, moved))
     assert not _same_rows(fresh(ends, moved), first, atol=1e-12)
+    # a full memo starts again (with a call whose other configurations it knew)
+    model._MEMO_SIZE = len(model._memo) + 1
+    swap2 = torch.stack([swap[0], swap[1] + 0.01, swap[2] + 0.01])  # problem 0 known, the others new
+    assert _same_rows(model.rows(swap2, world, 0.05, d_self_max=-0.01), fresh(swap2, world))
+    assert len(model._memo) == swap2.shape[0] * T
     # a copy (the planner's dtype copies) or a conversion starts empty and measures the same rows
     twin = copy.deepcopy(model)
     assert model._memo and not twin._memo and _same_rows(twin.rows(ends, world, 0.05, d_self_max=-0.01), first)

@@ -428,8 +428,9 @@ class SphereCollisionModel(CollisionModel):
         memo = self._memo
         miss = [f for f in range(B * T) if keys[f] not in memo]
         if miss:
-            if len(memo) + len(miss) > self._MEMO_SIZE:
+            if len(memo) + len(miss) > self._MEMO_SIZE:  # full: start again with this call's configurations
                 memo.clear()
+                miss = list(range(B * T))
             if len(miss) == B * T:  # nothing known: `_rows` of the call itself
                 got = self._rows(traj, world, d_max, False, self_collision, d_self_max)
                 at = (got.batch * T + got.time).cpu().numpy()  # (R,) the configuration of each row
