@@ -135,3 +135,24 @@ def mbm_batch(robot: Robot, per_family: int = 1, families=None):
         problems += load_mbm_problems(fam)[:per_family]
     world, start, goal = stack_problems(problems)
     return problems, world.to(robot.dtype), start.to(robot.dtype), goal.to(robot.dtype)
+
+
+def self_contact_problem(robot: Robot):
+    """A Panda motion whose straight line drives the arm into itself (sphere model, 3.5 cm deeper
+    than the planner's default d_self -0.02 at the middle), with a ball beside the elbow (its
+    position found so that the solution of the call without it comes 7 mm from it, below d_safe):
+    at the default planner's solution two self-collision rows and a ball row are active.
+
+    Returns:
+        start (1, 7), goal (1, 7), world (one sphere), float64.
+    """
+    from torchtraj import World
+
+    start = torch.tensor([[1.087569881768054, 1.2153995521950727, 0.8245165986402132, -2.6408827881340704,
+                           0.6687061064258437, 1.390615450153869, 0.7765203239637212]], dtype=torch.float64)
+    goal = torch.tensor([[1.3288777410696477, 0.18306104233462284, -0.12289901724745644, -2.7757377929994,
+                          0.47083865236042954, 2.0823834499020224, 0.8272253698611237]], dtype=torch.float64)
+    world = World.from_obstacles([{"kind": "sphere", "size": [0.05],
+                                   "position": [0.1044939431673634, 0.4017735713268947, 0.5461514063136024]}],
+                                 dtype=torch.float64)
+    return start.to(robot.dtype), goal.to(robot.dtype), world.to(dtype=robot.dtype)
