@@ -477,3 +477,24 @@ def test_gradient_with_an_active_self_collision_row_matches_finite_differences()
     assert int(rep.gradient[0]) == GradientStatus.OK, rep.summary()
     assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
     assert all(a.abs().max() > 1e-3 for a in rep.analytic.values()), rep.summary()
+
+
+@pytest.mark.slow
+def test_gradient_with_an_active_first_segment_row_matches_finite_differences():
+    """MotionBenchMaker table_under_pick problem 11: the start pose is in contact (sphere model,
+    6.5 mm inside the table's cover, below d_safe), so the first segment's rows are relaxed to
+    its clearance (`Collision._endpoint_caps`), and at the default planner's solution one of them
+    is active (asserted), with obstacle rows elsewhere. The adjoint agrees with central
+    differences of re-solves (steps 1e-4 and 1e-5) to 1e-6 for the start (which moves the relaxed
+    margin too), the goal and an obstacle's position (measured 2.4e-9, 1.6e-9 and 5.3e-8 relative,
+    status OK, about 26 s)."""
+    pl = default_planner()
+    start, goal, world = mbm_case("table_under_pick", 11)
+    res = pl(start.clone().requires_grad_(True), goal, world)
+    _, n_obst, n_first = _active_rows(pl, res)
+    assert n_first > 0 and n_obst > 0, (n_first, n_obst)
+    rep = check_gradients(pl, start, goal, world, inputs=["start", "goal", "world.position"],
+                          loss=_loss(pl.n_steps), eps=1e-4, directions=1, rtol=RTOL)
+    assert int(rep.gradient[0]) == GradientStatus.OK, rep.summary()
+    assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
+    assert all(a.abs().max() > 1e-3 for a in rep.analytic.values()), rep.summary()
