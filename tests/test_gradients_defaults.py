@@ -12,6 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tests.helpers.adjoint import default_planner, mbm_case
+from tests.helpers.problems import self_contact_problem
 
 import torchtraj
 from torchtraj._backward.adjoint import GradientStatus
@@ -459,40 +460,26 @@ def _active_rows(pl, res):
 
 
 @pytest.mark.slow
-def test_gradient_with_an_active_self_collision_row_matches_finite_differences():
-    """The arm's straight line runs into itself (`self_contact_problem`) and a ball sits beside
-    the elbow: at the default planner's solution two self rows and a ball row are active
-    (asserted). The adjoint agrees with central differences of re-solves (steps 1e-4 and 1e-5)
-    to 1e-6 for the start, the goal and the ball's position (measured 6.7e-9, 3.6e-7 and 9.0e-8
-    relative, status OK, about 18 s)."""
-    from tests.helpers.problems import self_contact_problem
-
+@pytest.mark.parametrize("case, row", [
+    # the arm's straight line runs into itself (`self_contact_problem`) and a ball sits beside the
+    # elbow: two self rows and a ball row active; measured 6.7e-9, 3.6e-7 and 9.0e-8 relative, ~18 s
+    (self_contact_problem, "self"),
+    # MotionBenchMaker table_under_pick 11: the start pose is 6.5 mm inside the table's cover (below
+    # d_safe), so the first segment's rows are relaxed to its clearance (`Collision._endpoint_caps`),
+    # one of them active, with obstacle rows elsewhere; measured 2.4e-9, 1.6e-9, 5.3e-8, ~26 s
+    (lambda robot: mbm_case("table_under_pick", 11), "first_segment"),
+], ids=["self_contact", "table_under_pick_11"])
+def test_gradient_with_an_active_row_of_a_kind_matches_finite_differences(case, row):
+    """At the default planner's solution a row of the given kind (self-collision, or a relaxed
+    first-segment row) and an obstacle row are active (asserted, so the check covers them), and the
+    adjoint agrees with central differences of re-solves (steps 1e-4 and 1e-5) to 1e-6 for the
+    start (which also moves a relaxed first-segment margin), the goal and an obstacle's position,
+    status OK."""
     pl = default_planner()
-    start, goal, world = self_contact_problem(pl.robot)
+    start, goal, world = case(pl.robot)
     res = pl(start.clone().requires_grad_(True), goal, world)
-    n_self, n_obst, _ = _active_rows(pl, res)
-    assert n_self > 0 and n_obst > 0, (n_self, n_obst)
-    rep = check_gradients(pl, start, goal, world, inputs=["start", "goal", "world.position"],
-                          loss=_loss(pl.n_steps), eps=1e-4, directions=1, rtol=RTOL)
-    assert int(rep.gradient[0]) == GradientStatus.OK, rep.summary()
-    assert not any(rep.nonsmooth.values()) and rep.ok, rep.summary()
-    assert all(a.abs().max() > 1e-3 for a in rep.analytic.values()), rep.summary()
-
-
-@pytest.mark.slow
-def test_gradient_with_an_active_first_segment_row_matches_finite_differences():
-    """MotionBenchMaker table_under_pick problem 11: the start pose is in contact (sphere model,
-    6.5 mm inside the table's cover, below d_safe), so the first segment's rows are relaxed to
-    its clearance (`Collision._endpoint_caps`), and at the default planner's solution one of them
-    is active (asserted), with obstacle rows elsewhere. The adjoint agrees with central
-    differences of re-solves (steps 1e-4 and 1e-5) to 1e-6 for the start (which moves the relaxed
-    margin too), the goal and an obstacle's position (measured 2.4e-9, 1.6e-9 and 5.3e-8 relative,
-    status OK, about 26 s)."""
-    pl = default_planner()
-    start, goal, world = mbm_case("table_under_pick", 11)
-    res = pl(start.clone().requires_grad_(True), goal, world)
-    _, n_obst, n_first = _active_rows(pl, res)
-    assert n_first > 0 and n_obst > 0, (n_first, n_obst)
+    n_self, n_obst, n_first = _active_rows(pl, res)
+    assert n_obst > 0 and {"self": n_self, "first_segment": n_first}[row] > 0, (n_self, n_obst, n_first)
     rep = check_gradients(pl, start, goal, world, inputs=["start", "goal", "world.position"],
                           loss=_loss(pl.n_steps), eps=1e-4, directions=1, rtol=RTOL)
     assert int(rep.gradient[0]) == GradientStatus.OK, rep.summary()
