@@ -167,22 +167,31 @@ def compare(args) -> None:
                   f"{rb['ms_per_call']:.2f} (run apart: a ratio only on a quiet machine)")
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def replay_parser(doc: str, record_out: str | None = None):
+    """The command line of a record / replay / compare benchmark (this one and
+    `benchmarks.validate_replay`): the parser and its three sub-parsers, with the recording's
+    problem selection and compare's two files; each module adds its replay options. (Here, not in
+    `benchmarks._common`: this file is run by path from older checkouts, whose `_common` lacks it.)"""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("record")
     r.add_argument("--family", default="box")
     r.add_argument("--half", choices=["first", "second"], default="first")
     r.add_argument("--per-family", type=int, default=10)
-    r.add_argument("--out", required=True)
+    r.add_argument("--out", default=record_out, required=record_out is None)
     p = sub.add_parser("replay")
+    c = sub.add_parser("compare")
+    c.add_argument("a")
+    c.add_argument("b")
+    return ap, p
+
+
+def main(argv=None) -> None:
+    ap, p = replay_parser(__doc__)
     p.add_argument("recording")
     p.add_argument("--out", required=True)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--attr", type=int, default=0, help="print the N torchtraj functions dispatching most ops")
-    c = sub.add_parser("compare")
-    c.add_argument("a")
-    c.add_argument("b")
     args = ap.parse_args(argv)
     {"record": record, "replay": replay, "compare": compare}[args.cmd](args)
 

@@ -15,7 +15,6 @@ Validation CPU per problem = a file's replay time / the problems planned (``--pe
 """
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -23,6 +22,7 @@ import torch
 
 import torchtraj
 import torchtraj.planner as plan_mod
+from benchmarks.collision_replay import replay_parser
 from torchtraj.data.mbm import load_mbm_problems, stack_problems
 
 
@@ -81,20 +81,10 @@ def compare(args) -> None:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("record")
-    r.add_argument("--family", default="box")
-    r.add_argument("--half", choices=["first", "second"], default="first")
-    r.add_argument("--per-family", type=int, default=10)
-    r.add_argument("--out", default="/tmp/validate_replay")
-    p = sub.add_parser("replay")
+    ap, p = replay_parser(__doc__, record_out="/tmp/validate_replay")
     p.add_argument("files", nargs="+")
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--out", required=True)
-    c = sub.add_parser("compare")
-    c.add_argument("a")
-    c.add_argument("b")
     args = ap.parse_args(argv)
     {"record": record, "replay": replay, "compare": compare}[args.cmd](args)
 
