@@ -231,6 +231,13 @@ class _StateChecker:
 _EXIT_DAMPING = 1e-2  # lam (m^2): small against J J^T's translational entries (~0.1-1 m^2 on an arm)
 
 
+def _dls_step(J: Tensor, v: Tensor) -> Tensor:
+    """The damped least-squares step ``J^T (J J^T + lam I)^-1 v`` ((M, m, n), (M, m, 1) -> (M, n)),
+    lam = `_EXIT_DAMPING`: the exit chains' and the trees' task-space children's tip steps."""
+    lam = _EXIT_DAMPING * torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
+    return (J.transpose(-1, -2) @ torch.linalg.solve(J @ J.transpose(-1, -2) + lam, v))[..., 0]
+
+
 def tip_link(robot) -> int:
     """The index of the link an exit chain moves: the last link (in `robot.link_names` order) moved
     by the most planned joints (for a serial arm: its end-effector or a link rigidly fixed to it)."""
@@ -253,11 +260,10 @@ def exit_nodes(robot, q: Tensor, steps: int, step: float, link: int | None = Non
         d = torch.cat([own, axes[None].expand(B, 6, 3)], 1).reshape(B * 12, 3)
         v = torch.cat([step * d, torch.zeros_like(d)], -1)[..., None]  # (B*12, 6, 1)
         x = q[:, None].expand(B, 12, n).reshape(B * 12, n).clone()
-        eye = _EXIT_DAMPING * torch.eye(6, dtype=q.dtype, device=q.device)
         out = []
         for _ in range(steps):
             _, J = robot.link_pose_and_jacobian(x, li)  # (B*12, 6, n)
-            dq = (J.transpose(-1, -2) @ torch.linalg.solve(J @ J.transpose(-1, -2) + eye, v))[..., 0]
+            dq = _dls_step(J, v)
             x = robot.clamp_to_limits(x + dq)
             out.append(x)
     return torch.stack(out, 1).reshape(B, 12 * steps, n)
@@ -396,8 +402,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
                 vv, Jp = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1), J
             else:
                 vv, Jp = v.reshape(-1, 3, 1), J[:, :3]  # (B*2Kt, 3, n)
-            lam = _EXIT_DAMPING * torch.eye(Jp.shape[1], dtype=start.dtype, device=dev)
-            dq = (Jp.transpose(-1, -2) @ torch.linalg.solve(Jp @ Jp.transpose(-1, -2) + lam, vv))[..., 0]
+            dq = _dls_step(Jp, vv)
             dq = dq * (cfg.tree_step / dq.norm(dim=-1, keepdim=True).clamp(min=cfg.tree_step))  # at most a joint-space step
             nodes[:, tb:tb + 2 * Kt] = robot.clamp_to_limits(src_t.reshape(-1, n) + dq).reshape(B, 2 * Kt, n)
             parent[:, tb:tb + 2 * Kt] = torch.where(root_t, end_t[None].expand(B, -1) - 2, arg_t) + 2
