@@ -137,6 +137,25 @@ def test_self_collision_rows():
     assert model.rows(q2, World.empty(1, torch.float64), 0.5).sd[0].item() == pytest.approx(-0.1, abs=1e-6)
 
 
+@pytest.mark.parametrize("continuous", [False, True])
+def test_self_pairs_have_their_own_cutoff(continuous):
+    """``rows(d_self_max=)`` keeps self pairs below their own cut-off, obstacle pairs below d_max
+    (as the sphere backend does), so the collision term need not ask for and filter the rest."""
+    robot = pair()
+    model = FCLCollisionModel(robot)
+    q = torch.tensor([[[0.0, 0.0], [0.35, 0.35], [0.3, 0.3]]], dtype=torch.float64)  # gaps 0.8, 0.1, 0.2
+    world = World.empty(1, torch.float64)
+    full = model.rows(q, world, 0.5, continuous=continuous)
+    for cut in (0.05, 0.15, 0.25, 0.5):
+        own = model.rows(q, world, 0.5, continuous=continuous, d_self_max=cut)
+        kept = full.sd < cut
+        assert own.num_rows == int(kept.sum()) and torch.equal(own.sd, full.sd[kept])
+    wide = model.rows(q, world, 0.05, continuous=continuous, d_self_max=0.9)  # beyond d_max too
+    assert wide.num_rows == model.rows(q, world, 0.9, continuous=continuous).num_rows
+    with pytest.raises(ValueError, match="d_self_max"):
+        model.rows(q, world, 0.5, d_self_max=float("nan"))
+
+
 def test_convex_without_faces_matches_true_hull():
     from scipy.spatial import ConvexHull
 

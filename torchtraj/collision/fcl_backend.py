@@ -113,10 +113,13 @@ class FCLCollisionModel(CollisionModel):
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
-             self_collision: bool = True) -> FCLRows:
+             self_collision: bool = True, d_self_max: float | None = None) -> FCLRows:
         world = self.check_inputs(traj, world, d_max)
         if not float(d_max) >= 0:
             raise ValueError(f"d_max: expected a number >= 0, received {d_max}")
+        d_self_max = float(d_max) if d_self_max is None else d_self_max
+        if not float(d_self_max) >= 0:
+            raise ValueError(f"d_self_max: expected a number >= 0 or None, received {d_self_max}")
         if not bool(torch.isfinite(traj).all()):
             raise ValueError("traj: expected finite values, received NaN or Inf")
         d_max = float(d_max)
@@ -168,7 +171,7 @@ class FCLCollisionModel(CollisionModel):
                 rec = (sd, pr, po, nrm, 1.0, pr, pr)
             found[key] = rec
         if self_collision and self.robot.self_collision_pairs.numel():
-            self._self_rows(poses, d_max, found, continuous)
+            self._self_rows(poses, float(d_self_max), found, continuous)
         return self._assemble(traj, world, poses, found, bool(continuous), basis)
 
     def _robot_object(self, sp, b, t, s, continuous):
