@@ -1,6 +1,6 @@
 """Train a goal network end to end through the planner.
 
-    python examples/learn_goal_network.py [--steps 60] [--batch 16]
+    python examples/learn_goal_network.py [--steps 30] [--batch 8] [--lr 3e-3]
 
 A small MLP maps an observation (a target position for the hand, plus 1 cm of noise) to the
 planner's joint goal. The planner (spheres collision, a sphere obstacle between the start and the
@@ -12,6 +12,22 @@ differently for each goal); the reach term through the goal waypoint.
 
 Prints the training loss and the test loss (fixed targets) of the untrained and trained network;
 writes examples/results/learn_goal_network.png.
+
+Two settings make it train in a few minutes (`make_planner`, ``lr``):
+
+- the gradient is taken where TrajOpt's own loop stops (``newton_polish=False``). On this scene the
+  default polish cannot make the solutions KKT points to round-off: from the SCO's point Newton
+  reaches a KKT point of its active set (residual 2e-14), but not of the problem (the polish's
+  check finds the active set changed), and Newton on the corrected active sets diverges (residual
+  1e5 to 1e7); the tight continuation (``newton_polish="refine"``) then runs 72 to 200 more
+  iterations to the same kind of point. That cost 98% of a differentiated call (measured: 150 s
+  forward for 8 solves against 1.9 s; every gradient status APPROXIMATE either way). The gradient
+  at the SCO's point (also APPROXIMATE: KKT residual 0.06 to 0.1) agrees with central differences
+  of warm-started re-solves (eps 1e-4) along the gradient to 1e-4 to 2e-3 relative: enough for
+  gradient descent.
+- Adam at ``lr`` 3e-3. Adam's first steps move every parameter by about ``lr`` whatever its
+  gradient; at 1e-2 the first step took the training loss from 0.16 to 1.69 (the test loss rose
+  from 0.26 to 0.52 over the first 4 steps), although the gradient was right (above).
 """
 from __future__ import annotations
 
@@ -71,11 +87,18 @@ def evaluate(robot, planner, net, targets, obs, start, world):
     return float(loss.mean()), float(reach.mean()), float(res.success.double().mean())
 
 
-def main(steps: int = 60, batch: int = 16, n_steps: int = 10, lr: float = 1e-2, out: str | None = None,
+def make_planner(robot, n_steps: int) -> torchtraj.Planner:
+    """The example's planner: spheres collision, 2 cm safety distance; ``search="converge"``
+    (evaluation under no_grad solves the same way as training: one start to TrajOpt's
+    convergence) and the gradient at the SCO's point (``newton_polish=False``: module doc)."""
+    return torchtraj.Planner(robot, n_steps=n_steps, collision="spheres", d_safe=0.02, search="converge",
+                             newton_polish=False)
+
+
+def main(steps: int = 30, batch: int = 8, n_steps: int = 10, lr: float = 3e-3, out: str | None = None,
          n_test: int = 32) -> dict:
     robot = torchtraj.robots.panda().to(torch.float64)
-    # search="converge": evaluation under no_grad solves the same way as training (one start to a KKT point)
-    planner = torchtraj.Planner(robot, n_steps=n_steps, collision="spheres", d_safe=0.02, search="converge")
+    planner = make_planner(robot, n_steps)
     world1 = torchtraj.World.from_obstacles([{"kind": "sphere", "size": [0.08], "position": OBSTACLE}], dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     center = robot.link_poses(torch.tensor(NOMINAL_GOAL, dtype=torch.float64))[robot.link_index("panda_hand"), :3, 3]
@@ -132,8 +155,9 @@ def main(steps: int = 60, batch: int = 16, n_steps: int = 10, lr: float = 1e-2, 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--n-steps", type=int, default=10)
+    ap.add_argument("--lr", type=float, default=3e-3)
     a = ap.parse_args()
-    main(steps=a.steps, batch=a.batch, n_steps=a.n_steps)
+    main(steps=a.steps, batch=a.batch, n_steps=a.n_steps, lr=a.lr)

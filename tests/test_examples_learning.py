@@ -35,7 +35,7 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     torch = pytest.importorskip("torch")
     ex = _load("learn_goal_network")
     robot = ex.torchtraj.robots.panda().to(torch.float64)
-    planner = ex.torchtraj.Planner(robot, n_steps=8, collision="spheres", d_safe=0.02, search="converge")
+    planner = ex.make_planner(robot, n_steps=8)
     world = ex.torchtraj.World.from_obstacles([{"kind": "sphere", "size": [0.08], "position": ex.OBSTACLE}],
                                               dtype=torch.float64)
     center = robot.link_poses(torch.tensor(ex.NOMINAL_GOAL, dtype=torch.float64))[robot.link_index("panda_hand"), :3, 3]
@@ -50,10 +50,8 @@ def test_learn_goal_network_gradient_is_a_descent_direction(tmp_path):
     loss, res = batch_loss()
     net.zero_grad()
     loss.backward()
-    # computed for every problem: OK, or APPROXIMATE where TrajOpt's default tolerances stopped
-    # the SCO at a point the Newton polish could not take to a KKT point (measured here: all 4,
-    # |∇ₓLag| 0.05 to 0.14 after 3-5 iterations; the polish's Newton point lies 5 cm away
-    # inside the obstacle, with another active set)
+    # computed for every problem: the example differentiates at TrajOpt's stopping point
+    # (newton_polish=False, its module doc), APPROXIMATE where that is not a KKT point to KKT_TOL
     computed = [int(c) for c in ex.COMPUTED]
     assert all(int(g) in computed for g in res.backward_status), res.backward_status
     grads = [p.grad.clone() for p in net.parameters()]

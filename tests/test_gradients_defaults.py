@@ -254,6 +254,8 @@ def test_newton_polish_reaches_a_kkt_point_at_default_settings():
     (r0, g0), (r1, g1) = out[False], out[True]
     assert not bool(r0.polished.any()) and bool(r1.polished.all())
     assert float(r0.kkt_residual[0]) > 1e-6  # the SCO's stopping point (measured 2.8e-3)
+    # ... whose gradient is not the exact derivative, and says so (it said OK before)
+    assert int(r0.backward_status[0]) == GradientStatus.APPROXIMATE
     assert float(r1.kkt_residual[0]) < 1e-10
     assert int(r1.backward_status[0]) == GradientStatus.OK
     assert float((r1.traj - r0.traj).detach().abs().max()) < 1e-2  # the same local solution

@@ -406,7 +406,8 @@ class Planner(nn.Module):
             `benchmarks/backward.py --status-counts 3`). Chosen as the default: a differentiated
             call is for its gradient, which is exact only at a KKT point.
             Racing calls without a backward graph and ``backward="unroll"`` gradients are never
-            polished.
+            polished. False: no Newton step; a differentiated converged point's KKT residual is
+            still measured, and one above `KKT_TOL` gets `GradientStatus.APPROXIMATE`.
     """
 
     def __init__(self, robot: Robot, n_steps: int = 12, collision="spheres", d_safe: float = 0.01,
@@ -1017,12 +1018,14 @@ class Planner(nn.Module):
                 # the polished points that are KKT points to KKT_TOL: their rows are classified
                 # with the tolerance of such a point, not the SCO's (`differentiable_traj`)
                 kkt_point = polished.to(sco.status.device) & (kkt_res.to(sco.status.device) <= KKT_TOL)
-            if polished is not None and self.newton_polish:
+            if polished is not None:
                 # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
                 # stopped it first and the polish did not take it to one: its active set keeps
                 # changing, or Newton does not converge from there) is differentiated where it
                 # stopped, and its status says the gradient is approximate (measured on box: the
-                # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away)
+                # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away);
+                # so is every such point of a call without the polish (newton_polish=False: its
+                # residual is measured, table_under_pick 2.8e-3), which said OK before
                 approximate = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
             status_b = torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)), sco.status)
             if kkt_point is not None:
