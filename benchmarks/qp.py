@@ -349,6 +349,7 @@ def replay_planner_qps(seq, rounds: int = 3) -> list:
     cases = {
         "old: box as rows, no presolve, detection on": ("old", base),
         "new (SCO settings)": ("new", base),
+        "new, warm duals unfiltered": ("new", dataclasses.replace(base, warm_dual_tol=0.0)),
         "new, presolve off": ("new", dataclasses.replace(base, presolve=False)),
         "new, sparse backend": ("new", dataclasses.replace(base, backend="sparse")),
         "clarabel (cold)": ("clarabel", base),

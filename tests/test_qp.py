@@ -110,6 +110,33 @@ def test_warm_start_same_dims(backend, mode):
     assert sum(w.iterations for w in warm) < sum(c.iterations for c in cold)
 
 
+def test_written_warm_start_drops_residue_duals(monkeypatch):
+    """A written warm start passes multipliers at residue level (|z| <= warm_dual_tol * eps_abs) as
+    zeros, so proxsuite does not add their rows to its active set; the solution is unchanged."""
+    import torchtraj.optim.qp.proxsuite_batch as pb
+
+    seen = []
+    orig = pb._warm_duals
+    monkeypatch.setattr(pb, "_warm_duals", lambda z, tol: seen.append((z.copy(), tol, orig(z, tol))) or seen[-1][2])
+    probs = [build_l1qp(*a, **k).to_problem() for a, k in (l1_qp_inputs(s, trust=0.05) for s in range(4))]
+    nxt = [perturbed(p, seed=10 + i) for i, p in enumerate(probs)]
+    out = {}
+    for tol in (1e-3, 0.0):
+        seen.clear()
+        solver = BatchQPSolver(QPSettings(eps_abs=1e-7, warm_start="primal_dual", warm_dual_tol=tol))
+        solver.solve(probs)
+        out[tol] = solver.solve(nxt)
+        assert len(seen) == len(nxt) and all(t == tol * 1e-7 for _, t, _ in seen)
+        for z, t, written in seen:
+            np.testing.assert_array_equal(written, np.where(np.abs(z) > t, z, 0.0))
+        if tol:  # the previous solves leave residues on inactive rows: some were dropped
+            assert sum(int(((z != 0) & (w == 0)).sum()) for z, _, w in seen) > 0
+    for p, a, b in zip(nxt, out[1e-3], out[0.0]):
+        assert a.start == b.start == "primal_dual"
+        _check_kkt(p, a)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-5)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_warm_start_changed_dims(backend):
     """Slot 0 gains a row (re-init: x0 or cold); slot 1 is unchanged: its own QP is updated in place
@@ -243,6 +270,7 @@ def test_bad_problem_input(over, exc, match):
     (dict(max_iter=2.5), ValueError, "max_iter"),
     (dict(eps_abs=-1.0), ValueError, "eps_abs"),
     (dict(warm_start=True), ValueError, "warm_start"),
+    (dict(warm_dual_tol=-1.0), ValueError, "warm_dual_tol"),
 ])
 def test_bad_settings(kw, exc, match):
     with pytest.raises(exc, match=match):

@@ -70,6 +70,12 @@ class QPSettings:
         presolve: remove rows that can never bind and eliminate the ℓ1 slack columns they
             leave before proxsuite solves (`torchtraj.optim.qp.presolve`; exact: the same
             minimizer and multipliers). Applies to the proxsuite backends.
+        warm_dual_tol: a written warm start (``warm_start="primal_dual"``) passes the previous
+            inequality and box multipliers with ``|z| <= warm_dual_tol * eps_abs`` as exact zeros.
+            proxsuite takes every nonzero ``z`` of a warm start as an active constraint and adds
+            its row to the KKT factorization one by one; a solve leaves residues down to 1e-58
+            on inactive rows (on the planner's QPs 88 of ~93 multipliers were nonzero, ~37 of
+            them active). 0 passes them all as they are.
     """
 
     backend: str = "dense"
@@ -83,6 +89,7 @@ class QPSettings:
     bound_tol: float = 1e-12
     check_duality_gap: bool = True
     presolve: bool = True
+    warm_dual_tol: float = 1e-3
 
     def __post_init__(self):
         if self.backend not in _BACKENDS and not str(self.backend).startswith("qpsolvers:"):
@@ -90,7 +97,7 @@ class QPSettings:
                              f"got {self.backend!r}")
         if self.warm_start not in _WARM_STARTS:
             raise ValueError(f"QPSettings.warm_start: expected one of {_WARM_STARTS}, got {self.warm_start!r}")
-        for name in ("eps_abs", "eps_rel", "eps_primal_inf", "eps_dual_inf", "bound_tol"):
+        for name in ("eps_abs", "eps_rel", "eps_primal_inf", "eps_dual_inf", "bound_tol", "warm_dual_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"QPSettings.{name}: expected a finite number >= 0, got {v!r}")

@@ -22,6 +22,11 @@ How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
   dimensions), restricted to the reduced problem, is written into ``results`` before solving
   with ``WARM_START``; else the problem's ``x0``; else a cold start. Writing into
   ``results`` sidesteps the trap of ``solve(x, y, z)``, which rejects duals with box rows.
+  proxsuite builds the warm start's active set from ``z != 0`` and inserts each such row into the
+  KKT factorization one at a time, so multipliers at the level of solver residue (``|z| <=
+  QPSettings.warm_dual_tol * eps_abs``) are written as zeros (`_warm_duals`): on the planner's
+  recorded QPs 88 of ~93 multipliers per QP were nonzero, of which ~37 active; filtered, the
+  replayed solves took 15-20% less CPU time at the same iteration counts (benchmarks/qp.py).
 - ``QPProblem.feasible`` (the ℓ1 QPs): infeasibility detection off (``eps_primal_inf =
   eps_dual_inf = 0``). With it on, proxsuite declared 3% (13% presolved) of the planner's QPs
   "primal infeasible" at ``eps_primal_inf = 1e-8``, 6% at 1e-12; with it off, 0 of 768.
@@ -66,6 +71,11 @@ def _pattern(m: sp.csc_matrix):
 def _same_pattern(a, b) -> bool:
     return all(pa[0] == pb[0] and np.array_equal(pa[1], pb[1]) and np.array_equal(pa[2], pb[2])
                for pa, pb in zip(a, b))
+
+
+def _warm_duals(z: np.ndarray, tol: float) -> np.ndarray:
+    """Multipliers ``z`` for a written warm start: entries with ``|z| <= tol`` set to 0 (a copy)."""
+    return np.where(np.abs(z) > tol, z, 0.0)
 
 
 class _Slot:
@@ -229,7 +239,8 @@ class BatchQPSolver:
             qp.init(*data, **box)
             if start == "primal_dual":
                 x, y, z, z_box = mem[1:] if red is None else red.restrict(*mem[1:])
-                qp.results.x[:], qp.results.y[:], qp.results.z[:] = x, y, np.concatenate([z, z_box])
+                qp.results.x[:], qp.results.y[:] = x, y
+                qp.results.z[:] = _warm_duals(np.concatenate([z, z_box]), s.warm_dual_tol * s.eps_abs)
             elif start == "primal":
                 qp.results.x[:] = q.x0
                 qp.results.y[:], qp.results.z[:] = 0.0, 0.0
