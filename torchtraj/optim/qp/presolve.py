@@ -84,7 +84,7 @@ class Reduction:
         """A full-space point (x (n,), y (me,), z (mi,), z_box (n,)) restricted to the reduced space,
         x projected onto the reduced box (a warm start from the previous trust box: 1 iteration
         fewer at the median on the planner's QPs, measured)."""
-        xr = np.clip(x[self.keep_col], self.reduced.lbox, self.reduced.ubox)
+        xr = np.minimum(np.maximum(x[self.keep_col], self.reduced.lbox), self.reduced.ubox)
         return xr, y, z[self.keep_row], z_box[self.keep_col]
 
     def expand(self, r: QPResult) -> QPResult:

@@ -73,6 +73,12 @@ def _same_pattern(a, b) -> bool:
                for pa, pb in zip(a, b))
 
 
+def _finite(a: np.ndarray) -> np.ndarray:
+    """``a`` with infinite bounds as +-`PROXSUITE_INF` (``np.clip``'s values; its Python wrapper cost
+    ~10 us a call, 6 calls a QP)."""
+    return np.minimum(np.maximum(a, -PROXSUITE_INF), PROXSUITE_INF)
+
+
 def _warm_duals(z: np.ndarray, tol: float) -> np.ndarray:
     """Multipliers ``z`` for a written warm start: entries with ``|z| <= tol`` set to 0 (a copy)."""
     return np.where(np.abs(z) > tol, z, 0.0)
@@ -202,19 +208,17 @@ class BatchQPSolver:
             return QPResult(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), QPStatus.SOLVED, 0, 0.0, 0.0,
                             "cold", s.backend)
         sparse = s.backend == "sparse"
-        b = np.clip(q.b, -PROXSUITE_INF, PROXSUITE_INF)
+        b = _finite(q.b)
         if sparse:
             C, lo, hi = q.stacked()
             data = (sp.csc_matrix(np.triu(q.H)), q.g, sp.csc_matrix(q.A), b, sp.csc_matrix(C), lo, hi)
             pattern = (_pattern(data[0]), _pattern(data[2]), _pattern(data[4]))
             box = {}
         else:
-            lo = np.clip(q.l, -PROXSUITE_INF, PROXSUITE_INF)
-            hi = np.clip(q.u, -PROXSUITE_INF, PROXSUITE_INF)
+            lo, hi = _finite(q.l), _finite(q.u)
             data = (q.H, q.g, q.A, b, q.C, lo, hi)
             pattern = None
-            box = {"l_box": np.clip(q.lbox, -PROXSUITE_INF, PROXSUITE_INF),
-                   "u_box": np.clip(q.ubox, -PROXSUITE_INF, PROXSUITE_INF)}
+            box = {"l_box": _finite(q.lbox), "u_box": _finite(q.ubox)}
         key = (q.dims, None if red is None else (red.keep_col.tobytes(), red.keep_row.tobytes()))
         mem = slot.memory if s.warm_start != "none" and slot.memory is not None and slot.memory[0] == p.dims else None
         if (s.warm_start == "previous" and slot.qp is not None and slot.key == key and mem is not None
