@@ -23,7 +23,8 @@ same cold QPs (one at a time), if installed.
 Planner mode (``--planner K``): the QP sequences of real `Planner(robot)` runs (K MBM problems per
 family, one batch per family) recorded with their slots, then replayed side by side, interleaved,
 through the former driver (box as rows, no presolve, infeasibility detection on), the current one
-(and ablations: presolve off, sparse backend) and Clarabel: CPU ms per QP median / p95, build ms,
+(and ablations: warm-start multipliers unfiltered, ``warm_dual_tol=0``, bitwise the driver before
+that filter; presolve off; sparse backend) and Clarabel: CPU ms per QP median / p95, build ms,
 iterations, false "primal infeasible" verdicts, agreement with Clarabel. Writes qp_planner.json.
 
 Usage: python benchmarks/qp.py [--batches 1 16 64] [--repeats 3] [--json benchmarks/results/qp.json]
