@@ -22,6 +22,11 @@ How proxsuite 0.8 is driven (measured here, see benchmarks/qp.py):
   dimensions), restricted to the reduced problem, is written into ``results`` before solving
   with ``WARM_START``; else the problem's ``x0``; else a cold start. Writing into
   ``results`` sidesteps the trap of ``solve(x, y, z)``, which rejects duals with box rows.
+  proxsuite builds the warm start's active set from ``z != 0`` and inserts each such row into the
+  KKT factorization one at a time, so multipliers at the level of solver residue (``|z| <=
+  QPSettings.warm_dual_tol * eps_abs``) are written as zeros (`_warm_duals`): on the planner's
+  recorded QPs 88 of ~93 multipliers per QP were nonzero, of which ~37 active; filtered, the
+  replayed solves took 15-20% less CPU time at the same iteration counts (benchmarks/qp.py).
 - ``QPProblem.feasible`` (the ℓ1 QPs): infeasibility detection off (``eps_primal_inf =
   eps_dual_inf = 0``). With it on, proxsuite declared 3% (13% presolved) of the planner's QPs
   "primal infeasible" at ``eps_primal_inf = 1e-8``, 6% at 1e-12; with it off, 0 of 768.
@@ -66,6 +71,17 @@ def _pattern(m: sp.csc_matrix):
 def _same_pattern(a, b) -> bool:
     return all(pa[0] == pb[0] and np.array_equal(pa[1], pb[1]) and np.array_equal(pa[2], pb[2])
                for pa, pb in zip(a, b))
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    """``a`` with infinite bounds as +-`PROXSUITE_INF` (``np.clip``'s values; its Python wrapper cost
+    ~10 us a call, 6 calls a QP)."""
+    return np.minimum(np.maximum(a, -PROXSUITE_INF), PROXSUITE_INF)
+
+
+def _warm_duals(z: np.ndarray, tol: float) -> np.ndarray:
+    """Multipliers ``z`` for a written warm start: entries with ``|z| <= tol`` set to 0 (a copy)."""
+    return np.where(np.abs(z) > tol, z, 0.0)
 
 
 class _Slot:
@@ -192,19 +208,17 @@ class BatchQPSolver:
             return QPResult(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), QPStatus.SOLVED, 0, 0.0, 0.0,
                             "cold", s.backend)
         sparse = s.backend == "sparse"
-        b = np.clip(q.b, -PROXSUITE_INF, PROXSUITE_INF)
+        b = _finite(q.b)
         if sparse:
             C, lo, hi = q.stacked()
             data = (sp.csc_matrix(np.triu(q.H)), q.g, sp.csc_matrix(q.A), b, sp.csc_matrix(C), lo, hi)
             pattern = (_pattern(data[0]), _pattern(data[2]), _pattern(data[4]))
             box = {}
         else:
-            lo = np.clip(q.l, -PROXSUITE_INF, PROXSUITE_INF)
-            hi = np.clip(q.u, -PROXSUITE_INF, PROXSUITE_INF)
+            lo, hi = _finite(q.l), _finite(q.u)
             data = (q.H, q.g, q.A, b, q.C, lo, hi)
             pattern = None
-            box = {"l_box": np.clip(q.lbox, -PROXSUITE_INF, PROXSUITE_INF),
-                   "u_box": np.clip(q.ubox, -PROXSUITE_INF, PROXSUITE_INF)}
+            box = {"l_box": _finite(q.lbox), "u_box": _finite(q.ubox)}
         key = (q.dims, None if red is None else (red.keep_col.tobytes(), red.keep_row.tobytes()))
         mem = slot.memory if s.warm_start != "none" and slot.memory is not None and slot.memory[0] == p.dims else None
         if (s.warm_start == "previous" and slot.qp is not None and slot.key == key and mem is not None
@@ -229,7 +243,8 @@ class BatchQPSolver:
             qp.init(*data, **box)
             if start == "primal_dual":
                 x, y, z, z_box = mem[1:] if red is None else red.restrict(*mem[1:])
-                qp.results.x[:], qp.results.y[:], qp.results.z[:] = x, y, np.concatenate([z, z_box])
+                qp.results.x[:], qp.results.y[:] = x, y
+                qp.results.z[:] = _warm_duals(np.concatenate([z, z_box]), s.warm_dual_tol * s.eps_abs)
             elif start == "primal":
                 qp.results.x[:] = q.x0
                 qp.results.y[:], qp.results.z[:] = 0.0, 0.0
