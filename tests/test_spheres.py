@@ -717,3 +717,64 @@ def test_memoized_discrete_rows_equal_measured_rows_in_any_sub_batch(robot64, mb
     twin = copy.deepcopy(model)
     assert model._memo and not twin._memo and _same_rows(twin.rows(ends, world, 0.05, d_self_max=-0.01), first)
     assert twin._memo and not twin.to(torch.float32)._memo  # (the twin's own robot converted)
+
+
+def _mixed_worlds():
+    """Four scenes of every obstacle kind (meshes and cylinders in some of them only), float64."""
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * 0.08
+    tet = np.array([[0, 0, 0], [0.2, 0, 0], [0, 0.2, 0], [0, 0, 0.2]], float)
+    scenes = [
+        [{"kind": "box", "size": [0.1, 0.2, 0.05], "position": [0.5, 0.0, 0.4], "quaternion": [0.9, 0.1, 0.3, 0.2]},
+         {"kind": "cylinder", "size": [0.05, 0.2], "position": [0.3, 0.3, 0.3]}],
+        [{"kind": "mesh", "vertices": cube, "position": [0.4, -0.2, 0.5], "quaternion": [0.7, 0.0, 0.7, 0.1]},
+         {"kind": "sphere", "size": [0.1], "position": [0.2, 0.4, 0.6]},
+         {"kind": "capsule", "size": [0.04, 0.1], "position": [0.6, 0.1, 0.2]}],
+        [{"kind": "box", "size": [0.3, 0.3, 0.02], "position": [0.4, 0.0, 0.1]}],
+        [{"kind": "mesh", "vertices": tet, "position": [0.3, 0.2, 0.4]},
+         {"kind": "cylinder", "size": [0.03, 0.3], "position": [0.5, -0.3, 0.5], "quaternion": [0.8, 0.6, 0.0, 0.0]}],
+    ]
+    return World.stack([World.from_obstacles(s, dtype=F64) for s in scenes])
+
+
+def _same_table(a, b) -> bool:
+    fields = ("rot", "pos", "half", "rad", "cyl", "mesh", "planes", "bound")
+    same = lambda x, y: (x is None and y is None) or (x is not None and y is not None and torch.equal(x, y))  # noqa: E731
+    return a.cylinders == b.cylinders and all(same(getattr(a, f), getattr(b, f)) for f in fields)
+
+
+@pytest.mark.parametrize("idx", [[0, 2], [2], [3, 1, 1], [2, 0]])
+def test_obstacle_table_is_built_once_and_selected_for_sub_batches(model64, idx):
+    """`World.derived`: the sphere backend's `ObstacleTable` of a world is built once; each sub-batch
+    (the SCO's running problems, also sub-batches of sub-batches) gets its rows selected, equal to building
+    it for the sub-batch (bitwise; a sub-batch without meshes or cylinders gets none), and the rows of a
+    linearization are those of a fresh world; a changed field, a gradient or a copy builds it again."""
+    import pickle
+
+    from torchtraj.collision.spheres import ObstacleTable, _TABLE
+
+    world = _mixed_worlds()
+    built = []
+
+    def build(w):
+        built.append(w.batch_size)
+        return ObstacleTable.from_world(w)
+
+    with torch.no_grad():
+        full = world.derived(_TABLE, build)
+        assert world.derived(_TABLE, build) is full and built == [4]
+        i = torch.tensor(idx)
+        sub = world[i][torch.arange(len(idx))]  # a sub-batch of a sub-batch
+        got = sub.derived(_TABLE, build)
+        assert built == [4] and _same_table(got, ObstacleTable.from_world(world[i]))
+        if idx == [2]:
+            assert got.planes is None and not got.cylinders
+        # a linearization of the sub-batch: the rows of a fresh world with the same fields
+        q = torch.tensor([[0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.8]], dtype=F64).expand(len(idx), 3, 7).contiguous()
+        q = q + 0.1 * torch.arange(3, dtype=F64)[:, None]
+        fresh = sub.replace(position=sub.position)  # a new World: no table yet
+        for cont in (False, True):
+            assert _same_rows(model64.rows(q, sub, 0.3, continuous=cont), model64.rows(q, fresh, 0.3, continuous=cont))
+        sub.position.add_(0.01)  # changed in place: built again
+        assert _same_table(sub.derived(_TABLE, build), ObstacleTable.from_world(sub)) and built == [4, len(idx)]
+        assert pickle.loads(pickle.dumps(world))._derived == {}  # a pickle starts cold
+    assert world.derived(_TABLE, build) is not full and built[-1] == 4  # under gradient: never kept

@@ -18,8 +18,8 @@ A level drops a candidate only when its bound (a ball enclosing the spheres bene
 a point moves by at most the distance moved, so ``sd(c_i) - r_i >= sd(ball) - R``) is at least
 the margin, so the verdict is that of measuring every sphere: the same as a configuration with
 an obstacle row below ``d_obs`` or a self row below ``d_self`` in `rows` (which measures each
-sphere by the same formula). The obstacle table (`ObstacleTable.from_world`) is built once per
-`StateCheck`, and a query names each configuration's problem, so one call checks the states of
+sphere by the same formula). The obstacle table (`ObstacleTable.from_world`) is the world's own
+(`World.derived`: built once per world, shared with the optimizer's linearizations), and a query names each configuration's problem, so one call checks the states of
 every problem of a batch without regrouping them.
 
 Everything is batched torch on the model's device; the only host syncs are the sizes of the
@@ -32,7 +32,7 @@ import math
 import torch
 from torch import Tensor
 
-from torchtraj.collision.spheres import ObstacleTable, SphereCollisionModel
+from torchtraj.collision.spheres import SphereCollisionModel
 from torchtraj.collision.world import World
 
 __all__ = ["StateCheck"]
@@ -59,7 +59,8 @@ class StateCheck:
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         self.model, self.world, self.d_obs, self.d_self = model, world, d_obs, d_self
         self.K = world.num_slots
-        self.table = ObstacleTable.from_world(world) if self.K > 0 else None
+        with torch.no_grad():  # the model's table of this world (built once, shared with its sub-batches)
+            self.table = model._table(world) if self.K > 0 else None
         # the pairs `rows` keeps at d_self (culled by the certified floors)
         self.pairs = model.active_self_pairs(d_self + 1e-9) if model.self_pairs.shape[0] else model.self_pairs
 

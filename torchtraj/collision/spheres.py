@@ -52,6 +52,7 @@ from torchtraj.collision.world import ObstacleKind, World
 
 __all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "tangent_bound"]
 
+_TABLE = "spheres.ObstacleTable"  # the name of the sphere backend's table of a World (`World.derived`)
 _PLANE_CACHE: dict = {}  # hull planes by vertex bytes: a world is linearized many times
 _PLANE_CACHE_SIZE = 4096
 
@@ -128,6 +129,22 @@ class ObstacleTable:
             planes = scaled_planes(pl, torch.where(mf.unsqueeze(-1), size, torch.ones_like(size)))
         return cls(world.rotations().reshape(BK, 3, 3), world.position.reshape(BK, 3), half, rad, cyl,
                    mesh.reshape(BK), planes, world.bounding_radius(), bool(cyl.any()))
+
+    def select(self, index: Tensor) -> "ObstacleTable":
+        """The table of worlds ``index (B',)`` (a LongTensor): ``from_world(world[index])``, bitwise,
+        from this table's rows (every entry is computed per slot; a sub-batch without meshes gets no
+        planes, without cylinders ``cylinders=False``, as `from_world` would give it; mesh planes keep
+        this table's padding, planes that never win)."""
+        B, K = self.bound.shape
+        slot = (index.unsqueeze(1) * K + torch.arange(K, device=index.device)).reshape(-1)  # (B'K,)
+        mesh = self.mesh.index_select(0, slot)
+        planes = None
+        if self.planes is not None and bool(mesh.any()):
+            planes = self.planes.index_select(0, slot)
+        cyl = self.cyl.index_select(0, slot)
+        return ObstacleTable(self.rot.index_select(0, slot), self.pos.index_select(0, slot),
+                             self.half.index_select(0, slot), self.rad.index_select(0, slot), cyl, mesh, planes,
+                             self.bound.index_select(0, index), bool(cyl.any()))
 
     def local(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
         """World points ``p (N, P, 3)`` of slots ``(N,)`` in the slot frames, and their rotations (N, 3, 3)."""
@@ -230,7 +247,6 @@ class SphereCollisionModel(CollisionModel):
         # differentiated ("converge") calls, racing calls keep the faster bisection
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
-        self._table_cache = None  # (key, ObstacleTable) of the last world (`_table`)
         self._memo = {}  # discrete rows of few waypoints per configuration (`_memo_rows`)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
@@ -473,21 +489,9 @@ class SphereCollisionModel(CollisionModel):
         return out
 
     def _table(self, world: World) -> ObstacleTable:
-        """`ObstacleTable.from_world`, kept for the last world seen: the SCO linearizes one world
-        many times. Only without gradient (a table is built from the world's tensors as they
-        are): the key holds the world's tensors themselves (identity, not a copy) and their
-        in-place version counters, so a replaced or modified field builds a new table."""
-        if torch.is_grad_enabled():
-            return ObstacleTable.from_world(world)
-        fields = (world.kind, world.size, world.position, world.quaternion, world.mask)
-        key = (fields, tuple(t._version for t in fields), world.mesh_vertices)
-        hit = self._table_cache
-        if hit is not None and len(hit[0][0]) == 5 and all(a is b for a, b in zip(hit[0][0], fields)) \
-                and hit[0][1] == key[1] and hit[0][2] is key[2]:
-            return hit[1]
-        table = ObstacleTable.from_world(world)
-        self._table_cache = (key, table)
-        return table
+        """`ObstacleTable.from_world`, built once per world and handed on to its sub-batches
+        (`World.derived`): the SCO linearizes sub-batches of one world again and again."""
+        return world.derived(_TABLE, ObstacleTable.from_world)
 
     @staticmethod
     def _distinct(key: Tensor, size: int) -> tuple[Tensor, Tensor]:
@@ -724,7 +728,7 @@ class SphereCollisionModel(CollisionModel):
             slot, li, bti = rows.batch[i] * world.num_slots + rows.other[i], l[i], bt[i]
             idx, valid = self.pad_index[li], self.pad_valid[li]  # (N, M)
             N, M = idx.shape
-            W = ObstacleTable.from_world(world)
+            W = self._table(world)  # (built afresh under gradient: `World.derived`)
             ca = self.gather(c, bti, idx)
             if continuous:
                 ce = self.gather(c, bti + 1, idx)

@@ -98,6 +98,20 @@ def _numbers(value: Any, where: str, counts: tuple[int, ...], what: str = "") ->
     return arr
 
 
+class _Selection:
+    """A derived table of a parent World, to be selected for a sub-batch on first use (`World.derived`)."""
+
+    __slots__ = ("parent", "index")
+
+    def __init__(self, parent, index: Tensor) -> None:
+        if isinstance(parent, _Selection):  # a sub-batch of a sub-batch: one selection of the first table
+            parent, index = parent.parent, parent.index.index_select(0, index)
+        self.parent, self.index = parent, index
+
+    def resolve(self):
+        return self.parent.select(self.index)
+
+
 @dataclass
 class World:
     """A batch of ``B`` worlds with ``K`` padded obstacle slots each (see module doc).
@@ -116,6 +130,9 @@ class World:
     mask: Tensor
     names: list = field(default=None)
     mesh_vertices: list = field(default=None)
+    # tables that backends derive from these fields (`derived`), by name; not a constructor
+    # argument, so `dataclasses.replace` and every new World start without them
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("kind", "size", "position", "quaternion", "mask"):
@@ -358,8 +375,68 @@ class World:
                 idx = idx.nonzero().flatten()
             rows = [int(i) % self.batch_size for i in idx.flatten().tolist()]
         sel = torch.tensor(rows, dtype=torch.long, device=self.device)
-        return World(self.kind[sel], self.size[sel], self.position[sel], self.quaternion[sel], self.mask[sel],
-                     [list(self.names[i]) for i in rows], [list(self.mesh_vertices[i]) for i in rows])
+        child = World(self.kind[sel], self.size[sel], self.position[sel], self.quaternion[sel], self.mask[sel],
+                      [list(self.names[i]) for i in rows], [list(self.mesh_vertices[i]) for i in rows])
+        return self._hand_on(child, sel) if self._derived else child
+
+    def _fields_key(self) -> tuple:
+        """What a derived table was built from: the fields themselves (identity) and their in-place
+        version counters."""
+        fields = (self.kind, self.size, self.position, self.quaternion, self.mask)
+        return fields, tuple(t._version for t in fields), self.mesh_vertices
+
+    def _key_holds(self, key: tuple) -> bool:
+        fields, versions, meshes = self._fields_key()
+        return all(a is b for a, b in zip(key[0], fields)) and key[1] == versions and key[2] is meshes
+
+    def derived(self, name: str, build):
+        """``build(self)``, kept on this World under ``name`` and handed on to its sub-batches.
+
+        A backend's per-slot table (the sphere backend's `ObstacleTable`) depends only on the
+        world's fields; the planner selects sub-batches of one world again and again (each SCO step
+        linearizes the problems still running). The table is built once, for the whole batch, and a
+        sub-batch ``world[index]`` gets it as ``table.select(index)`` (the table's rows of those
+        worlds, a few index operations), selected lazily on its first use. So ``build``'s result
+        must have ``select(index)`` (a LongTensor of worlds) returning the table of ``self[index]``
+        that ``build`` would give.
+
+        Only without gradient: a table holds the fields' values as they are (a field with
+        ``requires_grad`` would need a graph to it). A table is rebuilt when a field was replaced
+        or modified in place since (identity and version counter of each tensor, identity of
+        ``mesh_vertices``). Copies and pickles start without tables.
+
+        Args:
+            name: the table's name (one per backend and kind of table).
+            build: ``World -> table``, called at most once per World while its fields are unchanged.
+        """
+        if torch.is_grad_enabled():
+            return build(self)
+        hit = self._derived.get(name)
+        if hit is not None and self._key_holds(hit[0]):
+            value = hit[1]
+            if isinstance(value, _Selection):
+                value = value.resolve()
+                self._derived[name] = (hit[0], value)
+            return value
+        value = build(self)
+        self._derived[name] = (self._fields_key(), value)
+        return value
+
+    def _hand_on(self, child: "World", sel: Tensor) -> "World":
+        """``child = self[sel]`` gets this World's derived tables, selected lazily (`derived`)."""
+        for name, (key, value) in self._derived.items():
+            if self._key_holds(key):
+                child._derived[name] = (child._fields_key(), _Selection(value, sel))
+        return child
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_derived"] = {}  # tables are rebuilt where needed (a copy or pickle starts cold)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_derived", {})
 
     def replace(self, **changes: Any) -> "World":
         """A copy with some fields replaced, e.g. ``world.replace(position=p)`` (checked again)."""
