@@ -63,6 +63,16 @@ class StateCheck:
             self.table = model._table(world) if self.K > 0 else None
         # the pairs `rows` keeps at d_self (culled by the certified floors)
         self.pairs = model.active_self_pairs(d_self + 1e-9) if model.self_pairs.shape[0] else model.self_pairs
+        # constants of every call, per self pair: its link slots, the sum of its link balls' radii,
+        # its group ids (P, 2, G) (``l * G + g`` of each side) and their radii
+        G = model.group_center.shape[1]
+        self._pa, self._pb = self.pairs.unbind(1)  # (P,) each
+        self._ball_sum = model.ball_radius[self._pa] + model.ball_radius[self._pb]  # (P,)
+        self._gab = self.pairs.unsqueeze(-1) * G + torch.arange(G, device=self.pairs.device)  # (P, 2, G)
+        self._grr = model.group_radius.reshape(-1)[self._gab]  # (P, 2, G)
+        self._swap = torch.tensor([1, 0], device=self.pairs.device)  # the other side of a pair
+        self._local = torch.cat([model.group_center, model.ball_center.unsqueeze(1)], 1)  # (Lc, G + 1, 3)
+        self._groups = torch.arange(model.group_center.shape[0] * G, device=self.pairs.device).reshape(-1, G)  # (Lc, G)
 
     def __call__(self, q: Tensor, owner: Tensor) -> Tensor:
         """``(Q,)`` bool: the configurations ``q (Q, n)`` free in the scenes ``owner (Q,)`` (long)."""
@@ -97,9 +107,11 @@ class StateCheck:
                             f"model, got {q.dtype} on {q.device}")
         Tl = m.robot.link_poses(q).index_select(1, m.link_ids)  # (Q, Lc, 4, 4)
         R, t = Tl[..., :3, :3], Tl[..., :3, 3]
-        G = m.group_center.shape[1]
-        local = torch.cat([m.group_center, m.ball_center.unsqueeze(1)], 1)  # (Lc, G + 1, 3)
-        pts = torch.einsum("qlij,lgj->qlgi", R, local) + t.unsqueeze(2)  # (Q, Lc, G + 1, 3)
+        Q, Lc, G = q.shape[0], R.shape[1], m.group_center.shape[1]
+        # per link one (G + 1, 3) x (3, Q * 3) product against all Q rotations (as
+        # `SphereCollisionModel.sphere_kinematics`): fewer operations than an einsum
+        X = R.permute(1, 3, 0, 2).reshape(Lc, 3, Q * 3)  # (Lc, 3, Q*3): X[l, j, (q, i)] = R[q, l, i, j]
+        pts = torch.bmm(self._local, X).reshape(Lc, G + 1, Q, 3).permute(2, 0, 1, 3) + t.unsqueeze(2)  # (Q, Lc, G + 1, 3)
         return {"R": R, "t": t, "balls": pts[:, :, G], "groups": pts[:, :, :G].reshape(-1, 3)}
 
     def _centers(self, kin: dict, qi: Tensor, gid: Tensor) -> Tensor:
@@ -139,7 +151,7 @@ class StateCheck:
             return None
         qi, l, slot = qi.index_select(0, keep), l.index_select(0, keep), slot.index_select(0, keep)
         # level 3: its group balls' sd (N, G)
-        gl = l.unsqueeze(1) * G + torch.arange(G, device=l.device)  # (N, G)
+        gl = self._groups.index_select(0, l)  # (N, G)
         pg = kin["groups"].index_select(0, (qi.unsqueeze(1) * (Lc * G) + gl).reshape(-1))
         sd_g = W.sd(pg.reshape(-1, G, 3), slot, normal=False)[0] - m.group_radius.index_select(0, l)  # (N, G)
         kg = (m.group_valid.index_select(0, l) & (sd_g < cut)).reshape(-1).nonzero().squeeze(1)  # (Ng,)
@@ -158,26 +170,26 @@ class StateCheck:
     def _self(self, kin, sel: Tensor) -> Tensor | None:
         """Indices of the configurations ``sel (Q',)`` with a self pair of spheres below ``d_self``
         (or None)."""
-        m, pairs, lim = self.model, self.pairs, self.d_self
+        m, lim = self.model, self.d_self
         cut = lim + m._CULL_MARGIN
         Lc = m.link_ids.shape[0]
         G = m.group_center.shape[1]
         Mg = m.pad_index.shape[1] // G
-        pa, pb = pairs.unbind(1)
-        br = m.ball_radius
         if sel.shape[0] == 0:
             return None
+        # (the bounds of the levels above the spheres may round otherwise than a sum of the same
+        # terms in another order: they only drop pairs beyond the margin, far above round-off)
         balls = kin["balls"].index_select(0, sel)
-        gap = (balls[:, pa] - balls[:, pb]).norm(dim=-1) - br[pa] - br[pb]  # (Q', P)
+        gap = (balls.index_select(1, self._pa) - balls.index_select(1, self._pb)).norm(dim=-1) - self._ball_sum  # (Q', P)
         cand = (gap < cut).nonzero()
         if cand.shape[0] == 0:
             return None
         qi, p = cand.unbind(1)
         qi = sel.index_select(0, qi)
-        gab = torch.stack([pa[p], pb[p]], 1).unsqueeze(-1) * G + torch.arange(G, device=p.device)  # (N, 2, G)
+        gab = self._gab.index_select(0, p)  # (N, 2, G)
         pg = kin["groups"].index_select(0, (qi[:, None, None] * (Lc * G) + gab).reshape(-1))
         pg = pg.reshape(-1, 2, G, 3)
-        grr = m.group_radius.reshape(-1)[gab]  # (N, 2, G)
+        grr = self._grr.index_select(0, p)  # (N, 2, G)
         dgg = (pg[:, 0, :, None] - pg[:, 1, None, :]).norm(dim=-1) - grr[:, 0, :, None] - grr[:, 1, None, :]
         cq = (dgg < cut).nonzero()  # (Nq, 3): candidate, group of a, group of b
         if cq.shape[0] == 0:
@@ -190,8 +202,8 @@ class StateCheck:
         rs = m.sphere_radius[ii]  # (Nq, 2, Mg)
         # each side's spheres against the other group's ball (the same bound one level down):
         # only the pairs of spheres both within the margin are measured
-        bo = pg[cn.unsqueeze(1), torch.tensor([1, 0], device=cn.device), torch.stack([g_b, g_a], 1)]  # (Nq, 2, 3)
-        ro = grr[cn.unsqueeze(1), torch.tensor([1, 0], device=cn.device), torch.stack([g_b, g_a], 1)]  # (Nq, 2)
+        other = (cn.unsqueeze(1), self._swap, torch.stack([g_b, g_a], 1))
+        bo, ro = pg[other], grr[other]  # (Nq, 2, 3), (Nq, 2)
         near = m.pad_valid.reshape(-1, Mg)[own] & ((cs - bo.unsqueeze(2)).norm(dim=-1) - rs - ro.unsqueeze(2) < cut)
         pq = (near[:, 0].unsqueeze(2) & near[:, 1].unsqueeze(1)).nonzero()  # (Qp, 3): group pair, sphere a, b
         if pq.shape[0] == 0:
