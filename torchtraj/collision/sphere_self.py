@@ -41,10 +41,10 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
         `CollisionRows` or None when no pair is near.
     """
     c, ball = kin.centers, kin.balls
-    pa, pb = pairs.unbind(1)  # (P,)
-    br = model.ball_radius
+    pc = model.pair_constants(pairs)
+    pa, pb = pc.a, pc.b  # (P,)
     Lc = model.link_ids.shape[0]
-    gap = ((ball[:, pa] - ball[:, pb]).norm(dim=-1) - br[pa] - br[pb]).reshape(B, T, -1)  # (B, T, P)
+    gap = ((ball[:, pa] - ball[:, pb]).norm(dim=-1) - pc.ball_a - pc.ball_b).reshape(B, T, -1)  # (B, T, P)
     if continuous:
         ball4 = ball.reshape(B, T, -1, 3)
         mv = (ball4[:, 1:] - ball4[:, :-1]).norm(dim=-1)  # (B, T-1, Lc)
@@ -71,10 +71,10 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
     # group ball against group ball (N, G, G), the same bound one level down: the pairs of sphere
     # groups (`SphereCollisionModel._GROUPS`) that may come within d_max (an empty group has
     # radius -inf: never)
-    gab = torch.stack([la, lb], 1).unsqueeze(-1) * G + torch.arange(G, device=la.device)  # (N, 2, G) group ids
+    gab = pc.groups.index_select(0, p)  # (N, 2, G) group ids
     gf = kin.groups.reshape(-1, 3)  # (BT*Lc*G, 3)
     pg = gf.index_select(0, (steps[:, :, None, None] * (Lc * G) + gab.unsqueeze(1)).reshape(-1)).reshape(N, E, 2, G, 3)
-    grr = model.group_radius.reshape(-1)[gab]  # (N, 2, G)
+    grr = pc.group_radius.index_select(0, p)  # (N, 2, G)
     dgg = (pg[:, :, 0, :, None] - pg[:, :, 1, None, :]).norm(dim=-1) \
         - grr[:, None, 0, :, None] - grr[:, None, 1, None, :]  # (N, E, G, G)
     if continuous:

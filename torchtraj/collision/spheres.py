@@ -50,7 +50,7 @@ from torchtraj.collision.sphere_fit import SphereFit, fit_link_spheres
 from torchtraj.collision.sphere_self import self_collision_rows, self_pair_floor
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "tangent_bound"]
+__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "PairConstants", "tangent_bound"]
 
 _TABLE = "spheres.ObstacleTable"  # the name of the sphere backend's table of a World (`World.derived`)
 _PLANE_CACHE: dict = {}  # hull planes by vertex bytes: a world is linearized many times
@@ -84,6 +84,25 @@ class SphereKinematics:
     z: Tensor | None = None
     o: Tensor | None = None
     groups: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class PairConstants:
+    """What every self-collision call needs of its ``P`` link-slot pairs (`SphereCollisionModel.pair_constants`).
+
+    Attributes:
+        a, b: ``(P,)`` the link slots of each pair.
+        ball_a, ball_b: ``(P,)`` their enclosing balls' radii.
+        groups: ``(P, 2, G)`` the group ids (``l * G + g``) of each side.
+        group_radius: ``(P, 2, G)`` those groups' radii.
+    """
+
+    a: Tensor
+    b: Tensor
+    ball_a: Tensor
+    ball_b: Tensor
+    groups: Tensor
+    group_radius: Tensor
 
 
 @dataclass
@@ -248,6 +267,7 @@ class SphereCollisionModel(CollisionModel):
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
         self._memo = {}  # discrete rows of few waypoints per configuration (`_memo_rows`)
+        self._pairs_memo = {}  # (pairs of `active_self_pairs` by d_max, `pair_constants` by pairs identity)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -305,12 +325,18 @@ class SphereCollisionModel(CollisionModel):
 
     def _apply(self, fn, *args, **kwargs):
         self._memo = {}  # rows of the buffers before (a move or conversion makes new ones)
+        self._pairs_memo = {}
         return super()._apply(fn, *args, **kwargs)
 
     def __getstate__(self):
         state = dict(super().__getstate__())
         state["_memo"] = {}  # a copy or pickle starts with an empty memo (rows are cheap to measure again)
+        state["_pairs_memo"] = {}
         return state
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        self.__dict__.setdefault("_pairs_memo", {})
 
     # ------------------------------------------------------------------ public pieces
     def sphere_kinematics(self, q: Tensor, jacobian: bool) -> SphereKinematics:
@@ -375,8 +401,29 @@ class SphereCollisionModel(CollisionModel):
         the joint limits (the culled SRDF pairs; discrete rows)."""
         if not self.cull_self_pairs:
             return self.self_pairs
-        keep = self.self_pair_floor < d_max
-        return self.self_pairs if bool(keep.all()) else self.self_pairs[keep]
+        key = ("active", float(d_max))
+        hit = self._pairs_memo.get(key)
+        if hit is None:  # the same tensor for the same d_max: `pair_constants` are kept by its identity
+            keep = self.self_pair_floor < d_max
+            hit = self._pairs_memo[key] = self.self_pairs if bool(keep.all()) else self.self_pairs[keep]
+        return hit
+
+    def pair_constants(self, pairs: Tensor) -> PairConstants:
+        """The `PairConstants` of link-slot pairs ``(P, 2)``, built once per pairs tensor (the model's
+        own `self_pairs` and those of `active_self_pairs` are the same tensors from call to call)."""
+        key = ("constants", id(pairs))
+        hit = self._pairs_memo.get(key)
+        if hit is not None and hit[0] is pairs and hit[1] == pairs._version:
+            return hit[2]
+        if len(self._pairs_memo) > 64:
+            self._pairs_memo.clear()
+        G = self.group_center.shape[1]
+        a, b = pairs.unbind(1)
+        groups = pairs.unsqueeze(-1) * G + torch.arange(G, device=pairs.device)  # (P, 2, G)
+        out = PairConstants(a, b, self.ball_radius[a], self.ball_radius[b], groups,
+                            self.group_radius.reshape(-1)[groups])
+        self._pairs_memo[key] = (pairs, pairs._version, out)  # (holds pairs: its id is not reused)
+        return out
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
