@@ -4,7 +4,8 @@
 `Collision.linearize` call (trajectory, problem, term settings) and every roadmap
 `sphere_check.StateCheck` call (configurations, owners, world, margins) it makes. `replay` runs
 those calls again with the torchtraj of the current directory, each pass cold (an empty rows memo,
-as at the start of a planner call), and prints the aten operations per call (`OpCounter`), the best
+as at the start of a planner call; each recorded world's obstacle table, where the checkout hands
+tables on to sub-batches, a selection made on first use, as the planner's sub-batches get it), and prints the aten operations per call (`OpCounter`), the best
 wall time of ``--reps`` passes, and optionally (``--attr``) the operations per torchtraj function;
 it saves every output. `compare` says how many calls of two replays differ (bitwise). Run the
 replays of two checkouts one after the other, e.g.
@@ -22,6 +23,10 @@ For a checkout without this file (the base of a change), run it from that checko
 The recording is a pickle of this tree's objects: replay it with a checkout whose classes load it.
 Measured (box, second half, 10 problems, float32): 2156 -> 1702 aten ops per linearization with the
 rows memo of the fixed end poses (`SphereCollisionModel._memo_rows`), every output bitwise equal.
+Measured (box, first half, 10 problems, float32; 17 linearizations, 162 StateCheck calls): 1644 ->
+1551 aten ops per linearization and 352 -> 324 per StateCheck with the obstacle table selected for
+sub-batches (`World.derived`), the self pairs' constants (`pair_constants`) and StateCheck's
+constants built once, every output bitwise equal.
 """
 from __future__ import annotations
 
@@ -87,6 +92,24 @@ def record(args) -> None:
     print(f"{len(lin)} Collision.linearize and {len(chk)} StateCheck calls of {len(probs)} problems -> {args.out}")
 
 
+def _tables_as_in_the_planner(worlds) -> None:
+    """Where the checkout hands obstacle tables on to sub-batches (`World.derived`): give each
+    recorded world (a sub-batch of the planner's) its table as the planner does, a selection of its
+    parent's table made on first use, so a replayed linearization pays that selection (not the
+    parent's build, done once per planner call) and no table survives from an earlier pass."""
+    try:
+        from torchtraj.collision.spheres import _TABLE, ObstacleTable
+        from torchtraj.collision.world import _Selection
+    except ImportError:  # a checkout before World.derived: it builds a table per linearization itself
+        return
+    for w in {id(w): w for w in worlds if w is not None}.values():
+        w._derived.clear()
+        if w.num_slots:
+            with torch.no_grad():
+                parent = ObstacleTable.from_world(w)
+            w._derived[_TABLE] = (w._fields_key(), _Selection(parent, torch.arange(w.batch_size, device=w.device)))
+
+
 def replay(args) -> None:
     torch.set_num_threads(1)
     with open(args.recording, "rb") as f:
@@ -124,6 +147,11 @@ def replay(args) -> None:
                 out["check"].append(r)
         return total
 
+    def prep(name: str) -> None:  # before each pass, outside its count and time
+        if name == "linearize":
+            _tables_as_in_the_planner([problem.world for _, problem, _, _ in rec["linearize"]])
+
+    prep("linearize")
     run_lin(True)
     run_chk(True)
     report = {}
@@ -131,13 +159,18 @@ def replay(args) -> None:
         calls = len(rec[name])
         if calls == 0:
             continue
+        prep(name)
         with OpCounter() as c:
             run(False)
         by = None
         if args.attr:
+            prep(name)
             with _ByFunction() as by:
                 run(False)
-        best = min(run(False) for _ in range(args.reps))
+        best = float("inf")
+        for _ in range(args.reps):
+            prep(name)
+            best = min(best, run(False))
         report[name] = {"calls": calls, "ops_per_call": c.ops / calls, "ms_per_call": 1000 * best / calls}
         extra = ""
         if name == "check":
