@@ -50,8 +50,9 @@ from torchtraj.collision.sphere_fit import SphereFit, fit_link_spheres
 from torchtraj.collision.sphere_self import self_collision_rows, self_pair_floor
 from torchtraj.collision.world import ObstacleKind, World
 
-__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "tangent_bound"]
+__all__ = ["SphereCollisionModel", "SphereKinematics", "ObstacleTable", "PairConstants", "tangent_bound"]
 
+_TABLE = "spheres.ObstacleTable"  # the name of the sphere backend's table of a World (`World.derived`)
 _PLANE_CACHE: dict = {}  # hull planes by vertex bytes: a world is linearized many times
 _PLANE_CACHE_SIZE = 4096
 
@@ -83,6 +84,25 @@ class SphereKinematics:
     z: Tensor | None = None
     o: Tensor | None = None
     groups: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class PairConstants:
+    """What every self-collision call needs of its ``P`` link-slot pairs (`SphereCollisionModel.pair_constants`).
+
+    Attributes:
+        a, b: ``(P,)`` the link slots of each pair.
+        ball_a, ball_b: ``(P,)`` their enclosing balls' radii.
+        groups: ``(P, 2, G)`` the group ids (``l * G + g``) of each side.
+        group_radius: ``(P, 2, G)`` those groups' radii.
+    """
+
+    a: Tensor
+    b: Tensor
+    ball_a: Tensor
+    ball_b: Tensor
+    groups: Tensor
+    group_radius: Tensor
 
 
 @dataclass
@@ -128,6 +148,22 @@ class ObstacleTable:
             planes = scaled_planes(pl, torch.where(mf.unsqueeze(-1), size, torch.ones_like(size)))
         return cls(world.rotations().reshape(BK, 3, 3), world.position.reshape(BK, 3), half, rad, cyl,
                    mesh.reshape(BK), planes, world.bounding_radius(), bool(cyl.any()))
+
+    def select(self, index: Tensor) -> "ObstacleTable":
+        """The table of worlds ``index (B',)`` (a LongTensor): ``from_world(world[index])``, bitwise,
+        from this table's rows (every entry is computed per slot; a sub-batch without meshes gets no
+        planes, without cylinders ``cylinders=False``, as `from_world` would give it; mesh planes keep
+        this table's padding, planes that never win)."""
+        B, K = self.bound.shape
+        slot = (index.unsqueeze(1) * K + torch.arange(K, device=index.device)).reshape(-1)  # (B'K,)
+        mesh = self.mesh.index_select(0, slot)
+        planes = None
+        if self.planes is not None and bool(mesh.any()):
+            planes = self.planes.index_select(0, slot)
+        cyl = self.cyl.index_select(0, slot)
+        return ObstacleTable(self.rot.index_select(0, slot), self.pos.index_select(0, slot),
+                             self.half.index_select(0, slot), self.rad.index_select(0, slot), cyl, mesh, planes,
+                             self.bound.index_select(0, index), bool(cyl.any()))
 
     def local(self, p: Tensor, slot: Tensor) -> tuple[Tensor, Tensor]:
         """World points ``p (N, P, 3)`` of slots ``(N,)`` in the slot frames, and their rotations (N, 3, 3)."""
@@ -230,8 +266,8 @@ class SphereCollisionModel(CollisionModel):
         # differentiated ("converge") calls, racing calls keep the faster bisection
         self.exact_sweep = False
         self.cull_self_pairs = bool(cull_self_pairs)
-        self._table_cache = None  # (key, ObstacleTable) of the last world (`_table`)
         self._memo = {}  # discrete rows of few waypoints per configuration (`_memo_rows`)
+        self._pairs_memo = {}  # (pairs of `active_self_pairs` by d_max, `pair_constants` by pairs identity)
         links = sorted(set(int(x) for x in fit.links))
         Lc = len(links)
         slot_of = {l: i for i, l in enumerate(links)}
@@ -289,12 +325,18 @@ class SphereCollisionModel(CollisionModel):
 
     def _apply(self, fn, *args, **kwargs):
         self._memo = {}  # rows of the buffers before (a move or conversion makes new ones)
+        self._pairs_memo = {}
         return super()._apply(fn, *args, **kwargs)
 
     def __getstate__(self):
         state = dict(super().__getstate__())
         state["_memo"] = {}  # a copy or pickle starts with an empty memo (rows are cheap to measure again)
+        state["_pairs_memo"] = {}
         return state
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        self.__dict__.setdefault("_pairs_memo", {})
 
     # ------------------------------------------------------------------ public pieces
     def sphere_kinematics(self, q: Tensor, jacobian: bool) -> SphereKinematics:
@@ -359,8 +401,29 @@ class SphereCollisionModel(CollisionModel):
         the joint limits (the culled SRDF pairs; discrete rows)."""
         if not self.cull_self_pairs:
             return self.self_pairs
-        keep = self.self_pair_floor < d_max
-        return self.self_pairs if bool(keep.all()) else self.self_pairs[keep]
+        key = ("active", float(d_max))
+        hit = self._pairs_memo.get(key)
+        if hit is None:  # the same tensor for the same d_max: `pair_constants` are kept by its identity
+            keep = self.self_pair_floor < d_max
+            hit = self._pairs_memo[key] = self.self_pairs if bool(keep.all()) else self.self_pairs[keep]
+        return hit
+
+    def pair_constants(self, pairs: Tensor) -> PairConstants:
+        """The `PairConstants` of link-slot pairs ``(P, 2)``, built once per pairs tensor (the model's
+        own `self_pairs` and those of `active_self_pairs` are the same tensors from call to call)."""
+        key = ("constants", id(pairs))
+        hit = self._pairs_memo.get(key)
+        if hit is not None and hit[0] is pairs and hit[1] == pairs._version:
+            return hit[2]
+        if len(self._pairs_memo) > 64:
+            self._pairs_memo.clear()
+        G = self.group_center.shape[1]
+        a, b = pairs.unbind(1)
+        groups = pairs.unsqueeze(-1) * G + torch.arange(G, device=pairs.device)  # (P, 2, G)
+        out = PairConstants(a, b, self.ball_radius[a], self.ball_radius[b], groups,
+                            self.group_radius.reshape(-1)[groups])
+        self._pairs_memo[key] = (pairs, pairs._version, out)  # (holds pairs: its id is not reused)
+        return out
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
@@ -473,21 +536,9 @@ class SphereCollisionModel(CollisionModel):
         return out
 
     def _table(self, world: World) -> ObstacleTable:
-        """`ObstacleTable.from_world`, kept for the last world seen: the SCO linearizes one world
-        many times. Only without gradient (a table is built from the world's tensors as they
-        are): the key holds the world's tensors themselves (identity, not a copy) and their
-        in-place version counters, so a replaced or modified field builds a new table."""
-        if torch.is_grad_enabled():
-            return ObstacleTable.from_world(world)
-        fields = (world.kind, world.size, world.position, world.quaternion, world.mask)
-        key = (fields, tuple(t._version for t in fields), world.mesh_vertices)
-        hit = self._table_cache
-        if hit is not None and len(hit[0][0]) == 5 and all(a is b for a, b in zip(hit[0][0], fields)) \
-                and hit[0][1] == key[1] and hit[0][2] is key[2]:
-            return hit[1]
-        table = ObstacleTable.from_world(world)
-        self._table_cache = (key, table)
-        return table
+        """`ObstacleTable.from_world`, built once per world and handed on to its sub-batches
+        (`World.derived`): the SCO linearizes sub-batches of one world again and again."""
+        return world.derived(_TABLE, ObstacleTable.from_world)
 
     @staticmethod
     def _distinct(key: Tensor, size: int) -> tuple[Tensor, Tensor]:
@@ -724,7 +775,7 @@ class SphereCollisionModel(CollisionModel):
             slot, li, bti = rows.batch[i] * world.num_slots + rows.other[i], l[i], bt[i]
             idx, valid = self.pad_index[li], self.pad_valid[li]  # (N, M)
             N, M = idx.shape
-            W = ObstacleTable.from_world(world)
+            W = self._table(world)  # (built afresh under gradient: `World.derived`)
             ca = self.gather(c, bti, idx)
             if continuous:
                 ce = self.gather(c, bti + 1, idx)
