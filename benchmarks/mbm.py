@@ -158,7 +158,7 @@ def _planner_kwargs(args) -> dict:
         for item in args.sco:
             key, _, value = item.partition("=")
             cast = int if key in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                                                 "refill_stall_after", "polish_rejects", "abandon_raises") else float
+                                                 "refill_stall_after", "polish_rejects", "abandon_raises", "race_grace") else float
             over[key] = None if value == "None" else cast(value)
         kw["settings"] = dataclasses.replace(torchtraj.SCOSettings(), **over)
     return kw

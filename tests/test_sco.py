@@ -110,6 +110,31 @@ def test_racing_cancels_the_other_starts():
     assert Status.CANCELLED not in res.status.tolist()
 
 
+@pytest.mark.parametrize("grace", [0, None, 4])
+def test_race_grace_lets_the_other_cheaper_starts_pass_within_it(grace):
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1).select(torch.tensor([0, 0, 0, 0]))
+    terms = [JointVelocity(1.0, n=robot.n)]
+    init = problem.straight_line().clone()
+    # detours the trust region takes more than `grace` steps to undo; start 3's costs more than
+    # start 1's, starts 0 and 2 less
+    init[:, 1:-1, 0] += torch.tensor([1.0, 1.5, 1.0, 2.0])[:, None]
+    # start 1 passes at the first check (the start), start 0 at its third check (two accepted
+    # steps later), starts 2 and 3 never
+    rec = _Recorder(lambda call, i: i == 1 or (i == 0 and call >= 3))
+    res = SCOSolver(SCOSettings(polish_iters=0, race_grace=grace)).solve(problem, terms, init,
+                                                                         group=torch.zeros(4, dtype=torch.long), check=rec)
+    C, F = Status.CANCELLED, Status.FEASIBLE
+    if not grace:  # 0 and None: the others stop at once, before any QP
+        assert res.valid.tolist() == [False, True, False, False]
+        assert res.status.tolist() == [C, F, C, C] and res.qp_solves.tolist() == [0, 0, 0, 0]
+    else:
+        assert res.valid.tolist() == [True, True, False, False]
+        assert res.status.tolist() == [F, F, C, C]
+        assert res.qp_solves[2] == grace and 0 < res.qp_solves[0] < grace and res.qp_solves[3] == 0
+        assert res.work["qps_failed"][2] == grace and res.work["qps_search"][0] == res.qp_solves[0]
+
+
 def _impossible(robot):
     """An equality no trajectory meets: joint 0 of waypoint 1 squared equals -1."""
     return UserTerm(lambda traj, problem: traj[:, 1, :1] ** 2 + 1.0, kind="eq")

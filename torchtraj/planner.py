@@ -121,6 +121,16 @@ REFILL_STALL_AFTER = 5
 # paid one more roadmap attempt (13 -> 15 attempts; box roadmap time per problem 377 -> 820 ms,
 # side by side): a time gain only once the roadmap costs no more than a few SCO steps.
 ABANDON_RAISES = 0
+# SCOSettings.race_grace of a racing call (for None): QPs the other searching starts of a problem
+# whose costs are below the passing point's may still run, once one of its starts passed the exact
+# check, to pass it too (the kept start is then the better of the valid ones, `Planner._forward`);
+# 0: they stop at once. Off: measured with 4 (--half first --per-family 10, all 7 families, side by
+# side with 0; SEED_LENGTH_WEIGHT 0 / 0.1): the same 69/70 valid, mean path 5.03 -> 4.94 and 4.85 ->
+# 4.77 rad, median 4.70 -> 4.64 and 4.71 -> 4.70, but QPs per problem 15.1 -> 17.5 and 14.6 -> 17.2
+# (the straight line often passes a few QPs after the via-point seed, on a shorter path:
+# bookshelf_tall/0015 5.02 -> 3.41 rad), SCO steps per call bookshelf_tall 9 -> 11. Without the
+# cost condition: 20.1 QPs per problem, box 15 -> 19 steps per call
+RACE_GRACE = 0
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -773,6 +783,9 @@ class Planner(nn.Module):
         if settings.abandon_raises is None and racing:
             # a start whose trust box keeps collapsing at infeasible points stops (0: off)
             settings = dataclasses.replace(settings, abandon_raises=ABANDON_RAISES)
+        if settings.race_grace is None and racing:
+            # the other starts of a solved problem stop after RACE_GRACE QPs (0: at once)
+            settings = dataclasses.replace(settings, race_grace=RACE_GRACE)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the

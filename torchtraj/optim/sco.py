@@ -30,7 +30,8 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   final point is checked again: if it fails, the start goes back to the kept point. A start that
   stops before convergence gets `Status.FEASIBLE` (its point is valid but not a KKT point).
 - Racing: starts with the same `group` (the starts of one planning problem) stop as
-  `Status.CANCELLED` as soon as one of them passes the check.
+  `Status.CANCELLED` as soon as one of them passes the check (or, with `race_grace`, once they
+  have not passed it within that many more QPs).
 - Abandonment: a start that has not passed the check and whose constraint violation has not
   halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
@@ -134,6 +135,11 @@ class SCOSettings:
             often at a point the model calls infeasible); 0 or None: off (and with abandon_after=0).
             Exempt: the starts a `solve` refill gives with stall False (`Planner`: the roadmap's
             paths). `Planner` uses `torchtraj.planner.ABANDON_RAISES` for None in its racing calls.
+        race_grace: QPs the other searching starts of a group may still run after one of its starts
+            passed `check`, if their costs (the merit without the constraint rows) are lower than
+            the passing point's; one that passes within them is kept too (and polishes), the others
+            stop as `Status.CANCELLED`; 0 or None: they all stop at once (`Planner` uses
+            `torchtraj.planner.RACE_GRACE` for None in its racing calls).
         polish_tol: a polishing start also stops (`Status.FEASIBLE`) after an accepted step that
             lowered its merit by less than this fraction of the merit (diminishing returns); 0: off.
         polish_shrink_ratio: the trust box factor of a rejected step while polishing (after the
@@ -177,6 +183,8 @@ class SCOSettings:
     # None: off here; the planner's racing calls use planner.ABANDON_RAISES for None
     abandon_raises: Optional[int] = None
     check_violation: Optional[float] = None
+    # None: 0 here; the planner's racing calls use planner.RACE_GRACE for None
+    race_grace: Optional[int] = None
     polish_tol: float = 0.0
     # None (trust_shrink_ratio, TrajOpt's 0.1) by default. Measured with the planner's defaults on
     # MBM box, cage, bookshelf_small (10 problems each, numbers 1..49; QPs per problem and median /
@@ -206,7 +214,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                     "refill_stall_after", "polish_rejects", "abandon_raises"):
+                     "refill_stall_after", "polish_rejects", "abandon_raises", "race_grace"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -321,6 +329,7 @@ class _Start:
     at_kept: tuple = (0, 0, 0, 0)  # (qp_solves, lins, checks, len(steps)) when its point first passed `check`
     refilled: bool = False  # given by a refill (`SCOSettings.refill_stall_after`)
     patient: bool = False  # given by a refill with stall False: exempt from `SCOSettings.abandon_raises`
+    grace: Optional[int] = None  # QPs left to pass `check` once another start of its group passed
     rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
 
     @property
@@ -664,9 +673,13 @@ class SCOSolver:
                         self._finish(p, Status.FEASIBLE)
                     elif not p.running and p.status != Status.CONVERGED:
                         p.status = Status.FEASIBLE  # valid, stopped by a limit before convergence
+                    cost = p.lin.merit(0.0)  # the costs alone (no constraint rows) at the passing point
                     for c, q in enumerate(P):  # racing: the other starts of the group stop
-                        if c != b and grp[c] == grp[b] and q.running and q.kept is None:
-                            self._finish(q, Status.CANCELLED)
+                        if c != b and grp[c] == grp[b] and q.running and q.kept is None and q.grace is None:
+                            if st.race_grace and q.lin.merit(0.0) < cost:
+                                q.grace = st.race_grace  # ... after their grace QPs (`SCOSettings.race_grace`)
+                            else:
+                                self._finish(q, Status.CANCELLED)
                 elif p.kept is None:
                     p.refused = p.lin.violation()
                 elif p.kept is not None and not good:  # the polished point failed: back to the kept one
@@ -730,7 +743,12 @@ class SCOSolver:
                 p.violations.append(p.lin.violation())
                 if p.running and self._hopeless(p):
                     self._finish(p, Status.ABANDONED)
+                elif p.grace is not None and p.kept is None:
+                    p.grace -= 1
             run_checks()
+            for p in P:  # the racing starts whose grace ran out without passing `check`
+                if p.running and p.kept is None and p.grace is not None and p.grace <= 0:
+                    self._finish(p, Status.CANCELLED)
             if refill is not None:
                 solved = {grp[b] for b in range(B) if P[b].kept is not None}
                 done = [b for b in range(B) if not P[b].running and P[b].kept is None and grp[b] not in solved
