@@ -47,6 +47,23 @@ def test_ranking_prefers_less_penetrating_seeds():
     assert torch.allclose(score(ranked), score(drawn).sort().values[:3], atol=1e-12)
 
 
+def test_length_weight_trades_penetration_for_a_shorter_detour():
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot, radius=0.15)
+    problem = Problem(robot, start, goal, None, world, 9)
+    model = make_collision_model(robot, "spheres")
+    drawn = via_point_seeds(problem, 24, seed=0)[0]  # (24, T, n) the candidates, unranked
+    pen = penetration(model, world.expand(24), drawn, 0.02)  # (24,)
+    excess = drawn.diff(dim=1).norm(dim=-1).sum(-1) - problem.straight_line()[0].diff(dim=0).norm(dim=-1).sum()
+    for w in (0.0, 0.05, 1e3):
+        got = via_point_seeds(problem, 1, seed=0, candidates=24, model=model, d_safe=0.02, length_weight=w)[0, 0]
+        assert got.equal(drawn[torch.argmin(pen + w * excess)])
+    # the penetration-only pick is a longer detour than the length-dominated one
+    assert excess[torch.argmin(pen)] > excess[torch.argmin(pen + 1e3 * excess)]
+    with pytest.raises(ValueError, match="length_weight"):
+        via_point_seeds(problem, 1, model=model, length_weight=-1.0)
+
+
 def test_a_seed_from_another_scene_is_validated_here():
     robot = make_robot("panda")
     start, goal, world = sphere_obstacle_problem(robot)
@@ -362,3 +379,21 @@ def test_the_roadmap_retry_seed_is_a_second_roadmap_with_a_larger_budget():
     finally:
         plan_mod.ROADMAP_SEED = keep
     assert not off.equal(seed)
+
+
+def test_the_planners_via_point_seeds_weigh_their_detour():
+    import torchtraj.planner as plan
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot, radius=0.15)
+    planner = Planner(robot, n_steps=9, backward="none", collision="spheres", d_safe=0.02)
+    problem = Problem(robot, start, goal, None, world, 9)
+    coll = planner.collision
+    seed1 = planner._seeds(problem, None, 2, coll)[:, 1]  # (B, T, n) the first via-point seed
+    kw = dict(seed=planner.seed, salt=1, model=coll.model, d_safe=coll.d_safe)
+    weighted = via_point_seeds(problem, 1, length_weight=plan.SEED_LENGTH_WEIGHT, **kw)[:, 0]
+    assert plan.SEED_LENGTH_WEIGHT > 0 and seed1.equal(weighted)
+    # ... here not the least penetrating candidate: a shorter one
+    plain = via_point_seeds(problem, 1, **kw)[:, 0]
+    length = lambda p: p.diff(dim=1).norm(dim=-1).sum(-1)  # noqa: E731
+    assert (length(seed1) < length(plain)).all()

@@ -57,6 +57,18 @@ POLISH_TOL = 0.01
 # 24.2 / 4.98 / 5.04; 0.5 and 2 19.6 / 4.99 / 5.30 (51..99: 21.3 / 4.59 / 4.90).
 POLISH_SHRINK = 0.5
 POLISH_REJECTS = 3
+# `via_point_seeds`' length_weight of the planner's via-point seeds (m of the sphere model's summed
+# penetration per rad of joint-space length beyond the straight line's): the least penetrating of 16
+# candidates was mostly a large detour (MBM box, numbers 1..19: picked seeds 5.5-10.4 rad long
+# against straight lines of 3.3-4.5), and the long paths of the race were via-point seeds that won
+# the long way round. Measured (benchmarks.mbm --half first --per-family 10, all 7 families, side by
+# side with 0): the same 69/70 valid, QPs per problem search / polish / failed 2.8 / 4.6 / 7.7 ->
+# 2.6 / 4.5 / 7.5, mean path of the successes 5.03 -> 4.85 rad (median 4.70 -> 4.71), the same 18
+# roadmap attempts, SCO steps per call summed over the families 129 -> 124; 0.03 gave 4.86 rad and
+# the same successes; 0.3 lost cage/0013 and made 23 roadmap attempts. Held out (--half second,
+# side by side with c520952, alternating): the same 70/70 valid, QPs 3.0 / 4.7 / 9.7 -> 2.6 / 4.4 /
+# 8.1, roadmap attempts 23 -> 19, mean path 4.77 -> 4.65 (median 4.54 both), steps 131 -> 114
+SEED_LENGTH_WEIGHT = 0.1
 # (n_starts, max_starts) of a racing call (every call of search="auto" but unrolled gradients; a
 # differentiated one then converges from its valid point, `Planner.search`). search="converge"
 # defaults to one start (the straight line or the given init) polished to convergence.
@@ -68,6 +80,11 @@ SEARCH_MODES = ("auto", "race", "converge")
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
+# RoadmapSettings fields of the roadmap's first attempt (at ROADMAP_SEED; {}: its defaults).
+# tree_kids=16 (measured, --half first --per-family 10, all 7 families): the same 69/70 valid but
+# 14 paths found in 18 attempts against 16, no cheaper roadmap (670 against 654 ms per problem,
+# loaded machine), SCO steps per call box 15 -> 19, bookshelf_small 17 -> 20
+ROADMAP_BUDGET = {}
 # (seed index, RoadmapSettings fields) of a second roadmap attempt, for the problems still unsolved
 # at that seed (index < 0: none; it also needs ROADMAP_SEED >= 0): fresh samples (its own salt) and
 # a larger budget. The roadmap is probabilistically complete: a problem it found no path for at
@@ -583,7 +600,7 @@ class Planner(nn.Module):
         model = coll.model if coll is not None and problem.world is not None else None
         d_safe = coll.d_safe if coll is not None else 0.0
         out = [None] * problem.batch_size
-        attempts = [(ROADMAP_SEED, {})] + ([ROADMAP_RETRY] if ROADMAP_SEED >= 0 and ROADMAP_RETRY[0] >= 0 else [])
+        attempts = [(ROADMAP_SEED, ROADMAP_BUDGET)] + ([ROADMAP_RETRY] if ROADMAP_SEED >= 0 and ROADMAP_RETRY[0] >= 0 else [])
         for j_road, budget in attempts:
             road = [i for i, w in enumerate(which) if w == j_road]
             if not road or j_road < 0 or model is None or problem.goal is None:
@@ -604,7 +621,8 @@ class Planner(nn.Module):
             if not idx:
                 continue
             sel = torch.tensor(idx, device=problem.start.device)
-            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe)[:, 0]
+            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe,
+                                    length_weight=SEED_LENGTH_WEIGHT)[:, 0]
             for k, i in enumerate(idx):
                 out[i] = paths[k]
         return torch.stack(out)

@@ -64,7 +64,7 @@ def penetration(model: CollisionModel, world: World, traj: Tensor, d_safe: float
 
 
 def via_point_seeds(problem: Problem, k: int, seed: int = 0, salt: int = 0, candidates: int = 16,
-                    model: CollisionModel | None = None, d_safe: float = 0.01) -> Tensor:
+                    model: CollisionModel | None = None, d_safe: float = 0.01, length_weight: float = 0.0) -> Tensor:
     """``(B, k, T, n)`` via-point seeds per problem (module docstring).
 
     Args:
@@ -76,9 +76,14 @@ def via_point_seeds(problem: Problem, k: int, seed: int = 0, salt: int = 0, cand
             (without a model or world: the first k drawn).
         model: the `CollisionModel` that ranks the candidates, or None.
         d_safe: the margin of the penetration score (m).
+        length_weight: added to the penetration score per radian of the path's joint-space length
+            beyond the straight line's (m/rad; 0: penetration only). The least penetrating via points
+            are mostly the largest detours.
     """
     if k < 1:
         raise ValueError(f"k: expected an int >= 1, got {k!r}")
+    if not (np.isfinite(length_weight) and length_weight >= 0):
+        raise ValueError(f"length_weight: expected a finite number >= 0, got {length_weight!r}")
     M = max(int(candidates), k) if model is not None and problem.world is not None else k
     robot = problem.robot
     lo, hi = robot.lower.detach().double().cpu().numpy(), robot.upper.detach().double().cpu().numpy()
@@ -97,5 +102,8 @@ def via_point_seeds(problem: Problem, k: int, seed: int = 0, salt: int = 0, cand
     world = problem.world[torch.arange(B, device=base.device).repeat_interleave(M)]
     with torch.no_grad():
         score = penetration(model, world, paths.reshape(B * M, T, n), d_safe).reshape(B, M)
+        if length_weight:
+            excess = paths.diff(dim=2).norm(dim=-1).sum(-1) - base.diff(dim=1).norm(dim=-1).sum(-1)[:, None]  # (B, M)
+            score = score + length_weight * excess
     order = torch.argsort(score, dim=1, stable=True)[:, :k]  # (B, k)
     return torch.gather(paths, 1, order[:, :, None, None].expand(B, k, T, n))
