@@ -57,6 +57,18 @@ POLISH_TOL = 0.01
 # 24.2 / 4.98 / 5.04; 0.5 and 2 19.6 / 4.99 / 5.30 (51..99: 21.3 / 4.59 / 4.90).
 POLISH_SHRINK = 0.5
 POLISH_REJECTS = 3
+# `via_point_seeds`' length_weight of the planner's via-point seeds (m of the sphere model's summed
+# penetration per rad of joint-space length beyond the straight line's): the least penetrating of 16
+# candidates was mostly a large detour (MBM box, numbers 1..19: picked seeds 5.5-10.4 rad long
+# against straight lines of 3.3-4.5), and the long paths of the race were via-point seeds that won
+# the long way round. Measured (benchmarks.mbm --half first --per-family 10, all 7 families, side by
+# side with 0): the same 69/70 valid, QPs per problem search / polish / failed 2.8 / 4.6 / 7.7 ->
+# 2.6 / 4.5 / 7.5, mean path of the successes 5.03 -> 4.85 rad (median 4.70 -> 4.71), the same 18
+# roadmap attempts, SCO steps per call summed over the families 129 -> 124; 0.03 gave 4.86 rad and
+# the same successes; 0.3 lost cage/0013 and made 23 roadmap attempts. Held out (--half second,
+# side by side with c520952, alternating): the same 70/70 valid, QPs 3.0 / 4.7 / 9.7 -> 2.6 / 4.4 /
+# 8.1, roadmap attempts 23 -> 19, mean path 4.77 -> 4.65 (median 4.54 both), steps 131 -> 114
+SEED_LENGTH_WEIGHT = 0.1
 # (n_starts, max_starts) of a racing call (every call of search="auto" but unrolled gradients; a
 # differentiated one then converges from its valid point, `Planner.search`). search="converge"
 # defaults to one start (the straight line or the given init) polished to convergence.
@@ -68,6 +80,11 @@ SEARCH_MODES = ("auto", "race", "converge")
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
+# RoadmapSettings fields of the roadmap's first attempt (at ROADMAP_SEED; {}: its defaults).
+# tree_kids=16 (measured, --half first --per-family 10, all 7 families): the same 69/70 valid but
+# 14 paths found in 18 attempts against 16, no cheaper roadmap (670 against 654 ms per problem,
+# loaded machine), SCO steps per call box 15 -> 19, bookshelf_small 17 -> 20
+ROADMAP_BUDGET = {}
 # (seed index, RoadmapSettings fields) of a second roadmap attempt, for the problems still unsolved
 # at that seed (index < 0: none; it also needs ROADMAP_SEED >= 0): fresh samples (its own salt) and
 # a larger budget. The roadmap is probabilistically complete: a problem it found no path for at
@@ -121,6 +138,16 @@ REFILL_STALL_AFTER = 5
 # paid one more roadmap attempt (13 -> 15 attempts; box roadmap time per problem 377 -> 820 ms,
 # side by side): a time gain only once the roadmap costs no more than a few SCO steps.
 ABANDON_RAISES = 0
+# SCOSettings.race_grace of a racing call (for None): QPs the other searching starts of a problem
+# whose costs are below the passing point's may still run, once one of its starts passed the exact
+# check, to pass it too (the kept start is then the better of the valid ones, `Planner._forward`);
+# 0: they stop at once. Off: measured with 4 (--half first --per-family 10, all 7 families, side by
+# side with 0; SEED_LENGTH_WEIGHT 0 / 0.1): the same 69/70 valid, mean path 5.03 -> 4.94 and 4.85 ->
+# 4.77 rad, median 4.70 -> 4.64 and 4.71 -> 4.70, but QPs per problem 15.1 -> 17.5 and 14.6 -> 17.2
+# (the straight line often passes a few QPs after the via-point seed, on a shorter path:
+# bookshelf_tall/0015 5.02 -> 3.41 rad), SCO steps per call bookshelf_tall 9 -> 11. Without the
+# cost condition: 20.1 QPs per problem, box 15 -> 19 steps per call
+RACE_GRACE = 0
 # largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
 # it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
 # points at the default tolerances 1e-3 to 4)
@@ -574,7 +601,7 @@ class Planner(nn.Module):
         model = coll.model if coll is not None and problem.world is not None else None
         d_safe = coll.d_safe if coll is not None else 0.0
         out = [None] * problem.batch_size
-        attempts = [(ROADMAP_SEED, {})] + ([ROADMAP_RETRY] if ROADMAP_SEED >= 0 and ROADMAP_RETRY[0] >= 0 else [])
+        attempts = [(ROADMAP_SEED, ROADMAP_BUDGET)] + ([ROADMAP_RETRY] if ROADMAP_SEED >= 0 and ROADMAP_RETRY[0] >= 0 else [])
         for j_road, budget in attempts:
             road = [i for i, w in enumerate(which) if w == j_road]
             if not road or j_road < 0 or model is None or problem.goal is None:
@@ -595,7 +622,8 @@ class Planner(nn.Module):
             if not idx:
                 continue
             sel = torch.tensor(idx, device=problem.start.device)
-            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe)[:, 0]
+            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe,
+                                    length_weight=SEED_LENGTH_WEIGHT)[:, 0]
             for k, i in enumerate(idx):
                 out[i] = paths[k]
         return torch.stack(out)
@@ -774,6 +802,9 @@ class Planner(nn.Module):
         if settings.abandon_raises is None and racing:
             # a start whose trust box keeps collapsing at infeasible points stops (0: off)
             settings = dataclasses.replace(settings, abandon_raises=ABANDON_RAISES)
+        if settings.race_grace is None and racing:
+            # the other starts of a solved problem stop after RACE_GRACE QPs (0: at once)
+            settings = dataclasses.replace(settings, race_grace=RACE_GRACE)
         if not racing:
             # converging (TrajOpt's own loop): every start runs to a KKT point of its model, which
             # the adjoint differentiates; no first-valid stop (the exact validator judges the
