@@ -11,7 +11,8 @@ For each problem (one robot, some families, one half), around its start and its 
 - whether the lazy PRM of the planner (`roadmap_paths`, default settings) finds a path on the
   sphere model, and whether it does without self pairs (``d_self`` = -1 m) or with obstacle
   penetration of 3 cm allowed (``d_obs`` = -0.03): if it finds none even then, what blocks the
-  problem is not the cover's few millimetres but the free space itself (a search problem).
+  problem is not the cover's few millimetres but the free space itself (a search problem); and
+  whether it does without its approach chains (``approach_steps`` = 0, `roadmap.approach_nodes`).
 
     OMP_NUM_THREADS=1 python -m benchmarks.cover_tightness --robot fetch --families bookshelf_small cage --per-family 3
 
@@ -35,7 +36,8 @@ from torchtraj.data.mbm import load_mbm_problems, mbm_families, stack_problems
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.roadmap import RoadmapSettings, free_states, roadmap_paths
 
-VARIANTS = {"default": {}, "no self pairs": {"d_self": -1.0}, "d_obs -3 cm": {"d_obs": -0.03}}
+VARIANTS = {"default": {}, "no self pairs": {"d_self": -1.0}, "d_obs -3 cm": {"d_obs": -0.03},
+            "no approach chains": {"approach_steps": 0}}
 
 
 def free_fractions(robot, model, world, q0: torch.Tensor, radius: float, samples: int, gen: torch.Generator):

@@ -192,7 +192,7 @@ def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_
     problem = Problem(robot, start, goal, None, world, 12)
     lo, span = robot.lower, robot.upper - robot.lower
     nodes, ok, parent, join, checks = rm._grow_trees(check, robot, start, goal, cfg, problem_generators(problem, 0, 3), lo, span)
-    C = 2 * 12 * cfg.exit_steps + 2 * cfg.tree_rounds * (cfg.tree_kids + cfg.task_kids)
+    C = 2 * 12 * cfg.exit_steps + 2 * cfg.approach_steps + 2 * cfg.tree_rounds * (cfg.tree_kids + cfg.task_kids)
     assert nodes.shape == (1, C, robot.n) and ok.shape == parent.shape == join.shape == (1, C)
     assert ok.sum() > 0 and int(checks[0]) >= C
     assert (nodes >= lo - 1e-12).all() and (nodes <= robot.upper + 1e-12).all()
@@ -200,8 +200,12 @@ def test_roadmap_trees_hold_only_free_nodes_and_edges_and_depend_on_the_problem_
     assert rm.free_states(model, world, nodes[:, kept], cfg.d_obs, cfg.d_self).all()
     full = torch.cat([start, goal, nodes[0]])  # roadmap node i = full[i]
     par = parent[0, kept]
-    assert ((par < 2) | ok[0, (par - 2).clamp(min=0)]).all() and (par < kept + 2).all()  # a kept, older parent
-    free, _ = rm._edges_free(check, full[par], full[kept + 2], torch.zeros(len(kept), dtype=torch.long), cfg)
+    # a kept, older parent; or itself: an approach chain's free node past its chain's first collision
+    linked = par != kept + 2
+    assert ((par < 2) | ok[0, (par - 2).clamp(min=0)]).all() and (par[linked] < kept[linked] + 2).all()
+    A = slice(2 * 12 * cfg.exit_steps, 2 * 12 * cfg.exit_steps + 2 * cfg.approach_steps)
+    assert ((kept[~linked] >= A.start) & (kept[~linked] < A.stop)).all()
+    free, _ = rm._edges_free(check, full[par[linked]], full[kept[linked] + 2], torch.zeros(int(linked.sum()), dtype=torch.long), cfg)
     assert free.all()
     joined = join[0, kept] >= 0
     assert torch.allclose(full[join[0, kept][joined]], full[kept + 2][joined])  # a join lands on the node
@@ -227,7 +231,7 @@ def test_task_space_children_step_the_tip_toward_workspace_targets(hold):
     start, goal = free_space_problem(robot, batch=2, seed=4)
     world = World.empty(2, dtype=robot.dtype)
     model = make_collision_model(robot, "spheres")
-    cfg = rm.RoadmapSettings(tree_rounds=6, tree_kids=0, task_kids=6, task_step=0.04, task_hold=hold)
+    cfg = rm.RoadmapSettings(tree_rounds=6, tree_kids=0, task_kids=6, task_step=0.04, task_hold=hold, approach_steps=0)
     check = rm._StateChecker(model, world, cfg.d_obs, cfg.d_self)
     problem = Problem(robot, start, goal, None, world, 12)
     lo, span = robot.lower, robot.upper - robot.lower

@@ -24,7 +24,9 @@ RRT check collisions only where a candidate path needs them, which is what makes
    steps of 0.3 rad move the hand by decimetres: on MBM cage (Panda, numbers 1..49) the goal
    tree's kept nodes all had their tip inside the cage, and the roadmap found paths for 7 of 25
    problems; with 16 task-space children per end and round, 21 of 25 (the retry's budget: 16 ->
-   24 of 25). Optionally, exit chains of the tip link
+   24 of 25). The trees also hold the approach chains (`approach_nodes`): from the goal, the
+   hand backs out along its approach axis while the arm's null space clears the elbow; from the
+   start, a walk to that chain's far end, in front of the opening. Optionally, exit chains of the tip link
    (`exit_nodes`: Cartesian retreats in 12 directions) seed the trees; measured on 20 cage
    problems they added nothing to the trees (8 of 20 paths with and without), so they are off by
    default (``exit_steps=0``).
@@ -75,7 +77,8 @@ from torchtraj.collision.world import World
 from torchtraj.optim.problem import Problem
 from torchtraj.optim.seeds import problem_generators
 
-__all__ = ["RoadmapSettings", "RoadmapResult", "roadmap_paths", "free_states", "exit_nodes", "tip_link"]
+__all__ = ["RoadmapSettings", "RoadmapResult", "roadmap_paths", "free_states", "exit_nodes", "tip_link", "tool_point",
+           "approach_nodes"]
 
 _UNBOUNDED_RANGE = 2 * np.pi  # the range used for a joint without finite limits
 
@@ -110,6 +113,12 @@ class RoadmapSettings:
             and round (`_grow_trees`): a tree node moves its tip (`tip_link`) by at most
             `task_step` m toward a uniform target in the box of the two ends' tips widened by
             `task_margin` m, with the tip's orientation held when `task_hold` (0 kids: none).
+            The tip is the tool point (`tool_point`).
+        approach_steps, approach_step, approach_margin, approach_repairs: the approach chains of
+            the trees (`approach_nodes`): the goal chain backs the tool point out along the goal's
+            approach axis, `approach_steps` steps of `approach_step` m, and the start chain walks
+            to its far end in as many steps; after each step, `approach_repairs` steps push the
+            sphere pairs below `approach_margin` m apart (0 steps: no chains).
     """
 
     samples: int = 256
@@ -132,15 +141,20 @@ class RoadmapSettings:
     task_step: float = 0.05
     task_margin: float = 0.3
     task_hold: bool = True
+    approach_steps: int = 12
+    approach_step: float = 0.03
+    approach_margin: float = 0.03
+    approach_repairs: int = 2
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
-                 "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0}
+                 "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0,
+                 "approach_steps": 0, "approach_repairs": 0}
         for name, low in least.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
-        for name in ("step", "local_std", "exit_step", "tree_step", "task_step", "task_margin"):
+        for name in ("step", "local_std", "exit_step", "tree_step", "task_step", "task_margin", "approach_step", "approach_margin"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
@@ -245,6 +259,207 @@ def tip_link(robot) -> int:
     return int(torch.nonzero(count == count.max()).max())
 
 
+# The tool point: the point of the hand that the task-space steps (the trees' task-space children,
+# the approach chains) move, and whose direction from the wrist is the hand's approach axis. The
+# last link in URDF order (`tip_link`) is a finger on some robots: on the UR5 of MotionBenchMaker
+# `robotiq_85_right_finger_tip_link`, 4.7 cm off the gripper's centre line, on the Fetch
+# `l_gripper_finger_link`, 6.5 cm off. A rule that needs no robot-specific name: the end group is
+# the links rigidly fixed to the last planned joint (moved by the most planned joints); its
+# farthest leaf links from the group's root (the wrist) are the hand's far end: one such link (the
+# Panda's `panda_grasptarget`, a TCP frame) is the tool point itself; several within `_TOOL_TIE`
+# of the farthest (a gripper's symmetric fingers: the UR5's two finger tips, the Fetch's two
+# fingers) give the centroid of their origins, the centre between the fingers.
+_TOOL_TIE = 0.01  # m: leaves this close to the farthest one are its equals (mirror-image fingers)
+
+
+def _end_group(robot) -> tuple[int, list]:
+    """The end group's root link (its link nearest the base: the wrist) and its leaf links (no
+    child link), as link indices; the end group: the links moved by the most planned joints."""
+    count = robot.moved_by.sum(1)  # (L,)
+    group = torch.nonzero(count == count.max()).flatten().tolist()
+    frame_link = {int(f): i for i, f in enumerate(robot._perm.tolist())}  # frame -> link index
+    parent = [frame_link.get(robot._parent[int(robot._perm[i])], -1) for i in range(robot.num_links)]
+    inner = set(group) & {parent[i] for i in group}
+    root = next(i for i in group if parent[i] not in group)
+    return root, [i for i in group if i not in inner]
+
+
+def tool_point(robot) -> tuple[int, Tensor | None]:
+    """The tool point (see the comment above): ``(link, point)``, a link index and the point
+    ``(3,)`` in that link's frame (in the robot's dtype), or ``point=None`` for the link's origin.
+
+    Returns ``(tip, None)`` when one leaf of the end group is farthest from its root, else
+    ``(root, centroid)``, root the end group's link nearest the base (the wrist)."""
+    root, leaves = _end_group(robot)
+    with torch.no_grad():
+        q = robot.clamp_to_limits(torch.zeros(robot.n, dtype=robot.dtype, device=robot.device))
+        poses = robot.link_poses(q).double()  # (L, 4, 4)
+    rel = torch.linalg.solve(poses[root], poses[leaves])[:, :3, 3]  # (Λ, 3) leaf origins in the root's frame
+    far = rel.norm(dim=-1)
+    tied = (far >= far.max() - _TOOL_TIE).nonzero().flatten().tolist()
+    if len(tied) == 1:
+        return leaves[tied[0]], None
+    return root, rel[tied].mean(0).to(robot.dtype)
+
+
+def _tool_frame(robot, q: Tensor, tool: tuple[int, Tensor | None]) -> tuple[Tensor, Tensor, Tensor]:
+    """The tool point's world position ``(..., 3)``, its link's rotation ``(..., 3, 3)`` and the
+    point's geometric Jacobian ``(..., 6, n)`` (rows [linear; angular]) at ``q (..., n)``: a point
+    r = R p away from the link's origin moves by v + w x r, so its linear rows are
+    ``J_v - [r]_x J_w``."""
+    li, p = tool
+    T, J = robot.link_pose_and_jacobian(q, li)
+    if p is None:
+        return T[..., :3, 3], T[..., :3, :3], J
+    r = (T[..., :3, :3] @ p.to(q))  # (..., 3)
+    lin = J[..., :3, :] + torch.linalg.cross(J[..., 3:, :], r[..., :, None].expand_as(J[..., 3:, :]), dim=-2)
+    return T[..., :3, 3] + r, T[..., :3, :3], torch.cat([lin, J[..., 3:, :]], -2)
+
+
+def _tool_positions(robot, q: Tensor, tool: tuple[int, Tensor | None]) -> Tensor:
+    """The tool point's world positions ``(..., 3)`` at ``q (..., n)`` (FK only)."""
+    li, p = tool
+    T = robot.link_poses(q)[..., li, :, :]
+    if p is None:
+        return T[..., :3, 3]
+    return T[..., :3, 3] + T[..., :3, :3] @ p.to(q)
+
+
+# Approach chains. A goal deep in a narrow pocket (the hand inside a shelf or a cage, grasping an
+# object) is a pocket in joint space too: on the MBM Fetch bookshelf and cage problems neither the
+# lazy PRM (2,048 samples, 150 rounds) nor OMPL's RRTConnect with the exact checker found the way
+# in, and every failure ended with the arm through a wall. The way out is known from the goal pose
+# itself: the hand came in along its approach axis a (the direction from the wrist, the end
+# group's root, to the tool point) and leaves backwards along it. So the goal chain moves the tool
+# point to p_goal - (t + 1) h a at step t (`approach_steps` steps of `approach_step` m, closed
+# loop: each step also corrects the drift of the earlier ones), the hand's orientation held about
+# the two axes normal to a (its roll about a left free), and after each step `approach_repairs`
+# steps in the task's null space push the arm's pairs below `approach_margin` out (each pair's
+# Gauss-Newton step on its signed distance, `_clearance_pull`): the elbow and forearm move clear of
+# the shelf's walls while the hand backs out. (Backing out with the arm's posture unchanged, on
+# Fetch bookshelf_small 1..49, the forearm hit the shelf after 2 to 3 cm; with the repairs all
+# three goal chains were free over their 36 cm.) The start chain joins the start to the goal
+# chain's far end q_f, in front of the opening: step t moves 1/(S - t) of the way left toward
+# q_f in joint space, then the same repairs, without a task (a tucked arm leaves its pocket by
+# whatever motion clears it). Each task step is
+#   dq = J+ v + (I - J+ J) pull,   J+ = J^T (J J^T + lam I)^-1
+# (`_dls_step`'s damped pseudo-inverse; the projector with a tiny damping so that the pull leaves
+# the task alone; a joint that the step pushes through its limit is locked and the step solved
+# again), at most `tree_step` long. The chains' configurations are nodes of the start's and the
+# goal's trees; each is linked to its predecessor up to its chain's first configuration or edge in
+# collision, and a free one beyond it stays a node without that edge (the lazy search and the
+# RRT's extensions connect it), so the trees also grow from the chains' far ends. Like the exit
+# chains, a function of the problem's start and goal (and its scene, through the repairs) only.
+def _approach_axis(robot, q: Tensor, tool: tuple[int, Tensor | None]) -> Tensor:
+    """``(..., 3)`` unit approach axes at ``q (..., n)``: from the end group's root (the wrist) to
+    the tool point."""
+    root, _ = _end_group(robot)
+    a = _tool_positions(robot, q, tool) - robot.link_poses(q)[..., root, :3, 3]
+    return a / a.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+
+
+def _rotation_log(R: Tensor) -> Tensor:
+    """``(..., 3)`` rotation vectors (axis times angle) of rotation matrices ``R (..., 3, 3)``."""
+    w = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    c = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1.0, 1.0)
+    ang = torch.arccos(c)
+    s = torch.sin(ang)
+    # near angle 0, w / (2 sin) -> the axis times 1; near pi this is ill-conditioned but bounded
+    scale = torch.where(s > 1e-6, ang / (2 * s).clamp(min=1e-12), torch.full_like(ang, 0.5))
+    return w * scale[..., None]
+
+
+_NULL_DAMPING = 1e-8  # the null-space projector's damping: small, so that the pull leaves the task alone
+
+
+def _null_step(robot, x: Tensor, J: Tensor, v: Tensor, pull: Tensor, limit: float) -> Tensor:
+    """``(M, n)`` configurations ``x + dq``, ``dq = J+ v + (I - J+ J) pull`` (the comment above) at
+    most ``limit`` long, clamped to the joint limits; ``x (M, n)``, ``J (M, m, n)``, ``v (M, m)``,
+    ``pull (M, n)``. A joint at a limit that the step pushes it through is locked (its column of
+    J and its pull zeroed) and the step solved again, so the other joints carry the task."""
+    eye = torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
+    free = torch.ones_like(x)
+    for _ in range(2):
+        Jf, pf = J * free[:, None, :], pull * free
+        JJ = Jf @ Jf.transpose(-1, -2)
+        dq = (Jf.transpose(-1, -2) @ torch.linalg.solve(JJ + _EXIT_DAMPING * eye, v[..., None]))[..., 0]
+        dq = dq + pf - (Jf.transpose(-1, -2) @ torch.linalg.solve(JJ + _NULL_DAMPING * eye, Jf @ pf[..., None]))[..., 0]
+        dq = dq * (limit / dq.norm(dim=-1, keepdim=True).clamp(min=limit))
+        out = x + dq
+        stuck = (out < robot.lower.to(x) - 1e-9) | (out > robot.upper.to(x) + 1e-9)
+        if not bool(stuck.any()):
+            break
+        free = free * (~stuck).to(x)
+    return robot.clamp_to_limits(out)
+
+
+def _task_rows(J: Tensor, a: Tensor) -> Tensor:
+    """``(M, 5, k)``: of rows ``J (M, 6, k)`` [linear; angular] (a Jacobian, or a twist with k =
+    1), the linear rows and the angular rows about the two axes normal to the approach axis
+    ``a (M, 3)`` (the roll about the approach axis left free: one more null-space dimension for
+    the arm; a gripper backing out along its axis may turn about it)."""
+    e = torch.eye(3, dtype=a.dtype, device=a.device)[a.abs().argmin(-1)]  # (M, 3) the axis least like a
+    b1 = torch.linalg.cross(a, e, dim=-1)
+    b1 = b1 / b1.norm(dim=-1, keepdim=True)
+    b2 = torch.linalg.cross(a, b1, dim=-1)
+    ang = torch.stack([b1, b2], 1) @ J[..., 3:, :]  # (M, 2, n)
+    return torch.cat([J[..., :3, :], ang], -2)
+
+
+def _clearance_pull(check, x: Tensor, margin: float) -> Tensor:
+    """``(B, n)`` joint motion that raises the sphere model's obstacle pairs below ``margin`` m
+    (and its self pairs below the check's d_self) at ``x (B, n)`` toward those distances: the sum
+    of each pair's Gauss-Newton step ``grad sd (target - sd) / |grad sd|^2`` (the rows'
+    Jacobians), in the scenes of the check's problems."""
+    rows = check.model.rows(x[:, None], check.world, d_max=margin, continuous=False, self_collision=True)
+    out = torch.zeros_like(x)
+    if len(rows):
+        target = torch.where(rows.other < 0, torch.full_like(rows.sd, check.d_self), torch.full_like(rows.sd, margin))
+        g = rows.jac[:, 0]  # (R, n)
+        w = ((target - rows.sd).clamp(min=0) / (g * g).sum(-1).clamp(min=1e-9))[:, None]
+        out.index_add_(0, rows.batch, g * w)
+    return out
+
+
+def approach_nodes(robot, start: Tensor, goal: Tensor, steps: int, step: float, limit: float,
+                   tool: tuple[int, Tensor | None] | None = None, check=None, margin: float = 0.03,
+                   repairs: int = 2) -> Tensor:
+    """``(B, 2 * steps, n)`` approach chains (the comment above) of ``start, goal (B, n)``: the
+    start chain's `steps` configurations from the start outward, then the goal chain's from the
+    goal outward. ``limit``: the largest joint step (Euclidean) of a repair and of a goal-chain
+    step. With a `_StateChecker` ``check``, each step is followed by ``repairs`` steps of
+    `_clearance_pull` (pairs below ``margin`` m): in the task's null space on the goal chain, free on
+    the start chain."""
+    B, n = start.shape
+    if steps == 0:
+        return start.new_zeros(B, 0, n)
+    tool = tool_point(robot) if tool is None else tool
+    with torch.no_grad():
+        a = _approach_axis(robot, goal, tool)  # (B, 3)
+        p_goal, R_goal, _ = _tool_frame(robot, goal, tool)
+        x, chain_g = goal.clone(), []
+        for t in range(steps):
+            # closed loop: the tool point's way to its place on the line, the orientation's error
+            # about the two axes normal to a (the error of the previous steps is corrected too)
+            for r in range(1 + (repairs if check is not None else 0)):
+                p, R, J = _tool_frame(robot, x, tool)
+                err = _rotation_log(R_goal @ R.transpose(-1, -2))
+                v = torch.cat([p_goal - (t + 1) * step * a - p, err], -1)[..., None]  # (B, 6, 1)
+                Jt, vt = _task_rows(J, a), _task_rows(v, a)[..., 0]
+                pull = torch.zeros_like(x) if r == 0 else _clearance_pull(check, x, margin)
+                x = _null_step(robot, x, Jt, vt, pull, limit)
+            chain_g.append(x)
+        far = chain_g[-1]
+        x, chain_s = start.clone(), []
+        for t in range(steps):
+            x = robot.clamp_to_limits(x + (far - x) / (steps - t))
+            for _r in range(repairs if check is not None else 0):
+                d = _clearance_pull(check, x, margin)
+                x = robot.clamp_to_limits(x + d * (limit / d.norm(dim=-1, keepdim=True).clamp(min=limit)))
+            chain_s.append(x)
+    return torch.stack(chain_s + chain_g, 1)
+
+
 def exit_nodes(robot, q: Tensor, steps: int, step: float, link: int | None = None) -> Tensor:
     """``(B, 12 * steps, n)`` exit chains (see the comment above) of the configurations ``q (B, n)``:
     for each of the 12 directions (the tip link's +-x, +-y, +-z, then the world's), its `steps`
@@ -293,10 +508,11 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     dev = start.device
     S, R, K = cfg.exit_steps, cfg.tree_rounds, cfg.tree_kids
     ends = torch.stack([start, goal], 1)  # (B, 2, n)
-    E = 12 * S
+    E, A = 12 * S, cfg.approach_steps
     Kt = cfg.task_kids if R else 0
     W = 2 * K + 2 * Kt  # slots per round: K joint-space children per end, then Kt task-space ones per end
-    C = 2 * E + R * W
+    C = 2 * E + 2 * A + R * W
+    tool = tool_point(robot)
     nodes = start[:, None].expand(B, C, n).clone()
     ok = torch.zeros(B, C, dtype=torch.bool, device=dev)
     parent = torch.zeros(B, C, dtype=torch.long, device=dev)
@@ -316,22 +532,42 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
+    if A:
+        # the approach chains (`approach_nodes`): slot 2E + e*A + t, step t of end e's chain
+        chain = approach_nodes(robot, start, goal, A, cfg.approach_step, cfg.tree_step, tool,
+                               check, cfg.approach_margin, cfg.approach_repairs)
+        slot = torch.arange(2 * A, device=dev)
+        step = slot % A
+        par = torch.where(step == 0, slot // A - 2, 2 * E + slot - 1) + 2  # the previous step, or the root
+        prev = torch.where((step == 0)[None, :, None], ends[:, slot // A], chain[:, (slot - 1).clamp(min=0)])
+        o = own.repeat_interleave(2 * A)
+        free = check(chain.reshape(-1, n), o).reshape(B, 2 * A)
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
+        checks += 2 * A + cnt.reshape(B, -1).sum(1).cpu()
+        linked = (free & efree.reshape(B, 2 * A)).reshape(B, 2, A).int().cumprod(-1).bool().reshape(B, 2 * A)
+        # a free configuration beyond the chain's first collision stays a node of the roadmap (and
+        # of its end's tree: the RRT extends it), without the edge to its predecessor (its parent
+        # is itself: `_roadmap` adds no edge)
+        sl = slice(2 * E, 2 * E + 2 * A)
+        self_id = torch.arange(2 * E + 2, 2 * E + 2 + 2 * A, device=dev)[None].expand(B, -1)
+        nodes[:, sl], ok[:, sl] = chain, free
+        parent[:, sl] = torch.where(linked, par[None].expand(B, -1), self_id)
     side = torch.arange(C, device=dev) // E if S else torch.zeros(C, dtype=torch.long, device=dev)
+    side[2 * E:2 * E + 2 * A] = torch.arange(2 * A, device=dev) // max(A, 1)
     per_round = torch.cat([torch.arange(2 * K, device=dev) // max(K, 1), torch.arange(2 * Kt, device=dev) // max(Kt, 1)])
-    side[2 * E:] = per_round.repeat(R)  # the end of each grown slot
+    side[2 * E + 2 * A:] = per_round.repeat(R)  # the end of each grown slot
     side_np = side.cpu().numpy()
     ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
     if Kt:
-        tip = tip_link(robot)
         with torch.no_grad():
-            tips = robot.link_poses(nodes)[..., tip, :3, 3]  # (B, C, 3) the tip of every slot (kept or not)
-            tip_ends = robot.link_poses(ends)[..., tip, :3, 3]  # (B, 2, 3)
+            tips = _tool_positions(robot, nodes, tool)  # (B, C, 3) the tool point of every slot (kept or not)
+            tip_ends = _tool_positions(robot, ends, tool)  # (B, 2, 3)
         # the workspace the task-space targets are drawn from: the box of the two ends' tips,
         # `task_margin` m wider on every side
         box_lo = tip_ends.amin(1) - cfg.task_margin  # (B, 3)
         box_span = tip_ends.amax(1) + cfg.task_margin - box_lo
     for r in range(R):
-        base = 2 * E + r * W
+        base = 2 * E + 2 * A + r * W
         # RRT extension: each child extends its end's tree node nearest (joint-space Euclidean) to
         # a uniform target by at most tree_step toward it (Voronoi bias: the tree's frontier grows)
         target = torch.as_tensor(np.stack([g.random((2 * K, n)) for g in gens])).to(start) * span + lo  # (B, 2K, n)
@@ -397,7 +633,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
             ptip = torch.where(root_t[..., None], tip_ends[:, end_t], torch.gather(tips, 1, arg_t[..., None].expand(B, 2 * Kt, 3)))
             v = pt - ptip
             v = v * (cfg.task_step / v.norm(dim=-1, keepdim=True).clamp(min=cfg.task_step))
-            _, J = robot.link_pose_and_jacobian(src_t.reshape(-1, n), tip)
+            _, _, J = _tool_frame(robot, src_t.reshape(-1, n), tool)
             if cfg.task_hold:  # the orientation held: J's angular rows asked for no rotation
                 vv, Jp = torch.cat([v, torch.zeros_like(v)], -1).reshape(-1, 6, 1), J
             else:
@@ -415,7 +651,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         checks += W + cnt.reshape(B, -1).sum(1).cpu()
         ok[:, base:base + W] = free & efree.reshape(B, W)
         if Kt:
-            tips[:, base:base + W] = robot.link_poses(kids)[..., tip, :3, 3]
+            tips[:, base:base + W] = _tool_positions(robot, kids, tool)
     return nodes, ok, parent, join, checks
 
 
@@ -562,7 +798,7 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         raise TypeError(f"model: expected a CollisionModel, got {type(model).__name__}")
     if problem.goal is None:
         raise ValueError("problem: expected joint goals (problem.goal), got a pose goal")
-    if cfg.tree_rounds == 0 and cfg.exit_steps == 0:
+    if cfg.tree_rounds == 0 and cfg.exit_steps == 0 and cfg.approach_steps == 0:
         return _roadmap(problem, model, seed, salt, cfg)
     # escalation: the plain lazy PRM first, the trees only for the problems it finds no path for.
     # On the 350 MBM dev problems, trees for every problem found more paths (66 of 108 against 55
@@ -571,7 +807,7 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     # does)
     if problem.world is not None and problem.world.batch_size == 1 and problem.batch_size > 1:
         problem = dataclasses.replace(problem, world=problem.world.expand(problem.batch_size))  # for select
-    r = _roadmap(problem, model, seed, salt, dataclasses.replace(cfg, tree_rounds=0, exit_steps=0))
+    r = _roadmap(problem, model, seed, salt, dataclasses.replace(cfg, tree_rounds=0, exit_steps=0, approach_steps=0))
     miss = (~r.found).nonzero().flatten()
     if len(miss):
         r2 = _roadmap(problem.select(miss), model, seed, salt, cfg)
@@ -648,7 +884,8 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         e[(0, 1)] = 0
         for c in np.nonzero(tree_ok_np[b])[0]:  # the trees' edges were checked while growing them
             a, p = int(c) + 2, int(par_np[b, c])
-            e[(min(a, p), max(a, p))] = 1
+            if p != a:  # an approach chain's free node past its chain's first collision: no tree edge
+                e[(min(a, p), max(a, p))] = 1
             j = int(join_np[b, c])
             if j >= 0 and (j < 2 or tree_ok_np[b, j - 2]):
                 e[(min(a, j), max(a, j))] = 1
