@@ -119,3 +119,21 @@ def test_approach_settings_are_checked():
         rm.RoadmapSettings(approach_margin=float("nan"))
     with pytest.raises(ValueError, match="approach_repairs"):
         rm.RoadmapSettings(approach_repairs=1.5)
+
+
+def test_approach_chains_only_for_the_problems_the_trees_miss():
+    """The chains are the roadmap's last pass: a path the trees without them find (MBM Panda cage
+    1..49, the first three; the trees find paths for two of them) is the very same with them
+    (with the chains in the trees' pass, the Panda lost a valid problem and paid 1.8x the time)."""
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+
+    robot = _robot("panda")
+    probs = [p for p in load_mbm_problems("cage", joint_names=robot.joint_names, robot="panda",
+                                          dtype=torch.float64) if p.index < 50][1:3]
+    world, s, g = stack_problems(probs)
+    model = make_collision_model(robot, "spheres")
+    problem = Problem(robot, s, g, None, world, 12)
+    plain = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=rm.RoadmapSettings(approach_steps=0))
+    chains = rm.roadmap_paths(problem, model, seed=0, salt=2)
+    assert plain.found.all()
+    assert chains.found.equal(plain.found) and chains.traj.equal(plain.traj) and chains.checks.equal(plain.checks)

@@ -807,10 +807,21 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     # does)
     if problem.world is not None and problem.world.batch_size == 1 and problem.batch_size > 1:
         problem = dataclasses.replace(problem, world=problem.world.expand(problem.batch_size))  # for select
-    r = _roadmap(problem, model, seed, salt, dataclasses.replace(cfg, tree_rounds=0, exit_steps=0, approach_steps=0))
-    miss = (~r.found).nonzero().flatten()
-    if len(miss):
-        r2 = _roadmap(problem.select(miss), model, seed, salt, cfg)
+    # The approach chains come last, for the problems the trees without them found no path for:
+    # with the chains in the trees' pass, on the Panda (box, cage, table_under_pick 1..49, 10
+    # each) the roadmap took 1.8x longer per problem and cage/0015 was lost (29 -> 28 valid), while
+    # Fetch gained paths only where the trees found none (bookshelf and cage: 2 -> 5 of 12)
+    passes = [dataclasses.replace(cfg, tree_rounds=0, exit_steps=0, approach_steps=0)]
+    if cfg.tree_rounds or cfg.exit_steps:
+        passes.append(dataclasses.replace(cfg, approach_steps=0))
+    if cfg.approach_steps:
+        passes.append(cfg)
+    r = _roadmap(problem, model, seed, salt, passes[0])
+    for step_cfg in passes[1:]:
+        miss = (~r.found).nonzero().flatten()
+        if not len(miss):
+            break
+        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg)
         r.traj[miss], r.found[miss] = r2.traj, r2.found
         r.checks[miss] += r2.checks
     return r
