@@ -272,8 +272,10 @@ def test_roadmap_trees_reach_goals_in_a_pocket(mbm_panda):
     model = coll.model
     world = World.stack([q.world for q in cage])
     problem = Problem(robot, torch.stack([q.start for q in cage]), torch.stack([q.goal for q in cage]), None, world, 12)
-    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0, d_self=coll.d_self))
-    joint = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, d_self=coll.d_self))
+    plain = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(tree_rounds=0, approach_steps=0,
+                                                                                 d_self=coll.d_self))
+    joint = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(task_kids=0, approach_steps=0,
+                                                                                 d_self=coll.d_self))
     r = roadmap_paths(problem, model, seed=0, salt=2, settings=RoadmapSettings(d_self=coll.d_self))
     assert int(plain.found.sum()) <= 1
     assert int(r.found.sum()) >= 3 and int(r.found.sum()) >= int(joint.found.sum())
