@@ -207,7 +207,9 @@ class SCOSettings:
     # compute_preconditioner off, nb_iterative_refinement 2, the objective rescaled (x sqrt(scale),
     # unscaled, x10, x0.1) all within +-10% (noise) or slower; default_mu_in 1 and mu_update_factor
     # 0.01 5-15x slower; "none" (cold) 1.6x slower. OSQP (polish on, presolved QPs): 3-7 ms, and
-    # 22-35% unsolved at eps_abs 1e-5..1e-7.
+    # 22-35% unsolved at eps_abs 1e-5..1e-7. (s7) What did pay: written warm starts pass leftover
+    # multipliers as zeros (`QPSettings.warm_dual_tol`, default): proxsuite adds every nonzero one to
+    # its factorization; 0.85x proxsuite CPU, floor from the exact solution 1.36 -> 0.86 ms per QP.
     qp: QPSettings = field(default_factory=lambda: QPSettings(backend="dense", eps_abs=1e-7, num_threads=1,
                                                               warm_start="primal_dual",
                                                               eps_primal_inf=1e-8, eps_dual_inf=1e-8))
