@@ -245,10 +245,11 @@ class _StateChecker:
 _EXIT_DAMPING = 1e-2  # lam (m^2): small against J J^T's translational entries (~0.1-1 m^2 on an arm)
 
 
-def _dls_step(J: Tensor, v: Tensor) -> Tensor:
+def _dls_step(J: Tensor, v: Tensor, damping: float | None = None) -> Tensor:
     """The damped least-squares step ``J^T (J J^T + lam I)^-1 v`` ((M, m, n), (M, m, 1) -> (M, n)),
-    lam = `_EXIT_DAMPING`: the exit chains' and the trees' task-space children's tip steps."""
-    lam = _EXIT_DAMPING * torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
+    lam = ``damping`` (default `_EXIT_DAMPING`): the exit chains' and the trees' task-space
+    children's tip steps, and the approach chains' task steps and null-space projections."""
+    lam = (_EXIT_DAMPING if damping is None else damping) * torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
     return (J.transpose(-1, -2) @ torch.linalg.solve(J @ J.transpose(-1, -2) + lam, v))[..., 0]
 
 
@@ -377,13 +378,10 @@ def _null_step(robot, x: Tensor, J: Tensor, v: Tensor, pull: Tensor, limit: floa
     most ``limit`` long, clamped to the joint limits; ``x (M, n)``, ``J (M, m, n)``, ``v (M, m)``,
     ``pull (M, n)``. A joint at a limit that the step pushes it through is locked (its column of
     J and its pull zeroed) and the step solved again, so the other joints carry the task."""
-    eye = torch.eye(J.shape[1], dtype=J.dtype, device=J.device)
     free = torch.ones_like(x)
     for _ in range(2):
         Jf, pf = J * free[:, None, :], pull * free
-        JJ = Jf @ Jf.transpose(-1, -2)
-        dq = (Jf.transpose(-1, -2) @ torch.linalg.solve(JJ + _EXIT_DAMPING * eye, v[..., None]))[..., 0]
-        dq = dq + pf - (Jf.transpose(-1, -2) @ torch.linalg.solve(JJ + _NULL_DAMPING * eye, Jf @ pf[..., None]))[..., 0]
+        dq = _dls_step(Jf, v[..., None]) + pf - _dls_step(Jf, Jf @ pf[..., None], _NULL_DAMPING)
         dq = dq * (limit / dq.norm(dim=-1, keepdim=True).clamp(min=limit))
         out = x + dq
         stuck = (out < robot.lower.to(x) - 1e-9) | (out > robot.upper.to(x) + 1e-9)
