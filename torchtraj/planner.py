@@ -28,6 +28,7 @@ from torchtraj.optim.ik import SEED_CANDIDATES, goal_candidates
 from torchtraj.optim.problem import PoseTarget, Problem
 from torchtraj.optim.sco import SCOResult, SCOSettings, SCOSolver, Status
 from torchtraj.optim.roadmap import RoadmapSettings, roadmap_paths
+from torchtraj.optim.search import SearchOutcome, StartRows, run_search
 from torchtraj.optim.seeds import via_point_seeds
 from torchtraj.optim.terms import Collision, JointAcceleration, JointVelocity, PoseGoal, Term
 
@@ -743,11 +744,11 @@ class Planner(nn.Module):
                           valid_start=flag(), valid_goal=flag(), start_index=long(), qp_solves_all=long(), history=[],
                           validation=None, sco=None, timings={"total": 0.0})
 
-    def _forward(self, start, goal, world, init, bad_goal=None) -> PlanResult:
-        t_all = time.perf_counter()
-        timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0, "check": 0.0, "seeds": 0.0}
+    def _call_problem(self, start: Tensor, goal, world: World | None) -> tuple:
+        """The call's problem: ``(robot, coll, world, problem, joint_goal, pose)``, its world in
+        start's dtype and device and expanded to the batch, its start and goal detached."""
         robot, coll = self._robot_like(start)
-        B, dev = start.shape[0], start.device
+        B = start.shape[0]
         if world is not None:
             world = world.to(dtype=start.dtype, device=start.device)
             if world.batch_size == 1 and B > 1:
@@ -755,28 +756,24 @@ class Planner(nn.Module):
         joint_goal = goal if isinstance(goal, Tensor) else None
         pose = goal if isinstance(goal, PoseTarget) else None
         problem = Problem(robot, start.detach(), None if joint_goal is None else joint_goal.detach(), pose, world, self.n_steps)
+        return robot, coll, world, problem, joint_goal, pose
 
-        # validity of start and goal (exact), before any optimization
-        t0 = time.perf_counter()
-        free_world = world if world is not None else World.empty(B, dtype=start.dtype, device=start.device)
+    @staticmethod
+    def _endpoints(robot: Robot, free_world: World, start: Tensor, joint_goal: Tensor | None, bad_goal) -> tuple:
+        """Validity of start and goal (exact), before any optimization: ``(valid_start (B,),
+        valid_goal (B,), status0 (B,))``, status0 RUNNING or the INVALID_GOAL / INVALID_START verdict."""
         valid_start = validate_states(robot, free_world, start.detach())
         valid_goal = validate_states(robot, free_world, joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
         if bad_goal is not None:
             valid_goal = valid_goal & ~bad_goal.to(valid_goal.device)
-        t_val = time.perf_counter() - t0
-
-        terms = list(self.smoothness) + ([coll] if coll is not None and world is not None else []) + list(self.terms)
-        if pose is not None:
-            terms.append(self.pose_goal)
-        status0 = torch.full((B,), int(Status.RUNNING))
+        status0 = torch.full((start.shape[0],), int(Status.RUNNING))
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
-        wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
-        # a differentiated call plans like a plain one (the race: same successes) and then goes on
-        # from its kept valid point to a KKT point (TrajOpt's converging loop, then the polish and
-        # `_refine`: the polish block below), except for unrolled gradients, which replay one
-        # start's own iterations
-        racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
+        return valid_start, valid_goal, status0
+
+    def _search_settings(self, racing: bool, coll) -> SCOSettings:
+        """The SCO settings of a racing or a converging call (the planner's own, with the racing
+        defaults filled in where they are None); sets the sphere model's swept closest points."""
         settings = self.settings
         if settings.polish_iters is None and racing:
             # a racing call: a valid start polishes a bounded number of steps
@@ -814,18 +811,23 @@ class Planner(nn.Module):
             # the sphere model's swept closest points: exact and differentiated for a converging
             # call and its backward (read again by loss.backward()), the bisection when racing
             coll.model.exact_sweep = not racing
-        solver = SCOSolver(settings)
-        cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
+        return settings
+
+    def _start_rows(self, robot: Robot, coll, problem: Problem, init, pose, racing: bool, timings: dict) -> tuple:
+        """The layout of the call's starts and their first seeds: ``(layout, big, inits,
+        seed_paths)``, `big` the B*R rows' problems, ``seed_paths(rows, js)`` seed js[i] of row
+        rows[i] (for the first seeds and the refills alike)."""
+        B, dev = problem.batch_size, problem.start.device
         K, max_starts = self.starts(racing)
         # R rows per problem: its K first starts, then R - K spare rows (Status.WAITING) that its
-        # first refill fills all at once (`REFILL_WIDTH`); a problem's width is its own, whatever
-        # its batch-mates do
-        R = min(max(K, REFILL_WIDTH), max_starts) if racing else K
-        rep = torch.arange(B, device=dev).repeat_interleave(R)  # (B*R,) the problem of each row
-        big = problem.select(rep)
+        # first refill fills all at once (`REFILL_WIDTH`)
+        # the roadmap's seeds keep the halving rule only (REFILL_STALL_AFTER)
+        patient = {ROADMAP_SEED, ROADMAP_RETRY[0]} if ROADMAP_SEED >= 0 else set()
+        layout = StartRows.layout(B, K, max_starts, REFILL_WIDTH, racing, patient)
+        R = layout.R
+        big = problem.select(layout.problem_of(dev))
         # seeds of a pose goal run to its collision-free IK solutions in turn (seed j of a problem
-        # to candidate j mod count; the last waypoint stays free in the SCO); seed_paths(rows, js)
-        # gives seed js[i] of start row rows[i], for the first seeds and the refills alike
+        # to candidate j mod count; the last waypoint stays free in the SCO)
         t0 = time.perf_counter()
         if pose is not None and init is None:
             ik_paths = self._ik_seed_problem(robot, problem, pose, max_starts, coll)
@@ -834,78 +836,28 @@ class Planner(nn.Module):
         else:
             seed_paths = lambda rows, js: self._seed_paths(big.select(torch.tensor(rows, device=dev)), js, coll, timings)  # noqa: E731
             first = self._seeds(problem, init, K, coll).reshape(B * K, self.n_steps, robot.n)  # (B*K, T, n)
-        first = first.reshape(B, K, self.n_steps, robot.n)
-        # the spare rows hold a copy of the first start until a refill replaces it (never run before)
-        inits = torch.cat([first, first[:, :1].expand(B, R - K, -1, -1)], 1).reshape(B * R, self.n_steps, robot.n)
+        inits = layout.inits(first.reshape(B, K, self.n_steps, robot.n))
         timings["seeds"] += time.perf_counter() - t0
-        seed_of = [k if k < K else -1 for k in range(R)] * B  # which seed of its problem each row runs
-        attempt = [0] * (B * R)
-        used = [K] * B  # seeds used per problem
-        check_rows = self._check_fn(robot, big, cache, attempt)
-        status_rows = status0[rep.cpu()]
-        spare = torch.tensor([k >= K for k in range(R)] * B) & (status_rows == int(Status.RUNNING))
-        status_rows[spare] = int(Status.WAITING)
+        return layout, big, inits, seed_paths
 
-        def refill(rows: list) -> dict:
-            """New seeds (`_seed_paths`: the roadmap's path, then via points) for the stopped starts
-            of unsolved problems, within max_starts. A problem's spare rows are filled at its first
-            refill (the first time one of its starts stopped without a valid point), all at once."""
-            need = {i // R for i in rows if seed_of[i] >= 0}  # problems with a stopped start
-            give = []
-            for i in rows:  # the j-th seed of a problem is drawn with salt j: independent of the batch
-                if (seed_of[i] >= 0 or i // R in need) and used[i // R] < max_starts:
-                    used[i // R] += 1
-                    seed_of[i] = used[i // R] - 1
-                    attempt[i] += 1
-                    give.append(i)
-            if not give:
-                return {}
-            t0 = time.perf_counter()
-            trajs = seed_paths(give, [seed_of[i] for i in give])  # (P, T, n)
-            timings["seeds"] += time.perf_counter() - t0
-            # the roadmap's seeds keep the halving rule only (REFILL_STALL_AFTER)
-            patient = {ROADMAP_SEED, ROADMAP_RETRY[0]} if ROADMAP_SEED >= 0 else set()
-            return {i: (trajs[j], seed_of[i] not in patient) for j, i in enumerate(give)}
-
-        t0 = time.perf_counter()
-        res = solver.solve(big, terms, inits, status=status_rows, group=rep, check=check_rows if racing else None,
-                           final=False,
-                           refill=refill if max_starts > K else None, check_stopped=racing)
-        t_sco = time.perf_counter() - t0
-        for key in ("terms", "qp_build", "qp", "check"):
-            timings[key] += res.timings[key]
-        timings["sco_steps"] = res.timings["steps"]
-        # keep, per problem, its best start: valid first, then converged, then lowest merit
-        valid, status, merit = res.valid.cpu(), res.status.cpu(), res.merit.cpu()
-        # (a spare row no refill used holds no start of its own)
-        keys = [(seed_of[i] < 0, not bool(valid[i]), int(status[i]) != int(Status.CONVERGED), float(merit[i]))
-                for i in range(B * R)]
-        best = [min(range(b * R, (b + 1) * R), key=keys.__getitem__) for b in range(B)]
-        # an unsolved problem's best start may still be valid exactly although the sphere model
-        # says otherwise (the model is conservative): one exact check of it
-        late = [b for b in range(B) if not bool(valid[best[b]]) and (best[b], attempt[best[b]]) not in cache
-                and bool(valid_start[b]) and bool(valid_goal[b])]
-        if late:
-            t0 = time.perf_counter()
-            rows_l = torch.tensor([best[b] for b in late], device=dev)
-            check_rows(rows_l, res.traj[rows_l])
-            t_val += time.perf_counter() - t0
-        kept = [{"res": res, "row": best[b], "id": (best[b], attempt[best[b]]), "start": seed_of[best[b]]}
-                for b in range(B)]
-
-        # the kept starts as one batch: rows and final-QP multipliers there (the backward reads them)
-        pick = [kept[b]["row"] for b in range(B)]
-        src = [kept[b]["res"] for b in range(B)]
-        take = lambda name: torch.stack([getattr(src[b], name)[pick[b]] for b in range(B)])  # noqa: E731
+    def _kept_starts(self, problem: Problem, terms: list, solver: SCOSolver, found: SearchOutcome, layout: StartRows,
+                     cache: dict, need_rows: bool, timings: dict) -> tuple:
+        """The kept start of each problem as one batch: ``(sco, verdicts, start_index, t_sco)``,
+        `sco` a `SCOResult` of B problems (its rows and final-QP multipliers there only when
+        `need_rows`: what the backward, the continuation and the Newton polish read), verdicts
+        per problem ``(ValidationResult, index, valid)`` or None (never checked)."""
+        res, B, R = found.res, layout.B, layout.R
+        pick = found.best
+        take = lambda name: getattr(res, name)[pick]  # noqa: E731
         traj, mu, trust = take("traj"), take("mu"), take("trust")
-        if wants_grad or not racing or self._needs_grad(start, goal, world, terms):
-            # the rows and final-QP multipliers at the kept points: what the backward, the
-            # continuation and the Newton polish read (one more convexification and QP per problem);
-            # also where the call could be differentiated but is not (grad mode off, inputs or
-            # weights that require grad): `differentiable_traj` may be given its `sco` later
+        t_sco = 0.0
+        if need_rows:
+            # one more convexification and QP per problem at the kept points; also where the call
+            # could be differentiated but is not (grad mode off, inputs or weights that require
+            # grad): `differentiable_traj` may be given its `sco` later
             t0 = time.perf_counter()
             rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu, trust)
-            t_sco += time.perf_counter() - t0
+            t_sco = time.perf_counter() - t0
             for key in ("terms", "qp_build", "qp"):
                 timings[key] += t_fin[key]
         else:
@@ -913,7 +865,52 @@ class Planner(nn.Module):
             # violation are those of the SCO's own convexification there (measured: the final
             # convexification and QP were ~1 QP and 1 linearization per problem, 2-3% of a call)
             rows, multipliers, merit, violation = [], [], take("merit"), take("violation")
-        verdicts = [cache.get(kept[b]["id"]) for b in range(B)]
+        verdicts = [cache.get((pick[b], layout.attempt[pick[b]])) for b in range(B)]
+        sco = SCOResult(
+            traj=traj, status=take("status"), iterations=take("iterations"), qp_solves=take("qp_solves"),
+            qp_solves_all=res.qp_solves_all.reshape(B, R).sum(1), attempts=res.attempts.reshape(B, R).sum(1),
+            merit=merit, violation=violation, mu=mu, trust=trust, valid=None, checks=take("checks"),
+            history=[res.history[i] for i in pick], steps=[res.steps[i] for i in pick],
+            init=take("init"), rows=rows, multipliers=multipliers,
+            timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
+            work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
+        start_index = torch.tensor([layout.seed_of[i] for i in pick], device=problem.start.device)
+        return sco, verdicts, start_index, t_sco
+
+    def _forward(self, start, goal, world, init, bad_goal=None) -> PlanResult:
+        t_all = time.perf_counter()
+        timings = {"terms": 0.0, "qp_build": 0.0, "qp": 0.0, "check": 0.0, "seeds": 0.0}
+        robot, coll, world, problem, joint_goal, pose = self._call_problem(start, goal, world)
+        B, dev = start.shape[0], start.device
+        t0 = time.perf_counter()
+        free_world = world if world is not None else World.empty(B, dtype=start.dtype, device=start.device)
+        valid_start, valid_goal, status0 = self._endpoints(robot, free_world, start, joint_goal, bad_goal)
+        t_val = time.perf_counter() - t0
+        terms = list(self.smoothness) + ([coll] if coll is not None and world is not None else []) + list(self.terms)
+        if pose is not None:
+            terms.append(self.pose_goal)
+        wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
+        # a differentiated call plans like a plain one (the race: same successes) and then goes on
+        # from its kept valid point to a KKT point (TrajOpt's converging loop, then the polish and
+        # `_refine`: the polish block below), except for unrolled gradients, which replay one
+        # start's own iterations
+        racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
+        solver = SCOSolver(self._search_settings(racing, coll))
+
+        # the search: rows of starts per problem, raced (or converged) with refills (`torchtraj.optim.search`)
+        layout, big, inits, seed_paths = self._start_rows(robot, coll, problem, init, pose, racing, timings)
+        cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
+        check_rows = self._check_fn(robot, big, cache, layout.attempt)
+        found = run_search(solver, big, terms, inits, layout.statuses(status0), layout, check_rows, cache, racing,
+                           seed_paths, timings, plannable=(valid_start & valid_goal).tolist())
+        t_sco, t_val = found.t_sco, t_val + found.t_late
+
+        # the kept starts as one batch: rows and final-QP multipliers there (the backward reads them)
+        need_rows = wants_grad or not racing or self._needs_grad(start, goal, world, terms)
+        sco, verdicts, start_index, t_fin = self._kept_starts(problem, terms, solver, found, layout, cache,
+                                                              need_rows, timings)
+        t_sco += t_fin
+        merit, violation, traj = sco.merit, sco.violation, sco.traj
         success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
         success &= valid_start.to(dev) & valid_goal.to(dev)
         missing = [b for b in range(B) if verdicts[b] is None]
@@ -925,14 +922,7 @@ class Planner(nn.Module):
                 verdicts[b] = (v, j, False)
             t_val += time.perf_counter() - t0
         validation = _gather_validation(verdicts)
-        sco = SCOResult(
-            traj=traj, status=take("status"), iterations=take("iterations"), qp_solves=take("qp_solves"),
-            qp_solves_all=res.qp_solves_all.reshape(B, R).sum(1), attempts=res.attempts.reshape(B, R).sum(1),
-            merit=merit, violation=violation, mu=mu, trust=trust, valid=success.clone(), checks=take("checks"),
-            history=[src[b].history[pick[b]] for b in range(B)], steps=[src[b].steps[pick[b]] for b in range(B)],
-            init=take("init"), rows=rows, multipliers=multipliers,
-            timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
-            work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
+        sco = dataclasses.replace(sco, valid=success.clone())
         gradient, report, polished, kkt_res = None, None, None, None
         # ends at a KKT point: every adjoint-differentiated call, and a converging one without a
         # graph when newton_polish asks (racing calls without a graph and unrolled ones: never)
@@ -1073,7 +1063,6 @@ class Planner(nn.Module):
             out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
                                                      mode=self.backward, adjoint=self.adjoint_settings, report=report,
                                                      approximate=approximate, kkt_point=kkt_point)
-        start_index = torch.tensor([kept[b]["start"] for b in range(B)], device=dev)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
         return PlanResult(
