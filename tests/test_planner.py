@@ -306,3 +306,29 @@ def test_a_problem_that_needs_refills_runs_its_spare_rows_at_once(monkeypatch):
     assert int(both.sco.attempts[0]) == 8 and int(both.sco.attempts[1]) == 2  # its 2 first starts: no spare row used
     assert both.qp_solves_all[0] == wide.qp_solves_all[0] and both.start_index[0] == wide.start_index[0]
     assert both.status[1] != Status.WAITING and both.start_index[1] < 2
+
+
+def test_the_obstacle_table_is_built_once_per_call(monkeypatch):
+    """`Planner.forward` builds the sphere model's obstacle table on the call's world: the start
+    rows, the roadmap's and the SCO's sub-batches select from it (`World.derived`); the plan is
+    the same as with a table built per sub-batch."""
+    from torchtraj.collision import spheres
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    start, goal = start.expand(2, -1), goal.expand(2, -1)
+    built = []
+    orig = spheres.ObstacleTable.from_world.__func__
+
+    def counting(cls, w):
+        built.append(w.batch_size)
+        return orig(cls, w)
+
+    monkeypatch.setattr(spheres.ObstacleTable, "from_world", classmethod(counting))
+    planner = _planner(robot, d_safe=0.02, n_steps=12)
+    res = planner(start, goal, world)
+    assert bool(res.success.all()) and built == [2]  # the call's world, expanded to the batch
+    # the table of each sub-batch built on its own gives the same plan
+    monkeypatch.setattr(spheres.SphereCollisionModel, "_table", lambda self, w: spheres.ObstacleTable.from_world(w))
+    again = planner(start, goal, world)
+    assert len(built) > 2 and again.traj.equal(res.traj) and again.success.equal(res.success)
