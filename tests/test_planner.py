@@ -332,3 +332,26 @@ def test_the_obstacle_table_is_built_once_per_call(monkeypatch):
     monkeypatch.setattr(spheres.SphereCollisionModel, "_table", lambda self, w: spheres.ObstacleTable.from_world(w))
     again = planner(start, goal, world)
     assert len(built) > 2 and again.traj.equal(res.traj) and again.success.equal(res.success)
+
+
+def test_start_and_goal_are_checked_by_one_state_validator(monkeypatch):
+    """The exact check of start and goal before planning prepares one `StateValidator` (its fcl
+    objects) and calls it for both; the verdicts are those of `validate_states`."""
+    import importlib
+
+    validate_mod = importlib.import_module("torchtraj.collision.validate")
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    called = []
+    orig = validate_mod.StateValidator.__call__
+
+    def recording(self, q):
+        called.append(self)  # (held: no id reuse)
+        return orig(self, q)
+
+    monkeypatch.setattr(validate_mod.StateValidator, "__call__", recording)
+    res = _planner(robot, d_safe=0.02, n_steps=12)(start, goal, world)
+    assert len(called) == 2 and called[0] is called[1]
+    monkeypatch.undo()
+    assert res.valid_start.equal(validate_mod.validate_states(robot, world, start))
+    assert res.valid_goal.equal(validate_mod.validate_states(robot, world, goal))

@@ -21,7 +21,7 @@ from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differe
 from torchtraj._backward.gradcheck import fd_settings
 from torchtraj._backward.polish import polish as newton_polish_solution
 from torchtraj.collision.base import CollisionModel, make_collision_model
-from torchtraj.collision.validate import ValidationResult, validate, validate_states
+from torchtraj.collision.validate import StateValidator, ValidationResult, validate
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
 from torchtraj.optim.ik import SEED_CANDIDATES, goal_candidates
@@ -768,8 +768,9 @@ class Planner(nn.Module):
     def _endpoints(robot: Robot, free_world: World, start: Tensor, joint_goal: Tensor | None, bad_goal) -> tuple:
         """Validity of start and goal (exact), before any optimization: ``(valid_start (B,),
         valid_goal (B,), status0 (B,))``, status0 RUNNING or the INVALID_GOAL / INVALID_START verdict."""
-        valid_start = validate_states(robot, free_world, start.detach())
-        valid_goal = validate_states(robot, free_world, joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
+        check = StateValidator(robot, free_world)  # one validator (its fcl objects) for both
+        valid_start = check(start.detach())
+        valid_goal = check(joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
         if bad_goal is not None:
             valid_goal = valid_goal & ~bad_goal.to(valid_goal.device)
         status0 = torch.full((start.shape[0],), int(Status.RUNNING))
