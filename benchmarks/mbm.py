@@ -116,7 +116,9 @@ def _instrument(planner) -> _Components:
     comp.wrap(sco.SCOSolver, "_qp", "qp_build")
     comp.wrap(sco, "_solve_qps", "qp_solve")
     comp.wrap(plan, "validate", "validation")
-    comp.wrap(plan, "validate_states", "validation")
+    # the start and goal check (`Planner._endpoints`): one StateValidator, built and called
+    for name in ("__init__", "__call__"):
+        comp.wrap(plan.StateValidator, name, "validation")
     comp.wrap(seeds, "via_point_seeds", "seeds")
     comp.wrap(plan, "via_point_seeds", "seeds")
     comp.wrap(plan, "roadmap_paths", "roadmap")  # exclusive: its collision checks count as collision
