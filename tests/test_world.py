@@ -95,6 +95,29 @@ def test_stack_expand_index_to_and_poses():
     assert World.empty(3).num_slots == 0
 
 
+def test_a_sub_batch_is_not_checked_again(monkeypatch):
+    """``world[index]`` takes rows of a checked World: no `_check_values` again (the planner selects
+    sub-batches of one world again and again); the public constructor and ``replace`` still check."""
+    a = World.from_obstacles([{"kind": "box", "size": [0.1, 0.2, 0.3], "position": [1, 0, 0], "name": "b"}])
+    b = World.from_obstacles([{"kind": "sphere", "size": [0.1], "position": [0, 1, 0]},
+                              {"kind": "capsule", "size": [0.05, 0.2], "position": [0, 0, 1]}])
+    w = World.stack([a, b])
+    checked = []
+    orig = World._check_values
+    monkeypatch.setattr(World, "_check_values", lambda self: (checked.append(self.batch_size), orig(self))[1])
+    sub = w[[1, 0, 1]]
+    one = w[1]
+    assert checked == []
+    assert sub.names == [w.names[1], w.names[0], w.names[1]] and sub.position.equal(w.position[[1, 0, 1]])
+    assert one.kind.equal(w.kind[1:]) and one.mask.equal(w.mask[1:]) and one.quaternion.equal(w.quaternion[1:])
+    assert one.mesh_vertices == [w.mesh_vertices[1]] and one.size.equal(w.size[1:]) and one._derived == {}
+    assert sub == World(sub.kind, sub.size, sub.position, sub.quaternion, sub.mask, sub.names, sub.mesh_vertices)
+    assert checked == [3]  # the public constructor checks
+    with pytest.raises(ValueError, match=r"World.size\[0, 0\]"):
+        one.replace(size=-one.size)
+    assert checked == [3, 1]
+
+
 def test_gradients_reach_world_tensors():
     """d poses / d (position, quaternion) against finite differences (gradcheck, float64), and the
     position part exactly: the translation column moves one for one."""

@@ -375,9 +375,21 @@ class World:
                 idx = idx.nonzero().flatten()
             rows = [int(i) % self.batch_size for i in idx.flatten().tolist()]
         sel = torch.tensor(rows, dtype=torch.long, device=self.device)
-        child = World(self.kind[sel], self.size[sel], self.position[sel], self.quaternion[sel], self.mask[sel],
-                      [list(self.names[i]) for i in rows], [list(self.mesh_vertices[i]) for i in rows])
+        child = World._of_checked(self.kind[sel], self.size[sel], self.position[sel], self.quaternion[sel],
+                                  self.mask[sel], [list(self.names[i]) for i in rows],
+                                  [list(self.mesh_vertices[i]) for i in rows])
         return self._hand_on(child, sel) if self._derived else child
+
+    @classmethod
+    def _of_checked(cls, kind: Tensor, size: Tensor, position: Tensor, quaternion: Tensor, mask: Tensor,
+                    names: list, mesh_vertices: list) -> "World":
+        """A World of rows of a checked World (a sub-batch, `__getitem__`), built without the
+        constructor's checks: its fields' shapes, dtypes and values were checked when that World was
+        made (the planner selects sub-batches of one world again and again)."""
+        world = cls.__new__(cls)
+        world.kind, world.size, world.position, world.quaternion, world.mask = kind, size, position, quaternion, mask
+        world.names, world.mesh_vertices, world._derived = names, mesh_vertices, {}
+        return world
 
     def _fields_key(self) -> tuple:
         """What a derived table was built from: the fields themselves (identity) and their in-place
