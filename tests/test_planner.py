@@ -355,3 +355,26 @@ def test_start_and_goal_are_checked_by_one_state_validator(monkeypatch):
     monkeypatch.undo()
     assert res.valid_start.equal(validate_mod.validate_states(robot, world, start))
     assert res.valid_goal.equal(validate_mod.validate_states(robot, world, goal))
+
+
+def test_the_first_seeds_select_no_identity_sub_batch(monkeypatch):
+    """With two starts per problem, seed 1 of problems 0..B-1 is wanted for all of them in order:
+    `Planner._seeds` hands the problem itself to the seeds (no `Problem.select`, no sub-batch
+    world); the seeds are those of a selected copy."""
+    from torchtraj.optim.problem import Problem
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    planner = _planner(robot, d_safe=0.02, n_steps=12)
+    start, goal = start.expand(2, -1), goal.expand(2, -1)
+    robot, coll = planner._robot_like(start)
+    problem = Problem(robot, start, goal, None, world.expand(2).to(start.dtype), planner.n_steps)
+    selected = []
+    orig = Problem.select
+    monkeypatch.setattr(Problem, "select", lambda self, index: (selected.append(index.tolist()), orig(self, index))[1])
+    seeds = planner._seeds(problem, None, 2, coll)
+    assert selected == [] and seeds.shape == (2, 2, 12, robot.n)
+    copy = planner._seeds(orig(problem, torch.arange(2)), None, 2, coll)
+    assert copy.equal(seeds)
+    three = planner._seeds(problem, None, 3, coll)  # seeds 1 and 2 of each problem: a selection
+    assert selected[0] == [0, 0, 1, 1] and three[:, :2].equal(seeds)

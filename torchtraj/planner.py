@@ -254,6 +254,14 @@ def _thread_limits():
         yield
 
 
+def _rows(problem: Problem, rows: list) -> Problem:
+    """The sub-batch of problems ``rows`` (a list of indices): the problem itself when that is all
+    of them in order (a selection would copy the same rows)."""
+    if rows == list(range(problem.batch_size)):
+        return problem
+    return problem.select(torch.tensor(rows, dtype=torch.long, device=problem.start.device))
+
+
 def _polishable(sco: SCOResult, settings: SCOSettings) -> Tensor:
     """(B,) bool: the kept solutions the Newton polish may try to finish: converged ones, and
     feasible ones the iteration limit stopped (a KKT point may lie a few Newton steps away; such
@@ -589,8 +597,8 @@ class Planner(nn.Module):
         if K == 1:
             return first
         B = problem.batch_size
-        rep = torch.arange(B, device=problem.start.device).repeat_interleave(K - 1)
-        rest = self._seed_paths(problem.select(rep), list(range(1, K)) * B, coll)
+        rows = [b for b in range(B) for _ in range(K - 1)]  # K = 2: all of them in order (no selection)
+        rest = self._seed_paths(_rows(problem, rows), list(range(1, K)) * B, coll)
         return torch.cat([first, rest.reshape(B, K - 1, *rest.shape[1:])], 1)
 
     def _seed_paths(self, problem: Problem, which: list, coll, timings: dict | None = None) -> Tensor:
@@ -608,8 +616,7 @@ class Planner(nn.Module):
             if not road or j_road < 0 or model is None or problem.goal is None:
                 continue
             t0 = time.perf_counter()
-            sel = torch.tensor(road, device=problem.start.device)
-            r = roadmap_paths(problem.select(sel), model, seed=self.seed, salt=j_road,
+            r = roadmap_paths(_rows(problem, road), model, seed=self.seed, salt=j_road,
                               settings=RoadmapSettings(d_self=coll.d_self, **budget))
             for k, i in enumerate(road):
                 if bool(r.found[k]):
@@ -622,8 +629,7 @@ class Planner(nn.Module):
             idx = [i for i, w in enumerate(which) if w == j and out[i] is None]
             if not idx:
                 continue
-            sel = torch.tensor(idx, device=problem.start.device)
-            paths = via_point_seeds(problem.select(sel), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe,
+            paths = via_point_seeds(_rows(problem, idx), 1, seed=self.seed, salt=j, model=model, d_safe=d_safe,
                                     length_weight=SEED_LENGTH_WEIGHT)[:, 0]
             for k, i in enumerate(idx):
                 out[i] = paths[k]
