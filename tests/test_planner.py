@@ -306,3 +306,75 @@ def test_a_problem_that_needs_refills_runs_its_spare_rows_at_once(monkeypatch):
     assert int(both.sco.attempts[0]) == 8 and int(both.sco.attempts[1]) == 2  # its 2 first starts: no spare row used
     assert both.qp_solves_all[0] == wide.qp_solves_all[0] and both.start_index[0] == wide.start_index[0]
     assert both.status[1] != Status.WAITING and both.start_index[1] < 2
+
+
+def test_the_obstacle_table_is_built_once_per_call(monkeypatch):
+    """`Planner.forward` builds the sphere model's obstacle table on the call's world: the start
+    rows, the roadmap's and the SCO's sub-batches select from it (`World.derived`); the plan is
+    the same as with a table built per sub-batch."""
+    from torchtraj.collision import spheres
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    start, goal = start.expand(2, -1), goal.expand(2, -1)
+    built = []
+    orig = spheres.ObstacleTable.from_world.__func__
+
+    def counting(cls, w):
+        built.append(w.batch_size)
+        return orig(cls, w)
+
+    monkeypatch.setattr(spheres.ObstacleTable, "from_world", classmethod(counting))
+    planner = _planner(robot, d_safe=0.02, n_steps=12)
+    res = planner(start, goal, world)
+    assert bool(res.success.all()) and built == [2]  # the call's world, expanded to the batch
+    # the table of each sub-batch built on its own gives the same plan
+    monkeypatch.setattr(spheres.SphereCollisionModel, "_table", lambda self, w: spheres.ObstacleTable.from_world(w))
+    again = planner(start, goal, world)
+    assert len(built) > 2 and again.traj.equal(res.traj) and again.success.equal(res.success)
+
+
+def test_start_and_goal_are_checked_by_one_state_validator(monkeypatch):
+    """The exact check of start and goal before planning prepares one `StateValidator` (its fcl
+    objects) and calls it for both; the verdicts are those of `validate_states`."""
+    import importlib
+
+    validate_mod = importlib.import_module("torchtraj.collision.validate")
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    called = []
+    orig = validate_mod.StateValidator.__call__
+
+    def recording(self, q):
+        called.append(self)  # (held: no id reuse)
+        return orig(self, q)
+
+    monkeypatch.setattr(validate_mod.StateValidator, "__call__", recording)
+    res = _planner(robot, d_safe=0.02, n_steps=12)(start, goal, world)
+    assert len(called) == 2 and called[0] is called[1]
+    monkeypatch.undo()
+    assert res.valid_start.equal(validate_mod.validate_states(robot, world, start))
+    assert res.valid_goal.equal(validate_mod.validate_states(robot, world, goal))
+
+
+def test_the_first_seeds_select_no_identity_sub_batch(monkeypatch):
+    """With two starts per problem, seed 1 of problems 0..B-1 is wanted for all of them in order:
+    `Planner._seeds` hands the problem itself to the seeds (no `Problem.select`, no sub-batch
+    world); the seeds are those of a selected copy."""
+    from torchtraj.optim.problem import Problem
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    planner = _planner(robot, d_safe=0.02, n_steps=12)
+    start, goal = start.expand(2, -1), goal.expand(2, -1)
+    robot, coll = planner._robot_like(start)
+    problem = Problem(robot, start, goal, None, world.expand(2).to(start.dtype), planner.n_steps)
+    selected = []
+    orig = Problem.select
+    monkeypatch.setattr(Problem, "select", lambda self, index: (selected.append(index.tolist()), orig(self, index))[1])
+    seeds = planner._seeds(problem, None, 2, coll)
+    assert selected == [] and seeds.shape == (2, 2, 12, robot.n)
+    copy = planner._seeds(orig(problem, torch.arange(2)), None, 2, coll)
+    assert copy.equal(seeds)
+    three = planner._seeds(problem, None, 3, coll)  # seeds 1 and 2 of each problem: a selection
+    assert selected[0] == [0, 0, 1, 1] and three[:, :2].equal(seeds)
