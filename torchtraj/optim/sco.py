@@ -147,6 +147,11 @@ class SCOSettings:
         polish_rejects: a polishing start also stops (`Status.FEASIBLE`, at its last accepted
             point) at its this-many-th rejected step (a QP and a convexification that gained
             nothing); None: no such limit.
+        retry_clipped: after a rejected step, first try that step clipped to the shrunken trust box
+            (and the joint limits), without a QP: accepted by the same ratio test (its model
+            improvement as the prediction), else the QP in the shrunken box is solved as without
+            it. The clipped step is feasible for the smaller box's ℓ1 QP and, the QPs being nearly
+            bang-bang, close to its solution; False: TrajOpt's loop (a QP after every rejection).
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -196,6 +201,7 @@ class SCOSettings:
     polish_shrink_ratio: Optional[float] = None
     # None (no limit) by default; measured with polish_shrink_ratio above
     polish_rejects: Optional[int] = None
+    retry_clipped: bool = True
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -333,6 +339,9 @@ class _Start:
     patient: bool = False  # given by a refill with stall False: exempt from `SCOSettings.abandon_raises`
     grace: Optional[int] = None  # QPs left to pass `check` once another start of its group passed
     rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
+    # `SCOSettings.retry_clipped`: (clipped step (N,), its model improvement, the rejected QP's box) to try next
+    retry: Optional[tuple] = None
+    retries: int = 0  # clipped steps tried (QP-free iterations)
 
     @property
     def running(self) -> bool:
@@ -454,11 +463,12 @@ class SCOSolver:
         else:
             self._raise_penalty(p)
 
-    def _accept(self, p: _Start, lin: Convexification, merit: float) -> None:
-        """Take the step: the new point's convexification, a larger trust box."""
+    def _accept(self, p: _Start, lin: Convexification, merit: float, qp_box: float | None = None) -> None:
+        """Take the step: the new point's convexification, a larger trust box. ``qp_box``: the step
+        was the solution of the QP in that box, clipped to the current one (`SCOSettings.retry_clipped`)."""
         st = self.settings
         gain = (p.merit - merit) / max(abs(p.merit), 1e-300)  # relative merit decrease of the step
-        p.steps.append((float(p.s), float(p.mu)))
+        p.steps.append((float(p.s), float(p.mu)) if qp_box is None else (float(qp_box), float(p.mu), float(p.s)))
         p.lin, p.merit = lin, merit
         p.history.append(float(merit))
         p.s *= st.trust_expand_ratio
@@ -483,6 +493,20 @@ class SCOSolver:
         p.s *= st.polish_shrink_ratio if polishing else st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
             self._inner_converged(p)
+
+    def _offer_retry(self, p: _Start, dx: np.ndarray, box: float, x: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray) -> None:
+        """After the rejection of step ``dx (N,)`` of the QP in trust box ``box`` at ``x (N,)`` (the box
+        already shrunk to ``p.s``): its next try is ``dx``
+        clipped to the new box and the joint limits (the bounds of `torchtraj.optim.l1qp.build_l1qp`),
+        if the model predicts at least min_approx_improve for it (`SCOSettings.retry_clipped`)."""
+        st = self.settings
+        ub = np.minimum(hi - x, p.s)
+        lb = np.minimum(np.maximum(lo - x, -p.s), ub)
+        clipped = np.minimum(np.maximum(dx, lb), ub)
+        improve = p.merit - p.lin.model(clipped, p.mu)
+        if improve >= st.min_approx_improve and improve / max(abs(p.merit), 1e-300) >= st.min_approx_improve_frac:
+            p.retry = (clipped, improve, box)
 
     def _candidate(self, p: _Start) -> bool:
         """Whether a searching start's current point goes to `check` (`SCOSettings.check_violation`).
@@ -702,15 +726,25 @@ class SCOSolver:
             timings["steps"] += 1
             Xn = X.detach().double().cpu().numpy().reshape(B, N)
             t0 = time.perf_counter()
-            for b in act:
+            retry = [b for b in act if P[b].retry is not None]  # QP-free: a rejected step clipped
+            act_qp = [b for b in act if P[b].retry is None]
+            for b in act_qp:
                 P[b].cap = max(P[b].cap, -(-P[b].lin.ineq_jac.shape[0] // 16) * 16)
-            qps = [self._qp(P[b].lin, Xn[b], lo, hi, P[b].s, P[b].mu, P[b].cap) for b in act]
+            qps = [self._qp(P[b].lin, Xn[b], lo, hi, P[b].s, P[b].mu, P[b].cap) for b in act_qp]
             timings["qp_build"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            results = _solve_qps(solver, qps, act)
+            results = _solve_qps(solver, qps, act_qp) if act_qp else []
             timings["qp"] += time.perf_counter() - t0
-            cand, steps, approx = [], [], []
-            for b, res in zip(act, results):
+            cand, steps, approx, boxes = [], [], [], []
+            for b in retry:
+                p = P[b]
+                dx, improve, box = p.retry
+                p.retry, p.retries = None, p.retries + 1
+                cand.append(b)
+                steps.append(dx)
+                approx.append(improve)
+                boxes.append(box)
+            for b, res in zip(act_qp, results):
                 p = P[b]
                 p.qp_solves += 1
                 if not res.solved:
@@ -724,6 +758,7 @@ class SCOSolver:
                 cand.append(b)
                 steps.append(dx)
                 approx.append(improve)
+                boxes.append(None)
             if cand:
                 idx = torch.tensor(cand)
                 step = torch.tensor(np.stack(steps)).reshape(len(cand), F, n).to(X)
@@ -737,9 +772,13 @@ class SCOSolver:
                     new_merit = new_lins[k].merit(p.mu)
                     if (p.merit - new_merit) / approx[k] > st.improve_ratio_threshold:
                         X[b] = Xc[k]
-                        self._accept(p, new_lins[k], new_merit)
-                    else:
+                        self._accept(p, new_lins[k], new_merit, boxes[k])
+                    elif boxes[k] is None:
+                        box, raises = p.s, p.increases
                         self._shrink(p)
+                        if st.retry_clipped and p.running and p.increases == raises:  # the inner loop goes on
+                            self._offer_retry(p, steps[k], box, Xn[b], lo, hi)
+                    # a clipped step refused: the QP in the same (shrunken) box comes next
             for b in act:
                 p = P[b]
                 p.violations.append(p.lin.violation())
