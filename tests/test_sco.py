@@ -493,3 +493,70 @@ def test_abandon_raises_stops_a_start_whose_trust_box_keeps_collapsing(limit, pa
     assert kept.running and kept.increases == 2  # a polishing start is never abandoned
     with pytest.raises(ValueError, match="abandon_raises"):
         SCOSettings(abandon_raises=-1)
+
+
+def test_a_rejected_step_is_retried_clipped_to_the_shrunken_box():
+    """`SCOSettings.retry_clipped`: after a rejected step the start first tries that step clipped to the
+    shrunken trust box (and the joint limits), without a QP, if the model predicts an improvement."""
+    from torchtraj.optim.sco import _Start
+
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    lin = SCOSolver._linearize(problem, [JointVelocity(1.0, n=robot.n)], problem.free_part(_detour(problem)))[0][0]
+    N = lin.cost_jac.shape[1]
+    x = np.zeros(N)
+    lo, hi = np.full(N, -1.0), np.full(N, 1.0)
+    lo[:N // 2] = -0.005  # a lower joint limit 0.005 rad below x (inside the box) on half the variables
+    p = _Start(status=Status.RUNNING, s=0.1 * 0.1, mu=10.0, lin=lin, merit=lin.merit(10.0))
+    dx = -np.linalg.lstsq(lin.cost_jac, lin.cost_res, rcond=None)[0]  # the model's minimizer
+    dx = 0.1 * dx / np.abs(dx).max()  # on the 0.1 box
+    SCOSolver(SCOSettings())._offer_retry(p, dx, 0.1, x, lo, hi)
+    clipped, improve, box = p.retry
+    np.testing.assert_array_equal(clipped, np.clip(dx, np.maximum(lo, -p.s), p.s))
+    assert (dx[:N // 2] < -0.005).any() and (dx[N // 2:] < -p.s).any()  # the limit and the box both bind
+    assert box == 0.1 and improve == pytest.approx(p.merit - lin.model(clipped, 10.0)) and improve > 0
+    p.retry = None
+    SCOSolver(SCOSettings())._offer_retry(p, -dx, 0.1, x, lo, hi)  # uphill: no predicted improvement
+    assert p.retry is None
+
+
+@pytest.mark.parametrize("retry", [False, True])
+def test_retried_clipped_steps_save_qps_and_replay_in_unroll(retry):
+    """On an obstacle problem whose search rejects steps: with retry_clipped the start accepts clipped
+    steps (recorded as `(s, mu, c)`, c = s · trust_shrink_ratio), TrajOpt's loop none; both converge,
+    and the unrolled replay of the accepted steps ends at the solver's point."""
+    from torchtraj._backward.unroll import unrolled_traj
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    problem = Problem(robot, start, goal, None, world, 10)
+    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
+    terms = [JointVelocity(1.0, n=robot.n), coll]
+    init = problem.straight_line()
+    res = {r: SCOSolver(SCOSettings(retry_clipped=r, abandon_after=0)).solve(problem, terms, init) for r in (False, True)}
+    clipped = [s for s in res[True].steps[0] if len(s) == 3]
+    assert all(len(s) == 2 for s in res[False].steps[0])
+    assert clipped and all(c == pytest.approx(s * 0.1) for s, _, c in clipped)
+    for r in (False, True):
+        assert (res[r].status == Status.CONVERGED).all() and float(res[r].violation[0]) <= 1e-4
+    out = res[retry]
+    st = SCOSettings(retry_clipped=retry, abandon_after=0)
+    x = problem.free_part(out.init).detach()
+    replay = unrolled_traj(problem, terms, out, torch.zeros(1, dtype=torch.long), st, torch.ones(1, dtype=torch.bool))
+    # the replay's value is the solver's; check the replayed point itself (before that substitution)
+    from torchtraj._backward import unroll as U
+    seen = {}
+    orig = U.torch.index_put
+
+    def spy(t, idx, v):
+        if v.shape[1:] == x.shape[1:]:  # a replayed step's free waypoints (not the final (B, T, n) output)
+            seen["x"] = v.detach().clone()
+        return orig(t, idx, v)
+
+    U.torch.index_put = spy
+    try:
+        unrolled_traj(problem, terms, out, torch.zeros(1, dtype=torch.long), st, torch.ones(1, dtype=torch.bool))
+    finally:
+        U.torch.index_put = orig
+    torch.testing.assert_close(seen["x"][0], problem.free_part(out.traj)[0], atol=1e-5, rtol=0)
+    assert replay.shape == out.traj.shape and x.shape[0] == 1

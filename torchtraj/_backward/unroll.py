@@ -103,6 +103,16 @@ def _differentiable_solution(data, z_num: np.ndarray, tol: float) -> Tensor:
     return z + (w[0] - w[0].detach())
 
 
+def _clipped(dx: Tensor, step: tuple, x: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """The step ``dx (N,)`` as the solver took it: a step ``(s, mu, c)`` is the solution of the QP in box
+    s clipped to box c and the joint limits at ``x (N,)`` (`SCOSettings.retry_clipped`); ``(s, mu)`` as is."""
+    if len(step) < 3:
+        return dx
+    ub = torch.minimum(hi - x, torch.full_like(x, step[2]))  # (N,), the bounds of `build_l1qp`
+    lb = torch.minimum(torch.maximum(lo - x, torch.full_like(x, -step[2])), ub)
+    return torch.minimum(torch.maximum(dx, lb), ub)
+
+
 def unrolled_traj(theta, terms, res, pick: Tensor, settings, use: Tensor) -> Tensor:
     """``(B, T, n)`` the kept trajectories, differentiated through the replayed iterations.
 
@@ -137,7 +147,7 @@ def unrolled_traj(theta, terms, res, pick: Tensor, settings, use: Tensor) -> Ten
         new = []
         for j, ((data, _), rq) in enumerate(zip(built, results)):
             z = _differentiable_solution(data, rq.x, tol)
-            new.append(xa[j] + z[: F * n].reshape(F, n))
+            new.append(xa[j] + _clipped(z[: F * n], steps[alive[j]][k], xa[j].reshape(-1), lo, hi).reshape(F, n))
         x = torch.index_put(x, (a,), torch.stack(new))
     traj = sub.assemble(x)  # (Pu, T, n)
     traj = traj + (res.traj[idx].to(traj) - traj).detach()  # the solver's values, the replay's derivative

@@ -201,6 +201,11 @@ class SCOSettings:
     polish_shrink_ratio: Optional[float] = None
     # None (no limit) by default; measured with polish_shrink_ratio above
     polish_rejects: Optional[int] = None
+    # True by default. Measured with the planner's defaults on MBM box, cage, bookshelf_small,
+    # table_under_pick (10 problems each, numbers 1..49): QPs per problem 20.0 -> 16.5, convexifications
+    # 22.9 -> 23.7, proxsuite iterations 0.87x, cage/0001 solved (39 -> 40 of 40). Of the rejected steps
+    # retried, 55% of the clipped steps passed (21% where the shrunken box was below 2e-3, the trust
+    # box collapsing at an infeasible point); not retrying there gave 17.2 QPs at the same convexifications.
     retry_clipped: bool = True
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
@@ -260,7 +265,8 @@ class SCOResult:
         checks: (B,) long: how many points of the problem were given to `check`.
         history: per problem, the merit after each accepted step (the first entry: the start).
         steps: per problem, `(trust box s, mu)` of each accepted step, in order (to replay the
-            accepted iterations, e.g. for `backward="unroll"`).
+            accepted iterations, e.g. for `backward="unroll"`); `(s, mu, c)` for a step that was the
+            solution of the QP in box s clipped to box c (`SCOSettings.retry_clipped`).
         init: (B, T, n) the initial trajectories (the last one of a refilled problem).
         rows: per term, its `Rows` at the final trajectories (the whole batch); [] when
             `solve(final=False)` (then `SCOSolver.at_solution` computes them).
