@@ -140,16 +140,21 @@ def _impossible(robot):
     return UserTerm(lambda traj, problem: traj[:, 1, :1] ** 2 + 1.0, kind="eq")
 
 
-def test_hopeless_start_is_abandoned():
+@pytest.mark.parametrize("retry", [False, True])
+def test_hopeless_start_is_abandoned(retry):
+    """abandon_after counts iterations: QPs and (retry_clipped) the clipped retries of rejected steps."""
     robot = make_robot("panda")
     problem = _problem(robot, batch=1)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), check=never)
+    res = SCOSolver(SCOSettings(abandon_after=5, retry_clipped=retry)).solve(problem, terms, problem.straight_line(),
+                                                                            check=never)
     assert res.status[0] == Status.ABANDONED and not res.valid[0]
-    assert 5 < int(res.qp_solves[0]) <= 12 and len(never.calls) == 0  # never model-feasible: never checked
+    iterations = int(res.qp_solves[0] + res.retries[0])
+    assert 5 < iterations <= 12 and len(never.calls) == 0  # never model-feasible: never checked
+    assert (int(res.retries[0]) > 0) == retry
     # TrajOpt's loop without abandonment runs to its penalty limit, with many more QPs
-    full = SCOSolver(SCOSettings(abandon_after=0)).solve(problem, terms, problem.straight_line())
+    full = SCOSolver(SCOSettings(abandon_after=0, retry_clipped=retry)).solve(problem, terms, problem.straight_line())
     assert full.status[0] == Status.PENALTY_LIMIT and full.qp_solves[0] > res.qp_solves[0]
 
 
@@ -163,8 +168,11 @@ def test_stalled_start_is_abandoned_before_the_halving_rule():
     init = problem.straight_line().clone()
     init[:, 1, 0] = 1.0  # violation 2 at the start: it falls toward 1, never halves again
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=20, stall_after=3)).solve(problem, terms, init, check=never)
-    old = SCOSolver(SCOSettings(abandon_after=20, stall_after=0)).solve(problem, terms, init, check=never)
+    # QPs compared: TrajOpt's loop (no clipped retries, which count as iterations too)
+    res = SCOSolver(SCOSettings(abandon_after=20, stall_after=3, retry_clipped=False)).solve(problem, terms, init,
+                                                                                             check=never)
+    old = SCOSolver(SCOSettings(abandon_after=20, stall_after=0, retry_clipped=False)).solve(problem, terms, init,
+                                                                                             check=never)
     assert res.status[0] == Status.ABANDONED and old.status[0] == Status.ABANDONED
     assert int(old.qp_solves[0]) > 20 and 3 < int(res.qp_solves[0]) < int(old.qp_solves[0])
     # off with abandonment (a converging call): TrajOpt's loop runs to its own limit
@@ -220,8 +228,9 @@ def test_refill_stall_after_stops_only_refilled_starts(patient):
         return {r: (init[r], False) if patient else init[r] for r in rows} if len(given) == 1 else {}
 
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3)).solve(problem, terms, init, check=never,
-                                                                               refill=refill)
+    # QPs compared: TrajOpt's loop (no clipped retries, which count as iterations too)
+    res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3, retry_clipped=False)).solve(
+        problem, terms, init, check=never, refill=refill)
     first = int(res.qp_solves_all[0] - res.qp_solves[0])
     assert res.attempts.tolist() == [2] and res.status[0] == Status.ABANDONED
     if patient:

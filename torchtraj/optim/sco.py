@@ -12,6 +12,7 @@ Per problem (Schulman et al. 2014, §III, Algorithm 1), with merit
                 ratio = true improvement / model improvement
                 ratio > improve_ratio_threshold: accept x += dx, s *= trust_expand; break
                 else s *= trust_shrink; s < min_trust_box  -> inner loop converged
+                (retry_clipped: first try dx clipped to the shrunken box, without a QP, by the same test)
         constraints violated by at most cnt_tolerance -> CONVERGED, else mu *= merit_increase_ratio
 
 Each problem runs this as a state machine (`_Start`: its x, s, mu, phase and status) whose named
@@ -20,6 +21,12 @@ transitions are `_accept`, `_shrink`, `_inner_converged` (-> `_raise_penalty` or
 solved together (`BatchQPSolver`, proxsuite `solve_in_parallel`, each warm-started from its
 previous solve) and all candidate points of a step are evaluated together (one batched call per
 term). Finished problems leave the loop.
+
+One change to TrajOpt's trust-region loop (`SCOSettings.retry_clipped`, on by default): a rejected
+step is first tried again clipped to the shrunken box (and the joint limits), a point that needs a
+convexification but no QP; only if that is rejected too is the QP of the shrunken box solved. The
+ℓ1 QPs are nearly bang-bang (a third of the step's variables on the box), so the clipped step is
+close to that QP's solution; about half the clipped steps pass (measured on MBM), each a QP saved.
 
 Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `abandon_after=0`):
 
@@ -33,7 +40,7 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   `Status.CANCELLED` as soon as one of them passes the check (or, with `race_grace`, once they
   have not passed it within that many more QPs).
 - Abandonment: a start that has not passed the check and whose constraint violation has not
-  halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
+  halved within its last `abandon_after` iterations (QPs and clipped retries) stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
   progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default),
   or that would raise its penalty for the `abandon_raises`-th time (off by default).
@@ -122,8 +129,8 @@ class SCOSettings:
             polishes to convergence, within max_iter). `Planner` uses 10 for None with
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
-            constraint violation has not halved within its last `abandon_after` QPs; 0: never
-            (and then no stall rule either).
+            constraint violation has not halved within its last `abandon_after` iterations (QPs,
+            and the clipped retries of `retry_clipped`); 0: never (and then no stall rule either).
         stall_after: ... and also when its violation has made no progress at all within its last
             `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
         refill_stall_after: the same stall rule for the starts a `solve` refill gave (the later
@@ -280,6 +287,8 @@ class SCOResult:
             where in "search" (the attempt that passed `check`, up to its first passing point),
             "polish" (the same attempt after it), "failed" (attempts that never passed: abandoned,
             cancelled, limits, refused)); `(B,)` long tensors.
+        retries: (B,) long: clipped steps tried instead of a QP (`SCOSettings.retry_clipped`) by its
+            last initial trajectory; an SCO iteration is a QP or such a retry.
     """
 
     traj: Tensor
@@ -301,6 +310,7 @@ class SCOResult:
     multipliers: list
     timings: dict
     work: dict = field(default_factory=dict)
+    retries: Optional[Tensor] = None
 
 
 WORK_KEYS = tuple(f"{w}_{p}" for w in ("qps", "lins", "checks", "steps") for p in ("search", "polish", "failed"))
@@ -541,8 +551,9 @@ class SCOSolver:
             and p.increases + 1 >= k
 
     def _hopeless(self, p: _Start) -> bool:
-        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
-        or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
+        """Not passed `check`, and the violation has not halved within the last `abandon_after`
+        iterations (QPs and clipped retries), or has not been lowered at all (by `STALL_GAIN`) within
+        the last `stall_after`."""
         k, j = self.settings.abandon_after, self.settings.stall_after
         r = self.settings.refill_stall_after
         if p.refilled and r:
@@ -864,4 +875,5 @@ class SCOSolver:
             multipliers=multipliers,
             timings=timings,
             work={k: torch.tensor(v, device=dev) for k, v in work.items()},
+            retries=torch.tensor([p.retries for p in P], device=dev),
         )
