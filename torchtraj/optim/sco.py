@@ -12,7 +12,7 @@ Per problem (Schulman et al. 2014, §III, Algorithm 1), with merit
                 ratio = true improvement / model improvement
                 ratio > improve_ratio_threshold: accept x += dx, s *= trust_expand; break
                 else s *= trust_shrink; s < min_trust_box  -> inner loop converged
-                (retry_clipped: first try dx clipped to the shrunken box, without a QP, by the same test)
+                (retry_clipped: the next tries are dx clipped to the shrunken boxes, without a QP)
         constraints violated by at most cnt_tolerance -> CONVERGED, else mu *= merit_increase_ratio
 
 Each problem runs this as a state machine (`_Start`: its x, s, mu, phase and status) whose named
@@ -23,10 +23,12 @@ previous solve) and all candidate points of a step are evaluated together (one b
 term). Finished problems leave the loop.
 
 One change to TrajOpt's trust-region loop (`SCOSettings.retry_clipped`, on by default): a rejected
-step is first tried again clipped to the shrunken box (and the joint limits), a point that needs a
-convexification but no QP; only if that is rejected too is the QP of the shrunken box solved. The
-ℓ1 QPs are nearly bang-bang (a third of the step's variables on the box), so the clipped step is
-close to that QP's solution; about half the clipped steps pass (measured on MBM), each a QP saved.
+step is tried again clipped to the shrunken box (and the joint limits), a point that needs a
+convexification but no QP, and again clipped to the next smaller box while it is refused; a QP at
+the same point is solved again only once the model predicts (almost) nothing for the clipped step.
+The ℓ1 QPs are nearly bang-bang (a third of the step's variables on the box), so the clipped step
+is close to the smaller box's QP solution: each clipped step that passes is a QP saved, each one
+refused a convexification that the smaller box's QP step would have needed too.
 
 Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `abandon_after=0`):
 
@@ -154,11 +156,14 @@ class SCOSettings:
         polish_rejects: a polishing start also stops (`Status.FEASIBLE`, at its last accepted
             point) at its this-many-th rejected step (a QP and a convexification that gained
             nothing); None: no such limit.
-        retry_clipped: after a rejected step, first try that step clipped to the shrunken trust box
-            (and the joint limits), without a QP: accepted by the same ratio test (its model
-            improvement as the prediction), else the QP in the shrunken box is solved as without
-            it. The clipped step is feasible for the smaller box's ℓ1 QP and, the QPs being nearly
-            bang-bang, close to its solution; False: TrajOpt's loop (a QP after every rejection).
+        retry_clipped: after a rejected step, the trust box shrinks as in TrajOpt's loop, but the
+            next try is that step clipped to the shrunken box (and the joint limits), without a QP,
+            accepted by the same ratio test (its model improvement as the prediction); a refused
+            clipped step shrinks the box again and is clipped again. A QP is solved at the same
+            point again only once the model predicts less than min_approx_improve for the clipped
+            step (then in the current box). The clipped step is feasible for the smaller box's ℓ1 QP
+            and, the QPs being nearly bang-bang, close to its solution; False: TrajOpt's loop (a QP
+            after every rejection).
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -209,10 +214,12 @@ class SCOSettings:
     # None (no limit) by default; measured with polish_shrink_ratio above
     polish_rejects: Optional[int] = None
     # True by default. Measured with the planner's defaults on MBM box, cage, bookshelf_small,
-    # table_under_pick (10 problems each, numbers 1..49): QPs per problem 20.0 -> 16.5, convexifications
-    # 22.9 -> 23.7, proxsuite iterations 0.87x, cage/0001 solved (39 -> 40 of 40). Of the rejected steps
-    # retried, 55% of the clipped steps passed (21% where the shrunken box was below 2e-3, the trust
-    # box collapsing at an infeasible point); not retrying there gave 17.2 QPs at the same convexifications.
+    # table_under_pick (10 problems each, numbers 1..49), base TrajOpt's loop: QPs per problem 20.0 ->
+    # 15.2, convexifications 22.9 -> 23.0, proxsuite iterations 0.83x, cage/0001 solved (39 -> 40 of
+    # 40). One clipped try per rejection (then the QP of the smaller box): 16.5 QPs, 23.7
+    # convexifications (after a refused clipped step that QP's step passed in 27% of the cases). Of
+    # the first clipped tries 55% passed (21% where the shrunken box was below 2e-3, the trust box
+    # collapsing at an infeasible point); not trying there gave 17.2 QPs at the same convexifications.
     retry_clipped: bool = True
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
@@ -790,12 +797,11 @@ class SCOSolver:
                     if (p.merit - new_merit) / approx[k] > st.improve_ratio_threshold:
                         X[b] = Xc[k]
                         self._accept(p, new_lins[k], new_merit, boxes[k])
-                    elif boxes[k] is None:
-                        box, raises = p.s, p.increases
+                    else:  # rejected: a smaller box, and (retry_clipped) the same step clipped to it next
+                        box, raises = p.s if boxes[k] is None else boxes[k], p.increases
                         self._shrink(p)
                         if st.retry_clipped and p.running and p.increases == raises:  # the inner loop goes on
                             self._offer_retry(p, steps[k], box, Xn[b], lo, hi)
-                    # a clipped step refused: the QP in the same (shrunken) box comes next
             for b in act:
                 p = P[b]
                 p.violations.append(p.lin.violation())
