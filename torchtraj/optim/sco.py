@@ -220,6 +220,10 @@ class SCOSettings:
     # convexifications (after a refused clipped step that QP's step passed in 27% of the cases). Of
     # the first clipped tries 55% passed (21% where the shrunken box was below 2e-3, the trust box
     # collapsing at an infeasible point); not trying there gave 17.2 QPs at the same convexifications.
+    # Confirmed, all 7 families x 10 against TrajOpt's loop: 1..49 69 -> 70 valid, QPs 14.6 -> 11.0,
+    # convexifications 17.1 -> 17.0, median path 4.711 -> 4.720 rad (mean 4.845 -> 4.805); 51..99 70 -> 70,
+    # QPs 15.1 -> 11.2, convexifications 17.6 -> 17.8, median path 4.537 -> 4.542 (mean 4.652 -> 4.627);
+    # proxsuite iterations 0.82-0.84x, its CPU time 0.8x (the QPs saved were the cheaper re-solves).
     retry_clipped: bool = True
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
