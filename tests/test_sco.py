@@ -140,16 +140,21 @@ def _impossible(robot):
     return UserTerm(lambda traj, problem: traj[:, 1, :1] ** 2 + 1.0, kind="eq")
 
 
-def test_hopeless_start_is_abandoned():
+@pytest.mark.parametrize("retry", [False, True])
+def test_hopeless_start_is_abandoned(retry):
+    """abandon_after counts iterations: QPs and (retry_clipped) the clipped retries of rejected steps."""
     robot = make_robot("panda")
     problem = _problem(robot, batch=1)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=5)).solve(problem, terms, problem.straight_line(), check=never)
+    res = SCOSolver(SCOSettings(abandon_after=5, retry_clipped=retry)).solve(problem, terms, problem.straight_line(),
+                                                                            check=never)
     assert res.status[0] == Status.ABANDONED and not res.valid[0]
-    assert 5 < int(res.qp_solves[0]) <= 12 and len(never.calls) == 0  # never model-feasible: never checked
+    iterations = int(res.qp_solves[0] + res.retries[0])
+    assert 5 < iterations <= 12 and len(never.calls) == 0  # never model-feasible: never checked
+    assert (int(res.retries[0]) > 0) == retry
     # TrajOpt's loop without abandonment runs to its penalty limit, with many more QPs
-    full = SCOSolver(SCOSettings(abandon_after=0)).solve(problem, terms, problem.straight_line())
+    full = SCOSolver(SCOSettings(abandon_after=0, retry_clipped=retry)).solve(problem, terms, problem.straight_line())
     assert full.status[0] == Status.PENALTY_LIMIT and full.qp_solves[0] > res.qp_solves[0]
 
 
@@ -163,8 +168,11 @@ def test_stalled_start_is_abandoned_before_the_halving_rule():
     init = problem.straight_line().clone()
     init[:, 1, 0] = 1.0  # violation 2 at the start: it falls toward 1, never halves again
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=20, stall_after=3)).solve(problem, terms, init, check=never)
-    old = SCOSolver(SCOSettings(abandon_after=20, stall_after=0)).solve(problem, terms, init, check=never)
+    # QPs compared: TrajOpt's loop (no clipped retries, which count as iterations too)
+    res = SCOSolver(SCOSettings(abandon_after=20, stall_after=3, retry_clipped=False)).solve(problem, terms, init,
+                                                                                             check=never)
+    old = SCOSolver(SCOSettings(abandon_after=20, stall_after=0, retry_clipped=False)).solve(problem, terms, init,
+                                                                                             check=never)
     assert res.status[0] == Status.ABANDONED and old.status[0] == Status.ABANDONED
     assert int(old.qp_solves[0]) > 20 and 3 < int(res.qp_solves[0]) < int(old.qp_solves[0])
     # off with abandonment (a converging call): TrajOpt's loop runs to its own limit
@@ -220,8 +228,9 @@ def test_refill_stall_after_stops_only_refilled_starts(patient):
         return {r: (init[r], False) if patient else init[r] for r in rows} if len(given) == 1 else {}
 
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3)).solve(problem, terms, init, check=never,
-                                                                               refill=refill)
+    # QPs compared: TrajOpt's loop (no clipped retries, which count as iterations too)
+    res = SCOSolver(SCOSettings(abandon_after=20, refill_stall_after=3, retry_clipped=False)).solve(
+        problem, terms, init, check=never, refill=refill)
     first = int(res.qp_solves_all[0] - res.qp_solves[0])
     assert res.attempts.tolist() == [2] and res.status[0] == Status.ABANDONED
     if patient:
@@ -493,3 +502,70 @@ def test_abandon_raises_stops_a_start_whose_trust_box_keeps_collapsing(limit, pa
     assert kept.running and kept.increases == 2  # a polishing start is never abandoned
     with pytest.raises(ValueError, match="abandon_raises"):
         SCOSettings(abandon_raises=-1)
+
+
+def test_a_rejected_step_is_retried_clipped_to_the_shrunken_box():
+    """`SCOSettings.retry_clipped`: after a rejected step the start first tries that step clipped to the
+    shrunken trust box (and the joint limits), without a QP, if the model predicts an improvement."""
+    from torchtraj.optim.sco import _Start
+
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    lin = SCOSolver._linearize(problem, [JointVelocity(1.0, n=robot.n)], problem.free_part(_detour(problem)))[0][0]
+    N = lin.cost_jac.shape[1]
+    x = np.zeros(N)
+    lo, hi = np.full(N, -1.0), np.full(N, 1.0)
+    lo[:N // 2] = -0.005  # a lower joint limit 0.005 rad below x (inside the box) on half the variables
+    p = _Start(status=Status.RUNNING, s=0.1 * 0.1, mu=10.0, lin=lin, merit=lin.merit(10.0))
+    dx = -np.linalg.lstsq(lin.cost_jac, lin.cost_res, rcond=None)[0]  # the model's minimizer
+    dx = 0.1 * dx / np.abs(dx).max()  # on the 0.1 box
+    SCOSolver(SCOSettings())._offer_retry(p, dx, 0.1, x, lo, hi)
+    clipped, improve, box = p.retry
+    np.testing.assert_array_equal(clipped, np.clip(dx, np.maximum(lo, -p.s), p.s))
+    assert (dx[:N // 2] < -0.005).any() and (dx[N // 2:] < -p.s).any()  # the limit and the box both bind
+    assert box == 0.1 and improve == pytest.approx(p.merit - lin.model(clipped, 10.0)) and improve > 0
+    p.retry = None
+    SCOSolver(SCOSettings())._offer_retry(p, -dx, 0.1, x, lo, hi)  # uphill: no predicted improvement
+    assert p.retry is None
+
+
+@pytest.mark.parametrize("retry", [False, True])
+def test_retried_clipped_steps_save_qps_and_replay_in_unroll(retry):
+    """On an obstacle problem whose search rejects steps: with retry_clipped the start accepts clipped
+    steps (recorded as `(s, mu, c)`, c = s · trust_shrink_ratio), TrajOpt's loop none; both converge,
+    and the unrolled replay of the accepted steps ends at the solver's point."""
+    from torchtraj._backward.unroll import unrolled_traj
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    problem = Problem(robot, start, goal, None, world, 10)
+    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
+    terms = [JointVelocity(1.0, n=robot.n), coll]
+    init = problem.straight_line()
+    res = {r: SCOSolver(SCOSettings(retry_clipped=r, abandon_after=0)).solve(problem, terms, init) for r in (False, True)}
+    clipped = [s for s in res[True].steps[0] if len(s) == 3]
+    assert all(len(s) == 2 for s in res[False].steps[0])
+    assert clipped and all(c == pytest.approx(s * 0.1) for s, _, c in clipped)
+    for r in (False, True):
+        assert (res[r].status == Status.CONVERGED).all() and float(res[r].violation[0]) <= 1e-4
+    out = res[retry]
+    st = SCOSettings(retry_clipped=retry, abandon_after=0)
+    x = problem.free_part(out.init).detach()
+    replay = unrolled_traj(problem, terms, out, torch.zeros(1, dtype=torch.long), st, torch.ones(1, dtype=torch.bool))
+    # the replay's value is the solver's; check the replayed point itself (before that substitution)
+    from torchtraj._backward import unroll as U
+    seen = {}
+    orig = U.torch.index_put
+
+    def spy(t, idx, v):
+        if v.shape[1:] == x.shape[1:]:  # a replayed step's free waypoints (not the final (B, T, n) output)
+            seen["x"] = v.detach().clone()
+        return orig(t, idx, v)
+
+    U.torch.index_put = spy
+    try:
+        unrolled_traj(problem, terms, out, torch.zeros(1, dtype=torch.long), st, torch.ones(1, dtype=torch.bool))
+    finally:
+        U.torch.index_put = orig
+    torch.testing.assert_close(seen["x"][0], problem.free_part(out.traj)[0], atol=1e-5, rtol=0)
+    assert replay.shape == out.traj.shape and x.shape[0] == 1

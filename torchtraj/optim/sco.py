@@ -12,6 +12,7 @@ Per problem (Schulman et al. 2014, §III, Algorithm 1), with merit
                 ratio = true improvement / model improvement
                 ratio > improve_ratio_threshold: accept x += dx, s *= trust_expand; break
                 else s *= trust_shrink; s < min_trust_box  -> inner loop converged
+                (retry_clipped: the next tries are dx clipped to the shrunken boxes, without a QP)
         constraints violated by at most cnt_tolerance -> CONVERGED, else mu *= merit_increase_ratio
 
 Each problem runs this as a state machine (`_Start`: its x, s, mu, phase and status) whose named
@@ -20,6 +21,14 @@ transitions are `_accept`, `_shrink`, `_inner_converged` (-> `_raise_penalty` or
 solved together (`BatchQPSolver`, proxsuite `solve_in_parallel`, each warm-started from its
 previous solve) and all candidate points of a step are evaluated together (one batched call per
 term). Finished problems leave the loop.
+
+One change to TrajOpt's trust-region loop (`SCOSettings.retry_clipped`, on by default): a rejected
+step is tried again clipped to the shrunken box (and the joint limits), a point that needs a
+convexification but no QP, and again clipped to the next smaller box while it is refused; a QP at
+the same point is solved again only once the model predicts (almost) nothing for the clipped step.
+The ℓ1 QPs are nearly bang-bang (a third of the step's variables on the box), so the clipped step
+is close to the smaller box's QP solution: each clipped step that passes is a QP saved, each one
+refused a convexification that the smaller box's QP step would have needed too.
 
 Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `abandon_after=0`):
 
@@ -33,7 +42,7 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   `Status.CANCELLED` as soon as one of them passes the check (or, with `race_grace`, once they
   have not passed it within that many more QPs).
 - Abandonment: a start that has not passed the check and whose constraint violation has not
-  halved within its last `abandon_after` QPs stops as `Status.ABANDONED` (measured on MBM: half
+  halved within its last `abandon_after` iterations (QPs and clipped retries) stops as `Status.ABANDONED` (measured on MBM: half
   of all QPs went to starts that never became feasible); so does one whose violation made no
   progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default),
   or that would raise its penalty for the `abandon_raises`-th time (off by default).
@@ -122,8 +131,8 @@ class SCOSettings:
             polishes to convergence, within max_iter). `Planner` uses 10 for None with
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
-            constraint violation has not halved within its last `abandon_after` QPs; 0: never
-            (and then no stall rule either).
+            constraint violation has not halved within its last `abandon_after` iterations (QPs,
+            and the clipped retries of `retry_clipped`); 0: never (and then no stall rule either).
         stall_after: ... and also when its violation has made no progress at all within its last
             `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
         refill_stall_after: the same stall rule for the starts a `solve` refill gave (the later
@@ -147,6 +156,14 @@ class SCOSettings:
         polish_rejects: a polishing start also stops (`Status.FEASIBLE`, at its last accepted
             point) at its this-many-th rejected step (a QP and a convexification that gained
             nothing); None: no such limit.
+        retry_clipped: after a rejected step, the trust box shrinks as in TrajOpt's loop, but the
+            next try is that step clipped to the shrunken box (and the joint limits), without a QP,
+            accepted by the same ratio test (its model improvement as the prediction); a refused
+            clipped step shrinks the box again and is clipped again. A QP is solved at the same
+            point again only once the model predicts less than min_approx_improve for the clipped
+            step (then in the current box). The clipped step is feasible for the smaller box's ℓ1 QP
+            and, the QPs being nearly bang-bang, close to its solution; False: TrajOpt's loop (a QP
+            after every rejection).
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -196,6 +213,18 @@ class SCOSettings:
     polish_shrink_ratio: Optional[float] = None
     # None (no limit) by default; measured with polish_shrink_ratio above
     polish_rejects: Optional[int] = None
+    # True by default. Measured with the planner's defaults on MBM box, cage, bookshelf_small,
+    # table_under_pick (10 problems each, numbers 1..49), base TrajOpt's loop: QPs per problem 20.0 ->
+    # 15.2, convexifications 22.9 -> 23.0, proxsuite iterations 0.83x, cage/0001 solved (39 -> 40 of
+    # 40). One clipped try per rejection (then the QP of the smaller box): 16.5 QPs, 23.7
+    # convexifications (after a refused clipped step that QP's step passed in 27% of the cases). Of
+    # the first clipped tries 55% passed (21% where the shrunken box was below 2e-3, the trust box
+    # collapsing at an infeasible point); not trying there gave 17.2 QPs at the same convexifications.
+    # Confirmed, all 7 families x 10 against TrajOpt's loop: 1..49 69 -> 70 valid, QPs 14.6 -> 11.0,
+    # convexifications 17.1 -> 17.0, median path 4.711 -> 4.720 rad (mean 4.845 -> 4.805); 51..99 70 -> 70,
+    # QPs 15.1 -> 11.2, convexifications 17.6 -> 17.8, median path 4.537 -> 4.542 (mean 4.652 -> 4.627);
+    # proxsuite iterations 0.82-0.84x, its CPU time 0.8x (the QPs saved were the cheaper re-solves).
+    retry_clipped: bool = True
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -254,7 +283,8 @@ class SCOResult:
         checks: (B,) long: how many points of the problem were given to `check`.
         history: per problem, the merit after each accepted step (the first entry: the start).
         steps: per problem, `(trust box s, mu)` of each accepted step, in order (to replay the
-            accepted iterations, e.g. for `backward="unroll"`).
+            accepted iterations, e.g. for `backward="unroll"`); `(s, mu, c)` for a step that was the
+            solution of the QP in box s clipped to box c (`SCOSettings.retry_clipped`).
         init: (B, T, n) the initial trajectories (the last one of a refilled problem).
         rows: per term, its `Rows` at the final trajectories (the whole batch); [] when
             `solve(final=False)` (then `SCOSolver.at_solution` computes them).
@@ -268,6 +298,8 @@ class SCOResult:
             where in "search" (the attempt that passed `check`, up to its first passing point),
             "polish" (the same attempt after it), "failed" (attempts that never passed: abandoned,
             cancelled, limits, refused)); `(B,)` long tensors.
+        retries: (B,) long: clipped steps tried instead of a QP (`SCOSettings.retry_clipped`) by its
+            last initial trajectory; an SCO iteration is a QP or such a retry.
     """
 
     traj: Tensor
@@ -289,6 +321,7 @@ class SCOResult:
     multipliers: list
     timings: dict
     work: dict = field(default_factory=dict)
+    retries: Optional[Tensor] = None
 
 
 WORK_KEYS = tuple(f"{w}_{p}" for w in ("qps", "lins", "checks", "steps") for p in ("search", "polish", "failed"))
@@ -333,6 +366,9 @@ class _Start:
     patient: bool = False  # given by a refill with stall False: exempt from `SCOSettings.abandon_raises`
     grace: Optional[int] = None  # QPs left to pass `check` once another start of its group passed
     rejects: int = 0  # rejected steps since its point first passed `check` (`SCOSettings.polish_rejects`)
+    # `SCOSettings.retry_clipped`: (clipped step (N,), its model improvement, the rejected QP's box) to try next
+    retry: Optional[tuple] = None
+    retries: int = 0  # clipped steps tried (QP-free iterations)
 
     @property
     def running(self) -> bool:
@@ -454,11 +490,12 @@ class SCOSolver:
         else:
             self._raise_penalty(p)
 
-    def _accept(self, p: _Start, lin: Convexification, merit: float) -> None:
-        """Take the step: the new point's convexification, a larger trust box."""
+    def _accept(self, p: _Start, lin: Convexification, merit: float, qp_box: float | None = None) -> None:
+        """Take the step: the new point's convexification, a larger trust box. ``qp_box``: the step
+        was the solution of the QP in that box, clipped to the current one (`SCOSettings.retry_clipped`)."""
         st = self.settings
         gain = (p.merit - merit) / max(abs(p.merit), 1e-300)  # relative merit decrease of the step
-        p.steps.append((float(p.s), float(p.mu)))
+        p.steps.append((float(p.s), float(p.mu)) if qp_box is None else (float(qp_box), float(p.mu), float(p.s)))
         p.lin, p.merit = lin, merit
         p.history.append(float(merit))
         p.s *= st.trust_expand_ratio
@@ -483,6 +520,20 @@ class SCOSolver:
         p.s *= st.polish_shrink_ratio if polishing else st.trust_shrink_ratio
         if p.s < st.min_trust_box_size:
             self._inner_converged(p)
+
+    def _offer_retry(self, p: _Start, dx: np.ndarray, box: float, x: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray) -> None:
+        """After the rejection of step ``dx (N,)`` of the QP in trust box ``box`` at ``x (N,)`` (the box
+        already shrunk to ``p.s``): its next try is ``dx``
+        clipped to the new box and the joint limits (the bounds of `torchtraj.optim.l1qp.build_l1qp`),
+        if the model predicts at least min_approx_improve for it (`SCOSettings.retry_clipped`)."""
+        st = self.settings
+        ub = np.minimum(hi - x, p.s)
+        lb = np.minimum(np.maximum(lo - x, -p.s), ub)
+        clipped = np.minimum(np.maximum(dx, lb), ub)
+        improve = p.merit - p.lin.model(clipped, p.mu)
+        if improve >= st.min_approx_improve and improve / max(abs(p.merit), 1e-300) >= st.min_approx_improve_frac:
+            p.retry = (clipped, improve, box)
 
     def _candidate(self, p: _Start) -> bool:
         """Whether a searching start's current point goes to `check` (`SCOSettings.check_violation`).
@@ -511,8 +562,9 @@ class SCOSolver:
             and p.increases + 1 >= k
 
     def _hopeless(self, p: _Start) -> bool:
-        """Not passed `check`, and the violation has not halved within the last `abandon_after` QPs,
-        or has not been lowered at all (by `STALL_GAIN`) within the last `stall_after` QPs."""
+        """Not passed `check`, and the violation has not halved within the last `abandon_after`
+        iterations (QPs and clipped retries), or has not been lowered at all (by `STALL_GAIN`) within
+        the last `stall_after`."""
         k, j = self.settings.abandon_after, self.settings.stall_after
         r = self.settings.refill_stall_after
         if p.refilled and r:
@@ -702,15 +754,25 @@ class SCOSolver:
             timings["steps"] += 1
             Xn = X.detach().double().cpu().numpy().reshape(B, N)
             t0 = time.perf_counter()
-            for b in act:
+            retry = [b for b in act if P[b].retry is not None]  # QP-free: a rejected step clipped
+            act_qp = [b for b in act if P[b].retry is None]
+            for b in act_qp:
                 P[b].cap = max(P[b].cap, -(-P[b].lin.ineq_jac.shape[0] // 16) * 16)
-            qps = [self._qp(P[b].lin, Xn[b], lo, hi, P[b].s, P[b].mu, P[b].cap) for b in act]
+            qps = [self._qp(P[b].lin, Xn[b], lo, hi, P[b].s, P[b].mu, P[b].cap) for b in act_qp]
             timings["qp_build"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            results = _solve_qps(solver, qps, act)
+            results = _solve_qps(solver, qps, act_qp) if act_qp else []
             timings["qp"] += time.perf_counter() - t0
-            cand, steps, approx = [], [], []
-            for b, res in zip(act, results):
+            cand, steps, approx, boxes = [], [], [], []
+            for b in retry:
+                p = P[b]
+                dx, improve, box = p.retry
+                p.retry, p.retries = None, p.retries + 1
+                cand.append(b)
+                steps.append(dx)
+                approx.append(improve)
+                boxes.append(box)
+            for b, res in zip(act_qp, results):
                 p = P[b]
                 p.qp_solves += 1
                 if not res.solved:
@@ -724,6 +786,7 @@ class SCOSolver:
                 cand.append(b)
                 steps.append(dx)
                 approx.append(improve)
+                boxes.append(None)
             if cand:
                 idx = torch.tensor(cand)
                 step = torch.tensor(np.stack(steps)).reshape(len(cand), F, n).to(X)
@@ -737,9 +800,12 @@ class SCOSolver:
                     new_merit = new_lins[k].merit(p.mu)
                     if (p.merit - new_merit) / approx[k] > st.improve_ratio_threshold:
                         X[b] = Xc[k]
-                        self._accept(p, new_lins[k], new_merit)
-                    else:
+                        self._accept(p, new_lins[k], new_merit, boxes[k])
+                    else:  # rejected: a smaller box, and (retry_clipped) the same step clipped to it next
+                        box, raises = p.s if boxes[k] is None else boxes[k], p.increases
                         self._shrink(p)
+                        if st.retry_clipped and p.running and p.increases == raises:  # the inner loop goes on
+                            self._offer_retry(p, steps[k], box, Xn[b], lo, hi)
             for b in act:
                 p = P[b]
                 p.violations.append(p.lin.violation())
@@ -819,4 +885,5 @@ class SCOSolver:
             multipliers=multipliers,
             timings=timings,
             work={k: torch.tensor(v, device=dev) for k, v in work.items()},
+            retries=torch.tensor([p.retries for p in P], device=dev),
         )
