@@ -57,6 +57,29 @@ def test_state_check_agrees_with_the_rows(mbm_panda, panda_spheres, family, d_ob
     assert fast.equal(slow), int((fast != slow).sum())
 
 
+@pytest.mark.parametrize("side", ["obstacle", "self"])
+def test_state_check_verdict_flips_at_the_rows_own_bits(mbm_panda, panda_spheres, side):
+    """At a margin equal to a configuration's smallest rows sd (obstacle or self) the state is free
+    (``sd < d`` fails), one float step above it collides: the check measures each sphere with
+    the very bits of `SphereCollisionModel.rows`."""
+    robot, model = panda_spheres
+    probs, world = _scenes(mbm_panda, ["box", "cage"], per_family=1)
+    q, owner = _states(robot, probs, 60, seed=7)
+    flips = 0
+    for i in range(q.shape[0]):
+        rows = model.rows(q[i][None, None], world[int(owner[i])], d_max=0.05, continuous=False, self_collision=True)
+        mine = rows.other < 0 if side == "self" else rows.other >= 0
+        if not bool(mine.any()):
+            continue
+        d = float(rows.sd[mine].min())
+        for margin, free in ((d, True), (float(torch.nextafter(torch.tensor(d, dtype=torch.float64),
+                                                                torch.tensor(1.0, dtype=torch.float64))), False)):
+            d_obs, d_self = (margin, -1.0) if side == "obstacle" else (-1.0, margin)
+            assert bool(StateCheck(model, world, d_obs, d_self)(q[i][None], owner[i][None])[0]) == free, (i, margin)
+        flips += 1
+    assert flips >= 10
+
+
 def test_state_check_verdicts_do_not_depend_on_the_batch(mbm_panda, panda_spheres):
     """A configuration's verdict is the same alone, in a batch of one scene, or among states of
     other scenes; self collisions count in empty scenes."""

@@ -5,11 +5,11 @@ sd, normal, witness points and Jacobian row); a sampling planner asks only wheth
 configuration collides. `StateCheck` computes that verdict from the model's own tensors, with
 the same broad phase one level at a time and no Jacobians, normals, rows or argmins:
 
-1. group and link balls from forward kinematics (`Robot.link_poses`; no joint axes), the sphere
-   centres later and only for the groups a level keeps;
+1. sphere centres, group and link balls from forward kinematics
+   (`SphereCollisionModel.sphere_kinematics`, the rows' own centres; no joint axes);
 2. obstacles: link ball against each slot's enclosing ball (centre distances), then the exact sd
-   of the link ball, then of its group balls, then of the spheres of the groups still within
-   the margin; a configuration collides when a sphere's ``sd(c_i) - r_i < d_obs``;
+   of its group balls, then of the spheres of the groups still within the margin; a
+   configuration collides when a sphere's ``sd(c_i) - r_i < d_obs``;
 3. self pairs (the SRDF pairs the model keeps, culled by its certified floors at ``d_self``):
    link balls, group balls, then every sphere pair of the group pairs within the margin; a
    configuration collides when ``|c_i - c_j| - r_i - r_j < d_self``.
@@ -70,9 +70,13 @@ class StateCheck:
         self._ball_sum = model.ball_radius[self._pa] + model.ball_radius[self._pb]  # (P,)
         self._gab = self.pairs.unsqueeze(-1) * G + torch.arange(G, device=self.pairs.device)  # (P, 2, G)
         self._grr = model.group_radius.reshape(-1)[self._gab]  # (P, 2, G)
-        self._swap = torch.tensor([1, 0], device=self.pairs.device)  # the other side of a pair
-        self._local = torch.cat([model.group_center, model.ball_center.unsqueeze(1)], 1)  # (Lc, G + 1, 3)
+        # each group's padded sphere radii, -inf at the padding (its sd is then +inf: never below a margin)
+        Mg = model.pad_index.shape[1] // G
+        rad = model.sphere_radius[model.pad_index]  # (Lc, G * Mg)
+        self._rad = rad.masked_fill(~model.pad_valid, float("-inf")).reshape(-1, Mg)  # (Lc * G, Mg)
         self._groups = torch.arange(model.group_center.shape[0] * G, device=self.pairs.device).reshape(-1, G)  # (Lc, G)
+        # each slot's enclosing radius, -inf where the slot is empty (its level-1 bound is then +inf)
+        self._bound = self.table.bound.masked_fill(~world.mask, float("-inf")) if self.K > 0 else None  # (B, K)
 
     def __call__(self, q: Tensor, owner: Tensor) -> Tensor:
         """``(Q,)`` bool: the configurations ``q (Q, n)`` free in the scenes ``owner (Q,)`` (long)."""
@@ -97,35 +101,19 @@ class StateCheck:
         return free
 
     def _poses(self, q: Tensor) -> dict:
-        """Link rotations ``R (Q, Lc, 3, 3)``, translations ``t (Q, Lc, 3)``, link balls ``(Q, Lc, 3)``
-        and group balls ``(Q * Lc * G, 3)`` (flat: group g of link l of configuration i at
-        ``(i * Lc + l) * G + g``) in the world; sphere centres come later, for the groups a
-        level keeps only (`_centers`)."""
+        """Link balls ``(Q, Lc, 3)``, group balls ``(Q * Lc * G, 3)`` and the padded sphere centres
+        of every group ``(Q * Lc * G, Mg, 3)`` in the world (flat: group g of link l of
+        configuration i at ``(i * Lc + l) * G + g``): `SphereCollisionModel.sphere_kinematics`,
+        the rows' own centres (one product per link for all the configurations' points: cheaper
+        than gathering the rotations of the groups a level keeps and transforming their spheres)."""
         m = self.model
         if m.pad_center.dtype != q.dtype or m.pad_center.device != q.device:
             raise TypeError(f"q: expected {m.pad_center.dtype} on {m.pad_center.device} like the collision "
                             f"model, got {q.dtype} on {q.device}")
-        Tl = m.robot.link_poses(q).index_select(1, m.link_ids)  # (Q, Lc, 4, 4)
-        R, t = Tl[..., :3, :3], Tl[..., :3, 3]
-        Q, Lc, G = q.shape[0], R.shape[1], m.group_center.shape[1]
-        # per link one (G + 1, 3) x (3, Q * 3) product against all Q rotations (as
-        # `SphereCollisionModel.sphere_kinematics`): fewer operations than an einsum
-        X = R.permute(1, 3, 0, 2).reshape(Lc, 3, Q * 3)  # (Lc, 3, Q*3): X[l, j, (q, i)] = R[q, l, i, j]
-        pts = torch.bmm(self._local, X).reshape(Lc, G + 1, Q, 3).permute(2, 0, 1, 3) + t.unsqueeze(2)  # (Q, Lc, G + 1, 3)
-        return {"R": R, "t": t, "balls": pts[:, :, G], "groups": pts[:, :, :G].reshape(-1, 3)}
-
-    def _centers(self, kin: dict, qi: Tensor, gid: Tensor) -> Tensor:
-        """World centres ``(N, Mg, 3)`` of the padded spheres of groups ``gid (N,)`` (``l * G + g``)
-        at configurations ``qi (N,)``."""
-        m = self.model
+        kin = m.sphere_kinematics(q, jacobian=False)
         G = m.group_center.shape[1]
         Mg = m.pad_index.shape[1] // G
-        l = torch.div(gid, G, rounding_mode="floor")
-        loc = m.pad_center.reshape(-1, Mg, 3).index_select(0, gid)  # (N, Mg, 3) link-frame centres
-        Lc = m.link_ids.shape[0]
-        ql = qi * Lc + l
-        R = kin["R"].reshape(-1, 3, 3).index_select(0, ql)
-        return torch.bmm(loc, R.transpose(1, 2)) + kin["t"].reshape(-1, 3).index_select(0, ql).unsqueeze(1)
+        return {"balls": kin.balls, "groups": kin.groups.reshape(-1, 3), "centers": kin.centers.reshape(-1, Mg, 3)}
 
     def _obstacles(self, kin, owner: Tensor) -> Tensor | None:
         """Indices of the configurations with a sphere below ``d_obs`` of an obstacle (or None)."""
@@ -135,37 +123,28 @@ class StateCheck:
         G = m.group_center.shape[1]
         Mg = m.pad_index.shape[1] // G
         ball = kin["balls"]  # (Q, Lc, 3)
-        # level 1: enclosing balls of link and slot (centre distance)
+        # level 1: enclosing balls of link and slot (centre distance; +inf at empty slots)
         cheap = (ball.unsqueeze(2) - w.position.index_select(0, owner).unsqueeze(1)).norm(dim=-1) \
-            - m.ball_radius[:, None] - W.bound.index_select(0, owner).unsqueeze(1)  # (Q, Lc, K)
-        cheap = cheap.masked_fill(~w.mask.index_select(0, owner).unsqueeze(1), float("inf"))
+            - m.ball_radius[:, None] - self._bound.index_select(0, owner).unsqueeze(1)  # (Q, Lc, K)
         cand = (cheap < cut).nonzero()  # (N, 3): q, l, k
         if cand.shape[0] == 0:
             return None
         qi, l, k = cand.unbind(1)
         slot = owner.index_select(0, qi) * K + k
-        # level 2: the link ball's sd
-        sd_b = W.sd(ball[qi, l].unsqueeze(1), slot, normal=False)[0][:, 0] - m.ball_radius.index_select(0, l)
-        keep = (sd_b < cut).nonzero().squeeze(1)
-        if keep.shape[0] == 0:
-            return None
-        qi, l, slot = qi.index_select(0, keep), l.index_select(0, keep), slot.index_select(0, keep)
-        # level 3: its group balls' sd (N, G)
-        gl = self._groups.index_select(0, l)  # (N, G)
-        pg = kin["groups"].index_select(0, (qi.unsqueeze(1) * (Lc * G) + gl).reshape(-1))
-        sd_g = W.sd(pg.reshape(-1, G, 3), slot, normal=False)[0] - m.group_radius.index_select(0, l)  # (N, G)
+        # level 2: its group balls' sd (N, G), in one evaluation for every candidate (the link
+        # ball's own sd, a looser bound of the same spheres, would drop no group this keeps)
+        pg = kin["groups"].reshape(-1, G, 3).index_select(0, qi * Lc + l)  # (N, G, 3)
+        sd_g = W.sd(pg, slot, normal=False)[0] - m.group_radius.index_select(0, l)  # (N, G)
         kg = (m.group_valid.index_select(0, l) & (sd_g < cut)).reshape(-1).nonzero().squeeze(1)  # (Ng,)
         if kg.shape[0] == 0:
             return None
         gn = torch.div(kg, G, rounding_mode="floor")
-        # level 4: the spheres of the kept groups (Ng, Mg)
-        idx = m.pad_index.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg)
-        valid = m.pad_valid.reshape(-1, Mg).index_select(0, gl.reshape(-1).index_select(0, kg))
+        # level 3: the spheres of the kept groups (Ng, Mg)
+        gid = self._groups.index_select(0, l).reshape(-1).index_select(0, kg)  # (Ng,) group ids l * G + g
         qg = qi.index_select(0, gn)
-        c = self._centers(kin, qg, gl.reshape(-1).index_select(0, kg))  # (Ng, Mg, 3)
-        sd = W.sd(c, slot.index_select(0, gn), normal=False)[0] - m.sphere_radius[idx]  # (Ng, Mg)
-        bad = ((sd < lim) & valid).any(1)
-        return qg[bad]
+        c = kin["centers"].index_select(0, qg * (Lc * G) + gid)  # (Ng, Mg, 3)
+        sd = W.sd(c, slot.index_select(0, gn), normal=False)[0] - self._rad.index_select(0, gid)  # (Ng, Mg)
+        return qg[(sd < lim).any(1)]
 
     def _self(self, kin, sel: Tensor) -> Tensor | None:
         """Indices of the configurations ``sel (Q',)`` with a self pair of spheres below ``d_self``
@@ -188,30 +167,18 @@ class StateCheck:
         qi = sel.index_select(0, qi)
         gab = self._gab.index_select(0, p)  # (N, 2, G)
         pg = kin["groups"].index_select(0, (qi[:, None, None] * (Lc * G) + gab).reshape(-1))
-        pg = pg.reshape(-1, 2, G, 3)
-        grr = self._grr.index_select(0, p)  # (N, 2, G)
-        dgg = (pg[:, 0, :, None] - pg[:, 1, None, :]).norm(dim=-1) - grr[:, 0, :, None] - grr[:, 1, None, :]
+        ga, gb = pg.reshape(-1, 2, G, 3).unbind(1)  # (N, G, 3) each
+        ra, rb = self._grr.index_select(0, p).unbind(1)  # (N, G) each
+        dgg = (ga.unsqueeze(2) - gb.unsqueeze(1)).norm(dim=-1) - ra.unsqueeze(2) - rb.unsqueeze(1)  # (N, G, G)
         cq = (dgg < cut).nonzero()  # (Nq, 3): candidate, group of a, group of b
         if cq.shape[0] == 0:
             return None
-        cn, g_a, g_b = cq.unbind(1)
-        own = torch.stack([gab[cn, 0, g_a], gab[cn, 1, g_b]], 1)  # (Nq, 2) group ids
-        ii = m.pad_index.reshape(-1, Mg)[own]  # (Nq, 2, Mg)
+        cn, g_ab = cq[:, 0], cq[:, 1:]
+        own = (self.pairs.index_select(0, p.index_select(0, cn)) * G + g_ab).reshape(-1)  # (Nq * 2,) group ids
         qq = qi.index_select(0, cn)
-        cs = self._centers(kin, qq.repeat_interleave(2), own.reshape(-1)).reshape(-1, 2, Mg, 3)
-        rs = m.sphere_radius[ii]  # (Nq, 2, Mg)
-        # each side's spheres against the other group's ball (the same bound one level down):
-        # only the pairs of spheres both within the margin are measured
-        other = (cn.unsqueeze(1), self._swap, torch.stack([g_b, g_a], 1))
-        bo, ro = pg[other], grr[other]  # (Nq, 2, 3), (Nq, 2)
-        near = m.pad_valid.reshape(-1, Mg)[own] & ((cs - bo.unsqueeze(2)).norm(dim=-1) - rs - ro.unsqueeze(2) < cut)
-        pq = (near[:, 0].unsqueeze(2) & near[:, 1].unsqueeze(1)).nonzero()  # (Qp, 3): group pair, sphere a, b
-        if pq.shape[0] == 0:
-            return None
-        qi_, ma, mb = pq.unbind(1)
-        flat = cs.reshape(-1, 3)
-        base = qi_ * (2 * Mg)
-        d = flat.index_select(0, base + ma) - flat.index_select(0, base + Mg + mb)  # (Qp, 3)
-        rr = rs.reshape(-1)
-        sd = d.norm(dim=-1) - rr.index_select(0, base + ma) - rr.index_select(0, base + Mg + mb)
-        return qq.index_select(0, qi_.index_select(0, (sd < lim).nonzero().squeeze(1)))
+        cs = kin["centers"].index_select(0, qq.repeat_interleave(2) * (Lc * G) + own).reshape(-1, 2, Mg, 3)
+        rs = self._rad.index_select(0, own).reshape(-1, 2, Mg)
+        # every sphere pair of the kept group pairs (Nq, Mg, Mg), by the formula of `rows`
+        (ca, cb), (sa, sb) = cs.unbind(1), rs.unbind(1)
+        sd = (ca.unsqueeze(2) - cb.unsqueeze(1)).norm(dim=-1) - sa.unsqueeze(2) - sb.unsqueeze(1)
+        return qq[(sd < lim).reshape(sd.shape[0], -1).any(1)]
