@@ -27,6 +27,10 @@ Measured (box, first half, 10 problems, float32; 17 linearizations, 162 StateChe
 1551 aten ops per linearization and 352 -> 324 per StateCheck with the obstacle table selected for
 sub-batches (`World.derived`), the self pairs' constants (`pair_constants`) and StateCheck's
 constants built once, every output bitwise equal.
+Measured (first half, 10 problems each, float32; box 143, table_under_pick 53, cage 5 problems 613
+StateCheck calls): 334 -> 264, 349 -> 269, 312 -> 246 aten ops per StateCheck with the rows' sphere
+centres (`sphere_kinematics`) and two bound levels fewer, every verdict bitwise equal; CPU per call
+(best of 5, alternating with the base, load 5) 0.95-0.98x on box, 0.91-0.92x on cage.
 """
 from __future__ import annotations
 
