@@ -2,6 +2,8 @@
 bounds (the skip distances), per-pair conservative advancement, numpy FK."""
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 import torch
@@ -73,6 +75,24 @@ def test_numpy_fk_equals_the_robot_fk():
     out = numpy_fk_batch(robot)(q.numpy())
     assert out.shape == ref.shape
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-14)
+
+
+def test_numpy_fk_links_and_columns_are_the_same_numbers():
+    """``fk(q, links)`` and ``fk(q, links, columns=True)`` (validate's shape poses, checks last) hold
+    bitwise the numbers of ``fk(q)[:, links]``; so does the torch fallback's column layout."""
+    robot = panda().to(torch.float64)
+    q = robot.random_configurations(37, generator=torch.Generator().manual_seed(6)).numpy()
+    links = RobotHulls(robot).link
+    fk = numpy_fk_batch(robot)
+    full = fk(q)[:, links]  # (M, S, 4, 4)
+    assert np.array_equal(fk(q, links), full)
+    cols = fk(q, links, columns=True)  # (S, 3, 4, M)
+    assert cols.shape == (len(links), 3, 4, len(q))
+    assert np.array_equal(cols, full[:, :, :3].transpose(1, 2, 3, 0))
+    bare = types.SimpleNamespace(dtype=robot.dtype, device=robot.device, link_poses=robot.link_poses)
+    slow = numpy_fk_batch(bare)  # no frame buffers: the torch fallback
+    assert np.array_equal(slow(q, links, columns=True), robot.link_poses(torch.as_tensor(q)).numpy()[:, links][
+        :, :, :3].transpose(1, 2, 3, 0))
 
 
 def _near_contact(robot, p, eps):

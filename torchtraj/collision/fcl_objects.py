@@ -221,7 +221,7 @@ class RobotHulls:
         return c, R, np.broadcast_to(self.half[shapes], p.shape)
 
     def place(self, s: int, pose: np.ndarray) -> fcl.CollisionObject:
-        """Shape s's fcl object moved to the link pose ``(4, 4)``."""
+        """Shape s's fcl object moved to the link pose ``(4, 4)`` (or its top rows ``(3, 4)``)."""
         obj = self.objects[s]
         obj.setRotation(pose[:3, :3])
         obj.setTranslation(pose[:3, 3])
@@ -472,16 +472,20 @@ def _numpy_fk(robot):
 
 
 def numpy_fk_batch(robot):
-    """``q (M, n) -> (M, L, 4, 4)`` link poses in numpy float64: `Robot.link_poses`'s tree and
+    """``q (M, n) -> (M, L, 4, 4)`` link poses in numpy float64 (``fk(q, links)``: only the links
+    ``links (L',)``, ``(M, L', 4, 4)``; ``fk(q, links, columns=True)``: their top three rows with the
+    configurations last, ``(L', 3, 4, M)``, without the transposing copy): `Robot.link_poses`'s tree and
     formulas (joint origin times Rodrigues rotation or axis translation, parents first), without
     torch's per-operation dispatch (about 10 numpy calls per frame for any M). Falls back to
     `Robot.link_poses` where the robot lacks the frame buffers."""
     need = ("_offset", "_axis", "_hold", "_kind", "_qidx", "_parent", "_perm")
     if not all(hasattr(robot, a) for a in need):
-        def slow(q):
+        def slow(q, links=None, columns=False):
             with torch.no_grad():
                 qt = torch.as_tensor(q, dtype=robot.dtype, device=robot.device)
-                return robot.link_poses(qt).to("cpu", torch.float64).numpy()
+                out = robot.link_poses(qt).to("cpu", torch.float64).numpy()
+            out = out if links is None else out[:, links]
+            return out[:, :, :3].transpose(1, 2, 3, 0) if columns else out
         return slow
     off = robot._offset.detach().cpu().double().numpy()  # (F, 4, 4) frames in topological order
     axis = robot._axis.detach().cpu().double().numpy()  # (F, 3)
@@ -501,16 +505,20 @@ def numpy_fk_batch(robot):
     pax = (offR @ axis[..., None])[..., 0]  # (F, 3)
     moving = [bool(rev[i] or pri[i]) for i in range(F)]
 
-    # Frames as columns over the configurations ("structure of arrays": (3, 3, M) rotations and
-    # (3, M) translations), so each product is a few elementwise numpy calls on M-vectors, not M
-    # stacked 3x3 products.
-    def fk(q):
+    # Frames as columns over the configurations ("structure of arrays": (3, 4, M) frames, rotation
+    # columns then translation), so each product is a few elementwise numpy calls on M-vectors, not M
+    # stacked 3x3 products. The products are written in place into one (F, 3, 4, M) buffer, summed in
+    # the same order as ``a0 * b0 + a1 * b1 + a2 * b2 (+ p)`` (the same bits as that expression).
+    def fk(q, links=None, columns=False):
         q = np.asarray(q, dtype=np.float64).reshape(-1, qidx.shape[0] and q.shape[-1])
         M = q.shape[0]
         th = np.where(qidx >= 0, q[:, np.maximum(qidx, 0)], hold).T  # (F, M)
-        c, s = np.cos(th * rev[:, None]), np.sin(th * rev[:, None])  # (F, M)
+        c, s = np.ones_like(th), np.zeros_like(th)  # (F, M) cos and sin of the revolute angles
+        c[rev], s[rev] = np.cos(th[rev]), np.sin(th[rev])
+        s[pri] = th[pri] * 0.0  # sin(0 * theta) as before (the sign of zero included)
         tp = th * pri[:, None]
-        Rw, pw = [None] * F, [None] * F
+        W = np.empty((F, 3, 4, M))  # world frames: W[i, :, :3] rotation, W[i, :, 3] translation
+        tmp = np.empty((3, 3, M))
         for i, par in enumerate(parent):
             if moving[i]:
                 Rl = R0[i][:, :, None] + R1[i][:, :, None] * s[i] + R2[i][:, :, None] * (1 - c[i])  # (3, 3, M)
@@ -518,17 +526,27 @@ def numpy_fk_batch(robot):
             else:
                 Rl = np.broadcast_to(R0[i][:, :, None], (3, 3, M))  # a fixed joint
                 pl = np.broadcast_to(offp[i][:, None], (3, M))
+            Ri, pi = W[i, :, :3], W[i, :, 3]
             if par < 0:
-                Rw[i], pw[i] = Rl, pl
-            else:
-                Rp, pp = Rw[par], pw[par]
-                Rw[i] = Rp[:, 0:1] * Rl[0:1] + Rp[:, 1:2] * Rl[1:2] + Rp[:, 2:3] * Rl[2:3]
-                pw[i] = Rp[:, 0] * pl[0] + Rp[:, 1] * pl[1] + Rp[:, 2] * pl[2] + pp
-        out = np.zeros((M, F, 4, 4))
+                Ri[...], pi[...] = Rl, pl
+                continue
+            Rp, pp = W[par, :, :3], W[par, :, 3]
+            np.multiply(Rp[:, 0:1], Rl[0:1], out=Ri)
+            for k in (1, 2):
+                np.multiply(Rp[:, k:k + 1], Rl[k:k + 1], out=tmp)
+                Ri += tmp
+            np.multiply(Rp[:, 0], pl[0], out=pi)
+            for k in (1, 2):
+                np.multiply(Rp[:, k], pl[k], out=tmp[0])
+                pi += tmp[0]
+            pi += pp
+        frames = perm if links is None else perm[np.asarray(links, dtype=np.int64)]
+        if columns:
+            return W[frames]
+        out = np.empty((M, len(frames), 4, 4))
+        out[:, :, :3] = W[frames].transpose(3, 0, 1, 2)
+        out[:, :, 3, :3] = 0.0
         out[:, :, 3, 3] = 1.0
-        for li, f in enumerate(perm.tolist()):  # link order
-            out[:, li, :3, :3] = Rw[f].transpose(2, 0, 1)
-            out[:, li, :3, 3] = pw[f].T
         return out
 
     return fk

@@ -33,7 +33,8 @@ How `validate` finds the first collision fast, with the verdicts of a plain pass
    distance, then collide near contact) only at checks where it may have closed its last measured
    gap, by its own bound; a problem's runs stop past its first hit.
 4. FK of the checks in numpy for float64 robots (`numpy_fk_batch`, the robot's formulas), once per
-   call for all checks of the pieces left by step 2.
+   call for all checks of the pieces left by step 2, only the shapes' links, kept with the checks
+   last (``(S, 3, 4, m)``: the runs read a few of the checks, so no transposing copy of all of them).
 
 Measured on the planner's calls (MBM Panda, `Planner(robot)`): no segment is ever validated twice
 (every SCO step moves every interior waypoint), so verdicts are not cached across calls.
@@ -312,15 +313,16 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
     fk = numpy_fk_batch(robot) if robot.dtype == torch.float64 else None
     shape_link = checker.hulls.link
 
-    def shape_poses(idx: np.ndarray) -> np.ndarray:  # (m,) checks -> (m, S, 4, 4) poses of the shapes
+    def shape_poses(idx: np.ndarray) -> np.ndarray:  # (m,) checks -> (S, 3, 4, m) shapes' poses, top rows
         nxt = np.minimum(seg[idx] + 1, T - 1)
         f = torch.as_tensor(frac[idx])[:, None]
         pi, si, ni = (torch.as_tensor(a) for a in (prob[idx], seg[idx], nxt))
         qs = qd[pi, si] * (1 - f) + qd[pi, ni] * f  # (m, n)
         if fk is not None:
-            return fk(qs.numpy())[:, shape_link]
+            return fk(qs.numpy(), shape_link, columns=True)
         with torch.no_grad():
-            return robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()[:, shape_link]
+            P = robot.link_poses(qs.to(q.dtype).to(q.device)).to("cpu", torch.float64).numpy()[:, shape_link]
+        return P[:, :, :3].transpose(1, 2, 3, 0)
 
     travel_shape = np.ascontiguousarray((np.cumsum(step_shape, 0) - step_shape).T)  # (S, M)
     travel_self = np.ascontiguousarray((np.cumsum(step_self, 0) - step_self).T)  # (P, M)
@@ -371,7 +373,8 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
 def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_mask, self_mask, travel_shape,
                 travel_self) -> dict:
     """First collision of each problem: dict problem -> (check m, link_index, other) with other =
-    slot k >= 0 or -1 - link_b; `shape_poses (m,) checks -> (m, S, 4, 4)` gives the poses."""
+    slot k >= 0 or -1 - link_b; `shape_poses (m,) checks -> (S, 3, 4, m)` gives the poses (the top
+    three rows of each shape's link pose, checks last)."""
     H = checker.hulls
     M, NP = len(prob), len(pair_mask)
     pstart = np.zeros(NP, dtype=np.int64)
@@ -401,8 +404,10 @@ def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_m
     need = np.zeros(NP, dtype=bool)
     need[np.concatenate([pn, qn])] = True
     todo = np.nonzero(need[piece])[0]
-    poses = np.empty((M, len(H.link), 4, 4))
-    poses[todo] = shape_poses(todo)
+    poses = shape_poses(todo)  # (S, 3, 4, m): the poses as columns, no (m, S, 4, 4) copy
+    col = np.zeros(M, dtype=np.int64)
+    col[todo] = np.arange(len(todo))
+    col = col.tolist()
     req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
     best = {}  # problem -> (check, shape, kind, index, link, other)
     for g, sa, oi, kind, idx, row, starts, ends in runs:
@@ -412,9 +417,12 @@ def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_m
             b = best.get(g)
             if b is not None and (ci, sa) > b[:2]:
                 break  # this run cannot give an earlier first hit
-            sp = poses[ci]  # (S, 4, 4)
-            obj_a = H.place(sa, sp[sa])
-            obj_b = checker.obstacles(int(wprob[ci]), oi) if oi >= 0 else checker._second.place(-1 - oi, sp[-1 - oi])
+            c = col[ci]
+            obj_a = H.place(sa, poses[sa, :, :, c])
+            if oi >= 0:
+                obj_b = checker.obstacles(int(wprob[ci]), oi)
+            else:
+                obj_b = checker._second.place(-1 - oi, poses[-1 - oi, :, :, c])
             d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
             if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
                 key = (ci, sa, kind, idx)
