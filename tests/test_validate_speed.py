@@ -134,3 +134,32 @@ def test_verdicts_equal_the_plain_pass_near_contact(family):
         one = validate(robot, items[i][0].world, traj[i:i + 1])
         assert one.collision_free[0] == res.collision_free[i] and one.first_pair[0] == res.first_pair[i]
         assert one.first_s[0] == res.first_s[i] and one.checks[0] == res.checks[i]
+
+
+def test_first_hits_makes_one_distance_result_per_call(monkeypatch):
+    """The runs' fcl distances share one result (min_distance -inf: fcl never copies nearest points
+    into it) instead of one `fcl.DistanceResult` per distance; the verdicts are the plain pass's."""
+    import fcl
+
+    robot = panda().to(torch.float64)
+    p = load_mbm_problems("box", joint_names=robot.joint_names, dtype=torch.float64)[0]
+    traj = torch.stack([p.start, p.goal])[None]  # (1, 2, n): many checks, many distances
+    made, calls, orig, dist = [], [], fcl.DistanceResult, fcl.distance
+
+    def counted(*a, **k):
+        made.append(1)
+        return orig(*a, **k)
+
+    def distance(*a, **k):
+        calls.append(1)
+        return dist(*a, **k)
+
+    monkeypatch.setattr(fcl, "DistanceResult", counted)
+    monkeypatch.setattr(fcl, "distance", distance)
+    res = validate(robot, p.world, traj)
+    monkeypatch.undo()
+    assert len(calls) > 10 and len(made) == 1
+    ref = plain_first_hits(robot, p.world, traj)[0]
+    assert bool(res.collision_free[0]) == (ref is None)
+    if ref is not None:
+        assert (res.first_s[0].item(), res.first_pair[0]) == ref

@@ -409,6 +409,9 @@ def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_m
     col[todo] = np.arange(len(todo))
     col = col.tolist()
     req, dreq = fcl.CollisionRequest(), fcl.DistanceRequest()
+    # one result for every distance: fcl.distance returns the distance and copies the nearest points
+    # and geometries into the result only below its min_distance, never below -inf (no numpy arrays made)
+    dres = fcl.DistanceResult(-np.inf)
     best = {}  # problem -> (check, shape, kind, index, link, other)
     for g, sa, oi, kind, idx, row, starts, ends in runs:
         ci, kp = int(starts[0]), 0
@@ -423,7 +426,7 @@ def _first_hits(checker: StateValidator, shape_poses, prob, wprob, piece, pair_m
                 obj_b = checker.obstacles(int(wprob[ci]), oi)
             else:
                 obj_b = checker._second.place(-1 - oi, poses[-1 - oi, :, :, c])
-            d = fcl.distance(obj_a, obj_b, dreq, fcl.DistanceResult())
+            d = fcl.distance(obj_a, obj_b, dreq, dres)
             if d <= _TOUCH and fcl.collide(obj_a, obj_b, req, fcl.CollisionResult()) > 0:
                 key = (ci, sa, kind, idx)
                 if b is None or key < b[:4]:
