@@ -2,6 +2,8 @@
 bounds (the skip distances), per-pair conservative advancement, numpy FK."""
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 import torch
@@ -75,6 +77,24 @@ def test_numpy_fk_equals_the_robot_fk():
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-14)
 
 
+def test_numpy_fk_links_and_columns_are_the_same_numbers():
+    """``fk(q, links)`` and ``fk(q, links, columns=True)`` (validate's shape poses, checks last) hold
+    bitwise the numbers of ``fk(q)[:, links]``; so does the torch fallback's column layout."""
+    robot = panda().to(torch.float64)
+    q = robot.random_configurations(37, generator=torch.Generator().manual_seed(6)).numpy()
+    links = RobotHulls(robot).link
+    fk = numpy_fk_batch(robot)
+    full = fk(q)[:, links]  # (M, S, 4, 4)
+    assert np.array_equal(fk(q, links), full)
+    cols = fk(q, links, columns=True)  # (S, 3, 4, M)
+    assert cols.shape == (len(links), 3, 4, len(q))
+    assert np.array_equal(cols, full[:, :, :3].transpose(1, 2, 3, 0))
+    bare = types.SimpleNamespace(dtype=robot.dtype, device=robot.device, link_poses=robot.link_poses)
+    slow = numpy_fk_batch(bare)  # no frame buffers: the torch fallback
+    assert np.array_equal(slow(q, links, columns=True), robot.link_poses(torch.as_tensor(q)).numpy()[:, links][
+        :, :, :3].transpose(1, 2, 3, 0))
+
+
 def _near_contact(robot, p, eps):
     """Straight lines from the start towards the goal that stop just before, at, and just after
     the first colliding check of the full line (near misses and near hits at the 5 mm spacing)."""
@@ -114,3 +134,32 @@ def test_verdicts_equal_the_plain_pass_near_contact(family):
         one = validate(robot, items[i][0].world, traj[i:i + 1])
         assert one.collision_free[0] == res.collision_free[i] and one.first_pair[0] == res.first_pair[i]
         assert one.first_s[0] == res.first_s[i] and one.checks[0] == res.checks[i]
+
+
+def test_first_hits_makes_one_distance_result_per_call(monkeypatch):
+    """The runs' fcl distances share one result (min_distance -inf: fcl never copies nearest points
+    into it) instead of one `fcl.DistanceResult` per distance; the verdicts are the plain pass's."""
+    import fcl
+
+    robot = panda().to(torch.float64)
+    p = load_mbm_problems("box", joint_names=robot.joint_names, dtype=torch.float64)[0]
+    traj = torch.stack([p.start, p.goal])[None]  # (1, 2, n): many checks, many distances
+    made, calls, orig, dist = [], [], fcl.DistanceResult, fcl.distance
+
+    def counted(*a, **k):
+        made.append(1)
+        return orig(*a, **k)
+
+    def distance(*a, **k):
+        calls.append(1)
+        return dist(*a, **k)
+
+    monkeypatch.setattr(fcl, "DistanceResult", counted)
+    monkeypatch.setattr(fcl, "distance", distance)
+    res = validate(robot, p.world, traj)
+    monkeypatch.undo()
+    assert len(calls) > 10 and len(made) == 1
+    ref = plain_first_hits(robot, p.world, traj)[0]
+    assert bool(res.collision_free[0]) == (ref is None)
+    if ref is not None:
+        assert (res.first_s[0].item(), res.first_pair[0]) == ref
