@@ -526,7 +526,8 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         prev = torch.where((step == 0)[None, :, None], ends[:, (slot // E)], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * E)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * E)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1),
+                                  _SHORT_STRIDES)
         checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
@@ -540,7 +541,8 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         prev = torch.where((step == 0)[None, :, None], ends[:, slot // A], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * A)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * A)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1),
+                                  _SHORT_STRIDES)
         checks += 2 * A + cnt.reshape(B, -1).sum(1).cpu()
         linked = (free & efree.reshape(B, 2 * A)).reshape(B, 2, A).int().cumprod(-1).bool().reshape(B, 2 * A)
         # a free configuration beyond the chain's first collision stays a node of the roadmap (and
@@ -645,7 +647,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         o = own.repeat_interleave(W)
         free = check(kids.reshape(-1, n), o).reshape(B, W)
         # the edges of the free children only (a child in collision is dropped whatever its edge)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1), _SHORT_STRIDES)
         checks += W + cnt.reshape(B, -1).sum(1).cpu()
         ok[:, base:base + W] = free & efree.reshape(B, W)
         if Kt:
@@ -654,6 +656,12 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
 
 
 _STRIDES = (4, 1)  # the passes of an edge check (`_edges_free`)
+# The passes of the trees' and chains' edges: one. Their edges are at most `tree_step` (0.3 rad)
+# long, so at most 5 interior points at `step` 0.05, and few have a 4th: the coarse pass was a
+# StateCheck call (a fixed ~320 tensor operations) of a few points. With one pass, on the roadmap
+# calls of 30 MBM Panda problems (box, cage, table_under_pick, 1..49): the same paths (bitwise)
+# with 137 of 857 StateCheck calls fewer.
+_SHORT_STRIDES = (1,)
 
 
 def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
@@ -670,10 +678,12 @@ def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
 
 
 def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings,
-                alive: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                alive: Tensor | None = None, strides: tuple = _STRIDES) -> tuple[Tensor, Tensor]:
     """``(E,)`` bool free edges a -> b of problems ``owner (E,)``, and ``(E,)`` points checked
     (only the real interior points are checked). ``alive (E,)`` bool: False marks edges known
-    to collide (an end in collision): they are not checked and come back False."""
+    to collide (an end in collision): they are not checked and come back False. ``strides``: the
+    passes (the last one 1); each checks every stride-th point of the edges still free, so the
+    verdicts are the same whatever the passes, only the points checked and the calls differ."""
     if a.shape[0] == 0:
         return torch.ones(0, dtype=torch.bool, device=a.device), torch.zeros(0, dtype=torch.long, device=a.device)
     pts, real = _edge_points(a, b, cfg.step)  # (E, m, n), (E, m)
@@ -685,7 +695,7 @@ def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: 
         ok &= alive[:, None]
     done = torch.zeros_like(real)
     idx = torch.arange(real.shape[1], device=real.device) + 1  # (m,) point i of the edge
-    for stride in _STRIDES:
+    for stride in strides:
         alive = ok.all(1)  # (E,)
         todo = real & ~done & (idx % stride == 0)[None, :] & alive[:, None]  # (E, m)
         e, j = todo.nonzero(as_tuple=True)
