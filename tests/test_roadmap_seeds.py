@@ -137,3 +137,32 @@ def test_approach_chains_only_for_the_problems_the_trees_miss():
     chains = rm.roadmap_paths(problem, model, seed=0, salt=2)
     assert plain.found.all()
     assert chains.found.equal(plain.found) and chains.traj.equal(plain.traj) and chains.checks.equal(plain.checks)
+
+
+def test_approach_gate_skips_the_chains_where_the_hand_cannot_back_out(monkeypatch):
+    """MBM Panda cage/0001: the trees miss it and its goal chain collides for its first 7 steps
+    (the chains found no path there): with the gate (`approach_gate`, default 3) the chains' pass
+    does not run; without it (0) it runs, and finds the same nothing."""
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+
+    robot = _robot("panda")
+    probs = [p for p in load_mbm_problems("cage", joint_names=robot.joint_names, robot="panda",
+                                          dtype=torch.float64) if p.index == 1]
+    world, s, g = stack_problems(probs)
+    model = make_collision_model(robot, "spheres")
+    problem = Problem(robot, s, g, None, world, 12)
+    passes, inner = [], rm._roadmap
+
+    def spy(problem, model, seed, salt, cfg, chains=None):
+        passes.append(cfg.approach_steps)
+        return inner(problem, model, seed, salt, cfg, chains)
+
+    monkeypatch.setattr(rm, "_roadmap", spy)
+    gated = rm.roadmap_paths(problem, model, seed=0, salt=2)
+    assert passes == [0, 0] and not bool(gated.found[0])  # the plain roadmap, the trees: no chains
+    passes.clear()
+    always = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=rm.RoadmapSettings(approach_gate=0))
+    assert passes == [0, 0, 12]
+    assert always.found.equal(gated.found) and always.traj.equal(gated.traj)
+    with pytest.raises(ValueError, match="approach_gate"):
+        rm.RoadmapSettings(approach_gate=-1)

@@ -119,6 +119,9 @@ class RoadmapSettings:
             approach axis, `approach_steps` steps of `approach_step` m, and the start chain walks
             to its far end in as many steps; after each step, `approach_repairs` steps push the
             sphere pairs below `approach_margin` m apart (0 steps: no chains).
+        approach_gate: the chains' pass runs only for the problems whose goal chain has a free
+            configuration among its first `approach_gate` steps (the hand can start to back out
+            of its pocket; `_backs_out`); 0: for every problem the trees miss.
     """
 
     samples: int = 256
@@ -145,11 +148,12 @@ class RoadmapSettings:
     approach_step: float = 0.03
     approach_margin: float = 0.03
     approach_repairs: int = 2
+    approach_gate: int = 3
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
                  "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0,
-                 "approach_steps": 0, "approach_repairs": 0}
+                 "approach_steps": 0, "approach_repairs": 0, "approach_gate": 0}
         for name, low in least.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -482,8 +486,33 @@ def exit_nodes(robot, q: Tensor, steps: int, step: float, link: int | None = Non
     return torch.stack(out, 1).reshape(B, 12 * steps, n)
 
 
+def _chains(robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, check: _StateChecker,
+            tool: tuple[int, Tensor | None] | None = None) -> Tensor:
+    """``(B, 2 * approach_steps, n)``: the approach chains of ``cfg`` (`approach_nodes`)."""
+    return approach_nodes(robot, start, goal, cfg.approach_steps, cfg.approach_step, cfg.tree_step, tool,
+                          check, cfg.approach_margin, cfg.approach_repairs)
+
+
+def _backs_out(robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, check: _StateChecker) -> tuple[Tensor, Tensor]:
+    """The approach chains ``(B, 2A, n)`` of ``start, goal (B, n)`` and ``(B,)`` bool: the goal
+    chain has a free configuration among its first ``cfg.approach_gate`` steps (one state check).
+
+    Why: the chains' pass grows the trees again (with the chains in them), as long as the trees'
+    pass; it pays where the hand backs out of its pocket along its approach axis. On the MBM
+    Panda cage (numbers 1..19, roadmap alone) the 4 problems the trees missed all had their goal
+    chain in collision for its first 7 to 10 steps (the chains found none of them), while the
+    Fetch shelf problems the chains found (bookshelf_small, bookshelf_thin 1..5) had a free one
+    among their first 3 (the hand starts to back out; the chain is linked from its first free
+    configuration by the trees' extensions)."""
+    chain = _chains(robot, start, goal, cfg, check)
+    B, n, A, G = start.shape[0], start.shape[1], cfg.approach_steps, min(cfg.approach_gate, cfg.approach_steps)
+    first = chain[:, A:A + G]  # (B, G, n) the goal chain's first steps
+    own = torch.arange(B, device=start.device).repeat_interleave(G)
+    return chain, check(first.reshape(-1, n), own).reshape(B, G).any(1)
+
+
 def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, gens: list,
-                lo: Tensor, span: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                lo: Tensor, span: Tensor, chains: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Trees rooted at start (node 0) and goal (node 1) of each problem: their exit chains, then
     `tree_rounds` rounds of RRT extension (LaValle 1998), all problems and both ends batched: per
     round and end, `tree_kids` uniform targets, each extending the tree's nearest node by at most
@@ -497,6 +526,9 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     tree grows out of a narrow pocket because every new node starts from a free one (its steps stay
     local), where a uniform sample must land in the pocket's exit to connect. The trees' nodes and
     edges join the roadmap (edges marked free), so the lazy search links them through the samples.
+
+    ``chains``: the problems' approach chains ``(B, 2 * approach_steps, n)`` when computed before
+    (`_backs_out`), else None (computed here).
 
     Returns ``(B, C, n)`` nodes (node index 2 + c in the roadmap), ``(B, C)`` bool kept, ``(B, C)``
     parent (roadmap node index), ``(B, C)`` the node of the other tree a child landed on (-1:
@@ -533,8 +565,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
     if A:
         # the approach chains (`approach_nodes`): slot 2E + e*A + t, step t of end e's chain
-        chain = approach_nodes(robot, start, goal, A, cfg.approach_step, cfg.tree_step, tool,
-                               check, cfg.approach_margin, cfg.approach_repairs)
+        chain = chains if chains is not None else _chains(robot, start, goal, cfg, check, tool)
         slot = torch.arange(2 * A, device=dev)
         step = slot % A
         par = torch.where(step == 0, slot // A - 2, 2 * E + slot - 1) + 2  # the previous step, or the root
@@ -827,16 +858,27 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     r = _roadmap(problem, model, seed, salt, passes[0])
     for step_cfg in passes[1:]:
         miss = (~r.found).nonzero().flatten()
+        chains = None
+        if len(miss) and step_cfg.approach_steps and step_cfg.approach_gate:
+            sub = problem.select(miss)
+            world = sub.world if sub.world is not None else World.empty(len(miss), dtype=sub.start.dtype, device=sub.start.device)
+            check = _StateChecker(model, world, step_cfg.d_obs, step_cfg.d_self)
+            with torch.no_grad():
+                chains, gate = _backs_out(sub.robot, sub.start.detach(), sub.goal.detach(), step_cfg, check)
+            r.checks[miss] += min(step_cfg.approach_gate, step_cfg.approach_steps)
+            miss, chains = miss[gate], chains[gate]
         if not len(miss):
             break
-        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg)
+        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg, chains)
         r.traj[miss], r.found[miss] = r2.traj, r2.found
         r.checks[miss] += r2.checks
     return r
 
 
-def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings) -> RoadmapResult:
-    """`roadmap_paths` with the settings `cfg` in one pass."""
+def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings,
+             chains: Tensor | None = None) -> RoadmapResult:
+    """`roadmap_paths` with the settings `cfg` in one pass (``chains``: the approach chains when
+    computed before, `_grow_trees`)."""
     B, n, T = problem.batch_size, problem.robot.n, problem.n_steps
     dev, dt = problem.start.device, problem.start.dtype
     start, goal = problem.start.detach(), problem.goal.detach()
@@ -863,7 +905,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
     with torch.no_grad():
         tree, tree_ok, parent, join, tree_checks = _grow_trees(check, robot, start, goal, cfg, problem_generators(problem, seed, salt + 2),
-                                                         torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start))
+                                                         torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start), chains)
         nodes = torch.cat([start[:, None], goal[:, None], tree, samples], 1)  # (B, 2 + C + N, n)
         checks = torch.full((B,), N, dtype=torch.long) + tree_checks
         own = torch.arange(B, device=dev).repeat_interleave(N)
