@@ -591,7 +591,12 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
     if Kt:
         with torch.no_grad():
-            tips = _tool_positions(robot, nodes, tool)  # (B, C, 3) the tool point of every slot (kept or not)
+            # the tool point of every slot (kept or not): of the chains' slots now, of each round's
+            # children when they are grown (the slots beyond a round are read only after it)
+            pre = 2 * E + 2 * A
+            tips = nodes.new_zeros(B, C, 3)
+            if pre:
+                tips[:, :pre] = _tool_positions(robot, nodes[:, :pre], tool)  # (B, C, 3)
             tip_ends = _tool_positions(robot, ends, tool)  # (B, 2, 3)
         # the workspace the task-space targets are drawn from: the box of the two ends' tips,
         # `task_margin` m wider on every side
