@@ -854,7 +854,11 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     # The approach chains come last, for the problems the trees without them found no path for:
     # with the chains in the trees' pass, on the Panda (box, cage, table_under_pick 1..49, 10
     # each) the roadmap took 1.8x longer per problem and cage/0015 was lost (29 -> 28 valid), while
-    # Fetch gained paths only where the trees found none (bookshelf and cage: 2 -> 5 of 12)
+    # Fetch gained paths only where the trees found none (bookshelf and cage: 2 -> 5 of 12); and
+    # only for the problems whose hand can start to back out (`approach_gate`, `_backs_out`): on the
+    # Panda the chains' pass was 7.2 of 16.2 s (wall, load 4) of the cage call that ran it, for no path
+    # (replayed planner calls, 1..49; through the planner on box, cage, table_under_pick x10, both
+    # halves, UR5 all 21 and Fetch shelf + cage 12: every problem's result the same)
     passes = [dataclasses.replace(cfg, tree_rounds=0, exit_steps=0, approach_steps=0)]
     if cfg.tree_rounds or cfg.exit_steps:
         passes.append(dataclasses.replace(cfg, approach_steps=0))
