@@ -119,6 +119,9 @@ class RoadmapSettings:
             approach axis, `approach_steps` steps of `approach_step` m, and the start chain walks
             to its far end in as many steps; after each step, `approach_repairs` steps push the
             sphere pairs below `approach_margin` m apart (0 steps: no chains).
+        approach_gate: the chains' pass runs only for the problems whose goal chain has a free
+            configuration among its first `approach_gate` steps (the hand can start to back out
+            of its pocket; `_backs_out`); 0: for every problem the trees miss.
     """
 
     samples: int = 256
@@ -145,11 +148,12 @@ class RoadmapSettings:
     approach_step: float = 0.03
     approach_margin: float = 0.03
     approach_repairs: int = 2
+    approach_gate: int = 3
 
     def __post_init__(self) -> None:
         least = {"samples": 1, "k": 1, "rounds": 1, "paths_per_round": 1, "exit_steps": 0, "tree_rounds": 0,
                  "tree_kids": 0, "task_kids": 0, "shortcut_rounds": 0, "shortcut_tries": 0,
-                 "approach_steps": 0, "approach_repairs": 0}
+                 "approach_steps": 0, "approach_repairs": 0, "approach_gate": 0}
         for name, low in least.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -482,8 +486,33 @@ def exit_nodes(robot, q: Tensor, steps: int, step: float, link: int | None = Non
     return torch.stack(out, 1).reshape(B, 12 * steps, n)
 
 
+def _chains(robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, check: _StateChecker,
+            tool: tuple[int, Tensor | None] | None = None) -> Tensor:
+    """``(B, 2 * approach_steps, n)``: the approach chains of ``cfg`` (`approach_nodes`)."""
+    return approach_nodes(robot, start, goal, cfg.approach_steps, cfg.approach_step, cfg.tree_step, tool,
+                          check, cfg.approach_margin, cfg.approach_repairs)
+
+
+def _backs_out(robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, check: _StateChecker) -> tuple[Tensor, Tensor]:
+    """The approach chains ``(B, 2A, n)`` of ``start, goal (B, n)`` and ``(B,)`` bool: the goal
+    chain has a free configuration among its first ``cfg.approach_gate`` steps (one state check).
+
+    Why: the chains' pass grows the trees again (with the chains in them), as long as the trees'
+    pass; it pays where the hand backs out of its pocket along its approach axis. On the MBM
+    Panda cage (numbers 1..19, roadmap alone) the 4 problems the trees missed all had their goal
+    chain in collision for its first 7 to 10 steps (the chains found none of them), while the
+    Fetch shelf problems the chains found (bookshelf_small, bookshelf_thin 1..5) had a free one
+    among their first 3 (the hand starts to back out; the chain is linked from its first free
+    configuration by the trees' extensions)."""
+    chain = _chains(robot, start, goal, cfg, check)
+    B, n, A, G = start.shape[0], start.shape[1], cfg.approach_steps, min(cfg.approach_gate, cfg.approach_steps)
+    first = chain[:, A:A + G]  # (B, G, n) the goal chain's first steps
+    own = torch.arange(B, device=start.device).repeat_interleave(G)
+    return chain, check(first.reshape(-1, n), own).reshape(B, G).any(1)
+
+
 def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: RoadmapSettings, gens: list,
-                lo: Tensor, span: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                lo: Tensor, span: Tensor, chains: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Trees rooted at start (node 0) and goal (node 1) of each problem: their exit chains, then
     `tree_rounds` rounds of RRT extension (LaValle 1998), all problems and both ends batched: per
     round and end, `tree_kids` uniform targets, each extending the tree's nearest node by at most
@@ -497,6 +526,9 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     tree grows out of a narrow pocket because every new node starts from a free one (its steps stay
     local), where a uniform sample must land in the pocket's exit to connect. The trees' nodes and
     edges join the roadmap (edges marked free), so the lazy search links them through the samples.
+
+    ``chains``: the problems' approach chains ``(B, 2 * approach_steps, n)`` when computed before
+    (`_backs_out`), else None (computed here).
 
     Returns ``(B, C, n)`` nodes (node index 2 + c in the roadmap), ``(B, C)`` bool kept, ``(B, C)``
     parent (roadmap node index), ``(B, C)`` the node of the other tree a child landed on (-1:
@@ -526,21 +558,22 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         prev = torch.where((step == 0)[None, :, None], ends[:, (slot // E)], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * E)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * E)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1),
+                                  _SHORT_STRIDES)
         checks += 2 * E + cnt.reshape(B, -1).sum(1).cpu()
         keep = (free & efree.reshape(B, 2 * E)).reshape(B, 2 * 12, S).int().cumprod(-1).bool().reshape(B, 2 * E)
         nodes[:, :2 * E], ok[:, :2 * E], parent[:, :2 * E] = chain, keep, par[None].expand(B, -1)
     if A:
         # the approach chains (`approach_nodes`): slot 2E + e*A + t, step t of end e's chain
-        chain = approach_nodes(robot, start, goal, A, cfg.approach_step, cfg.tree_step, tool,
-                               check, cfg.approach_margin, cfg.approach_repairs)
+        chain = chains if chains is not None else _chains(robot, start, goal, cfg, check, tool)
         slot = torch.arange(2 * A, device=dev)
         step = slot % A
         par = torch.where(step == 0, slot // A - 2, 2 * E + slot - 1) + 2  # the previous step, or the root
         prev = torch.where((step == 0)[None, :, None], ends[:, slot // A], chain[:, (slot - 1).clamp(min=0)])
         o = own.repeat_interleave(2 * A)
         free = check(chain.reshape(-1, n), o).reshape(B, 2 * A)
-        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, prev.reshape(-1, n), chain.reshape(-1, n), o, cfg, free.reshape(-1),
+                                  _SHORT_STRIDES)
         checks += 2 * A + cnt.reshape(B, -1).sum(1).cpu()
         linked = (free & efree.reshape(B, 2 * A)).reshape(B, 2, A).int().cumprod(-1).bool().reshape(B, 2 * A)
         # a free configuration beyond the chain's first collision stays a node of the roadmap (and
@@ -558,7 +591,12 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
     ends_rep = ends[:, :, None].expand(B, 2, K, n).reshape(B, 2 * K, n)  # the root of each child's end
     if Kt:
         with torch.no_grad():
-            tips = _tool_positions(robot, nodes, tool)  # (B, C, 3) the tool point of every slot (kept or not)
+            # the tool point of every slot (kept or not): of the chains' slots now, of each round's
+            # children when they are grown (the slots beyond a round are read only after it)
+            pre = 2 * E + 2 * A
+            tips = nodes.new_zeros(B, C, 3)
+            if pre:
+                tips[:, :pre] = _tool_positions(robot, nodes[:, :pre], tool)  # (B, C, 3)
             tip_ends = _tool_positions(robot, ends, tool)  # (B, 2, 3)
         # the workspace the task-space targets are drawn from: the box of the two ends' tips,
         # `task_margin` m wider on every side
@@ -645,7 +683,7 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
         o = own.repeat_interleave(W)
         free = check(kids.reshape(-1, n), o).reshape(B, W)
         # the edges of the free children only (a child in collision is dropped whatever its edge)
-        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1))
+        efree, cnt = _edges_free(check, src.reshape(-1, n), kids.reshape(-1, n), o, cfg, free.reshape(-1), _SHORT_STRIDES)
         checks += W + cnt.reshape(B, -1).sum(1).cpu()
         ok[:, base:base + W] = free & efree.reshape(B, W)
         if Kt:
@@ -654,6 +692,12 @@ def _grow_trees(check: _StateChecker, robot, start: Tensor, goal: Tensor, cfg: R
 
 
 _STRIDES = (4, 1)  # the passes of an edge check (`_edges_free`)
+# The passes of the trees' and chains' edges: one. Their edges are at most `tree_step` (0.3 rad)
+# long, so at most 5 interior points at `step` 0.05, and few have a 4th: the coarse pass was a
+# StateCheck call (a fixed ~320 tensor operations) of a few points. With one pass, on the roadmap
+# calls of 30 MBM Panda problems (box, cage, table_under_pick, 1..49): the same paths (bitwise)
+# with 137 of 857 StateCheck calls fewer.
+_SHORT_STRIDES = (1,)
 
 
 def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
@@ -670,10 +714,12 @@ def _edge_points(a: Tensor, b: Tensor, step: float) -> tuple[Tensor, Tensor]:
 
 
 def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: RoadmapSettings,
-                alive: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                alive: Tensor | None = None, strides: tuple = _STRIDES) -> tuple[Tensor, Tensor]:
     """``(E,)`` bool free edges a -> b of problems ``owner (E,)``, and ``(E,)`` points checked
     (only the real interior points are checked). ``alive (E,)`` bool: False marks edges known
-    to collide (an end in collision): they are not checked and come back False."""
+    to collide (an end in collision): they are not checked and come back False. ``strides``: the
+    passes (the last one 1); each checks every stride-th point of the edges still free, so the
+    verdicts are the same whatever the passes, only the points checked and the calls differ."""
     if a.shape[0] == 0:
         return torch.ones(0, dtype=torch.bool, device=a.device), torch.zeros(0, dtype=torch.long, device=a.device)
     pts, real = _edge_points(a, b, cfg.step)  # (E, m, n), (E, m)
@@ -685,7 +731,7 @@ def _edges_free(check: _StateChecker, a: Tensor, b: Tensor, owner: Tensor, cfg: 
         ok &= alive[:, None]
     done = torch.zeros_like(real)
     idx = torch.arange(real.shape[1], device=real.device) + 1  # (m,) point i of the edge
-    for stride in _STRIDES:
+    for stride in strides:
         alive = ok.all(1)  # (E,)
         todo = real & ~done & (idx % stride == 0)[None, :] & alive[:, None]  # (E, m)
         e, j = todo.nonzero(as_tuple=True)
@@ -808,7 +854,11 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     # The approach chains come last, for the problems the trees without them found no path for:
     # with the chains in the trees' pass, on the Panda (box, cage, table_under_pick 1..49, 10
     # each) the roadmap took 1.8x longer per problem and cage/0015 was lost (29 -> 28 valid), while
-    # Fetch gained paths only where the trees found none (bookshelf and cage: 2 -> 5 of 12)
+    # Fetch gained paths only where the trees found none (bookshelf and cage: 2 -> 5 of 12); and
+    # only for the problems whose hand can start to back out (`approach_gate`, `_backs_out`): on the
+    # Panda the chains' pass was 7.2 of 16.2 s (wall, load 4) of the cage call that ran it, for no path
+    # (replayed planner calls, 1..49; through the planner on box, cage, table_under_pick x10, both
+    # halves, UR5 all 21 and Fetch shelf + cage 12: every problem's result the same)
     passes = [dataclasses.replace(cfg, tree_rounds=0, exit_steps=0, approach_steps=0)]
     if cfg.tree_rounds or cfg.exit_steps:
         passes.append(dataclasses.replace(cfg, approach_steps=0))
@@ -817,16 +867,27 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     r = _roadmap(problem, model, seed, salt, passes[0])
     for step_cfg in passes[1:]:
         miss = (~r.found).nonzero().flatten()
+        chains = None
+        if len(miss) and step_cfg.approach_steps and step_cfg.approach_gate:
+            sub = problem.select(miss)
+            world = sub.world if sub.world is not None else World.empty(len(miss), dtype=sub.start.dtype, device=sub.start.device)
+            check = _StateChecker(model, world, step_cfg.d_obs, step_cfg.d_self)
+            with torch.no_grad():
+                chains, gate = _backs_out(sub.robot, sub.start.detach(), sub.goal.detach(), step_cfg, check)
+            r.checks[miss] += min(step_cfg.approach_gate, step_cfg.approach_steps)
+            miss, chains = miss[gate], chains[gate]
         if not len(miss):
             break
-        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg)
+        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg, chains)
         r.traj[miss], r.found[miss] = r2.traj, r2.found
         r.checks[miss] += r2.checks
     return r
 
 
-def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings) -> RoadmapResult:
-    """`roadmap_paths` with the settings `cfg` in one pass."""
+def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings,
+             chains: Tensor | None = None) -> RoadmapResult:
+    """`roadmap_paths` with the settings `cfg` in one pass (``chains``: the approach chains when
+    computed before, `_grow_trees`)."""
     B, n, T = problem.batch_size, problem.robot.n, problem.n_steps
     dev, dt = problem.start.device, problem.start.dtype
     start, goal = problem.start.detach(), problem.goal.detach()
@@ -853,7 +914,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
     with torch.no_grad():
         tree, tree_ok, parent, join, tree_checks = _grow_trees(check, robot, start, goal, cfg, problem_generators(problem, seed, salt + 2),
-                                                         torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start))
+                                                         torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start), chains)
         nodes = torch.cat([start[:, None], goal[:, None], tree, samples], 1)  # (B, 2 + C + N, n)
         checks = torch.full((B,), N, dtype=torch.long) + tree_checks
         own = torch.arange(B, device=dev).repeat_interleave(N)
