@@ -386,3 +386,116 @@ def test_smoothness_with_an_empty_batch():
         rows = term.linearize(torch.zeros(0, T, 7, dtype=torch.float64), None)
         assert len(rows) == 0 and rows.jac.shape[1:] == (term.order + 1, 7)
         assert term.residuals(torch.zeros(0, T, 7, dtype=torch.float64), None).shape == (0, (T - term.order) * 7)
+
+
+def _smooth_problem(noise: float):
+    """A 7-joint problem with joint-velocity smoothness only, its trajectory perturbed by ``noise``."""
+    from tests.helpers.problems import panda64
+
+    robot = panda64()
+    start = torch.zeros(1, 7, dtype=torch.float64)
+    goal = torch.full((1, 7), 0.5, dtype=torch.float64)
+    problem = Problem(robot, start, goal, None, None, T)
+    s = torch.linspace(0, 1, T, dtype=torch.float64)[None, :, None]
+    traj = start[:, None] + s * (goal - start)[:, None]
+    bump = noise * torch.randn(1, T, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    bump[:, 0] = bump[:, -1] = 0.0
+    terms = [JointVelocity(1.0, n=7)]
+    traj = traj + bump
+    rows = [t.linearize(traj, problem) for t in terms]
+    return problem, terms, traj, rows
+
+
+def test_a_diverging_newton_round_stops_before_building_more_matrices(monkeypatch):
+    """A Newton round whose KKT residual is above max(DIVERGED · its start's, 1) stops there, builds
+    no further KKT matrix, and its point is not called consistent (it is not kept). Fails without
+    the stop: the round builds its matrix and reaches a consistent point."""
+    import torchtraj._backward.polish as polish_mod
+
+    problem, terms, traj, rows = _smooth_problem(0.3)
+    builds = []
+    real = polish_mod.build_kkt
+    monkeypatch.setattr(polish_mod, "build_kkt", lambda *a, **k: builds.append(1) or real(*a, **k))
+    use = torch.ones(1, dtype=torch.bool)
+    mult = [torch.zeros(len(rows[0]), dtype=torch.float64)]
+    out = polish_mod.polish(problem, terms, traj, rows, mult, use)
+    assert float(out.residual0[0]) > 1.0 and float(out.residual[0]) < 1e-12 and bool(out.consistent[0])
+    assert builds  # the quadratic cost: one Newton step
+    builds.clear()
+    monkeypatch.setattr(polish_mod, "DIVERGED", 1e-3)  # the start itself is then "diverged"
+    out = polish_mod.polish(problem, terms, traj, rows, mult, use)
+    assert not builds and not bool(out.consistent[0])
+    assert torch.equal(out.traj, traj)
+
+
+class _LineTerm:
+    """Rows ``v_i = x[0, 1, 0] - c_i`` (inequalities) of a 3-waypoint, 1-joint trajectory."""
+
+    kind = "ineq"
+
+    def __init__(self, c):
+        self.c = torch.tensor(c, dtype=torch.float64)
+
+    def row_values(self, traj, problem, rows):
+        return traj[0, 1, 0] - self.c
+
+
+class _LineProblem:
+    def free_part(self, x):
+        return x[:, 1:2]
+
+    def assemble(self, free):
+        z = free.new_zeros(free.shape[0], 1, free.shape[2])
+        return torch.cat([z, free, z], 1)
+
+
+def test_the_active_set_step_stops_at_the_first_change():
+    """`_step_to_first_change`: from x = 0 toward the Newton point x = 1 of the set {row 2}, the
+    active row 2, whose multiplier goes 1 -> -3, leaves at α = 1/4, before row 0 (value -0.3 -> 0.7)
+    would enter at 0.3; only the row at the first change changes class. Without that drop, row 0
+    enters at its crossing and row 1 (-0.6 -> 0.4) stays out."""
+    from torchtraj._backward.active_set import RowClasses
+    from torchtraj._backward.polish import _step_to_first_change
+
+    problem, term = _LineProblem(), _LineTerm([0.3, 0.6, -5.0])
+    rows = type("R", (), {"batch": torch.zeros(3, dtype=torch.long), "__len__": lambda self: 3})()
+    x0 = torch.zeros(1, 3, 1, dtype=torch.float64)
+    x1 = x0.clone()
+    x1[0, 1, 0] = 1.0
+    act = torch.tensor([False, False, True])
+    classes = RowClasses([torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)], [act], [torch.zeros(3, dtype=torch.bool)])
+    lam_new = [torch.tensor([0.0, 0.0, -3.0], dtype=torch.float64)]
+    use = torch.ones(1, dtype=torch.bool)
+    add = [torch.tensor([True, True, False])]
+    drop = [torch.tensor([False, False, True])]
+    x, cls = _step_to_first_change(problem, [term], [rows], classes, lam_new, use, x0, x1, add, drop, 1e-6)
+    assert abs(float(x[0, 1, 0]) - 0.25) < 1e-12  # the multiplier of row 2 crosses 0 at α = 1 / (1 + 3)
+    assert cls.active[0].tolist() == [False, False, False] and float(cls.lam[0][2]) == 0.0
+    # without the drop, the first change is row 0 entering at its crossing (α = 0.3 + 1e-6)
+    x, cls = _step_to_first_change(problem, [term], [rows], classes, lam_new, use, x0, x1, add,
+                                   [torch.zeros(3, dtype=torch.bool)], 1e-6)
+    assert abs(float(x[0, 1, 0]) - (0.3 + 1e-6)) < 1e-12
+    assert cls.active[0].tolist() == [True, False, True]
+    # the active row's multiplier is interpolated to the step's end: 1 + α (-3 - 1)
+    assert abs(float(cls.lam[0][2]) - (1 - 4 * (0.3 + 1e-6))) < 1e-12 and float(cls.lam[0][0]) == 0.0
+
+
+def test_a_piece_closest_at_a_point_it_shares_with_the_next_piece_is_implied_by_it():
+    """`_shared_point_rows`: a continuous collision row whose closest point is the fine point its
+    sub-segment shares with the adjacent piece of the same pair (a row too, at least as violated)
+    does not enter the active set in its place (the two would be one constraint met twice)."""
+    from torchtraj._backward.polish import _shared_point_rows
+
+    # rows: piece 26 closest at its end (alpha 0, s = 1), piece 27 interior, piece 29 closest at its
+    # start (alpha 1) with no row for piece 28, and piece 26 of another link
+    cont = type("C", (), {"__len__": lambda self: 4})()
+    cont.time, cont.alpha = torch.tensor([26, 27, 29, 26]), torch.tensor([0.0, 0.55, 1.0, 0.0])
+    cont.link, cont.other = torch.tensor([10, 10, 10, 11]), torch.tensor([0, 0, 0, 0])
+    rows = type("R", (), {"__len__": lambda self: 4})()
+    rows.continuous, rows.discrete = cont, None
+    rows.key, rows.batch = torch.arange(4), torch.zeros(4, dtype=torch.long)
+    v = torch.tensor([1e-3, 2e-3, 5e-3, 1e-3], dtype=torch.float64)
+    assert _shared_point_rows(rows, v).tolist() == [True, False, False, False]
+    # an adjacent piece less violated than the row does not imply it (the closest point has moved)
+    v = torch.tensor([3e-3, 2e-3, 5e-3, 1e-3], dtype=torch.float64)
+    assert _shared_point_rows(rows, v).tolist() == [False, False, False, False]
