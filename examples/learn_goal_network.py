@@ -16,12 +16,16 @@ writes examples/results/learn_goal_network.png.
 Two settings make it train in a few minutes (`make_planner`, ``lr``):
 
 - the gradient is taken where TrajOpt's own loop stops (``newton_polish=False``). On this scene the
-  default polish cannot make the solutions KKT points to round-off: from the SCO's point Newton
-  reaches a KKT point of its active set (residual 2e-14), but not of the problem (the polish's
-  check finds the active set changed), and Newton on the corrected active sets diverges (residual
-  1e5 to 1e7); the tight continuation (``newton_polish="refine"``) then runs 72 to 200 more
-  iterations to the same kind of point. That cost 98% of a differentiated call (measured: 150 s
-  forward for 8 solves against 1.9 s; every gradient status APPROXIMATE either way). The gradient
+  default polish cannot make the solutions KKT points to round-off. TrajOpt's loop stops far from
+  stationary (|∇ₓLag| 0.1, although the merit falls along -∇ₓLag for steps up to 1e-2: its QP
+  holds the curved collision rows linearized, and the ℓ1 weight coeff·mu = 200 rejects the steps
+  that slide along them); Newton from there reaches a KKT point of the SCO's active set (residual
+  4e-14) centimetres away, through the ball (29 rows violated, some by 7 mm that were 1.7 cm
+  clear), and the corrected active sets keep changing (adjacent sub-segment rows of the hand
+  converge onto one shared point). The
+  tight continuation (``newton_polish="refine"``) runs 133 more iterations and ends at the same
+  residual. That cost 98% of a differentiated call (measured: 150 s forward for 8 solves against
+  1.9 s; 35 s for one; every gradient status APPROXIMATE either way). The gradient
   at the SCO's point (also APPROXIMATE: KKT residual 0.06 to 0.1) agrees with central differences
   of warm-started re-solves (eps 1e-4) along the gradient to 1e-4 to 2e-3 relative: enough for
   gradient descent.
