@@ -378,3 +378,19 @@ def test_the_first_seeds_select_no_identity_sub_batch(monkeypatch):
     assert copy.equal(seeds)
     three = planner._seeds(problem, None, 3, coll)  # seeds 1 and 2 of each problem: a selection
     assert selected[0] == [0, 0, 1, 1] and three[:, :2].equal(seeds)
+
+
+@pytest.mark.parametrize("retry", [False, True])
+def test_the_kept_starts_clipped_retries_reach_the_result(retry):
+    """`PlanResult.sco.retries` holds the kept start's clipped retries (`SCOSettings.retry_clipped`),
+    one per problem; none without retry_clipped."""
+    robot = make_robot("panda", torch.float64)
+    start, goal, world = sphere_obstacle_problem(robot)
+    start, goal = start.double().expand(2, -1), goal.double().expand(2, -1)
+    planner = _planner(robot, d_safe=0.02, n_steps=12, settings=SCOSettings(retry_clipped=retry))
+    res = planner(start, goal, world.to(torch.float64))
+    retries = res.sco.retries
+    assert retries is not None and retries.shape == (2,) and retries.dtype == torch.long
+    assert (retries >= 0).all()
+    if not retry:
+        assert (retries == 0).all()

@@ -886,7 +886,8 @@ class Planner(nn.Module):
             history=[res.history[i] for i in pick], steps=[res.steps[i] for i in pick],
             init=take("init"), rows=rows, multipliers=multipliers,
             timings={k: timings[k] for k in ("terms", "qp_build", "qp", "check")},
-            work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()})
+            work={k: v.reshape(B, R).sum(1) for k, v in res.work.items()},
+            retries=None if res.retries is None else take("retries"))
         start_index = torch.tensor([layout.seed_of[i] for i in pick], device=problem.start.device)
         return sco, verdicts, start_index, t_sco
 
