@@ -19,6 +19,17 @@ def _robot(name):
         return getattr(torchtraj.robots, name)().to(torch.float64)
 
 
+def _mbm_problem(robot, family, keep):
+    """A float64 MBM problem batch of ``robot`` (a bundled name's Robot) for the family's problems
+    ``keep`` picks (a predicate of the problem list), as the roadmap gets it: (problem, model)."""
+    from torchtraj.data.mbm import load_mbm_problems, stack_problems
+
+    probs = keep(load_mbm_problems(family, joint_names=robot.joint_names, robot=robot.name,
+                                   dtype=torch.float64))
+    world, s, g = stack_problems(probs)
+    return Problem(robot, s, g, None, world, 12), make_collision_model(robot, "spheres")
+
+
 @pytest.mark.parametrize("name, link, between", [
     ("panda", "panda_grasptarget", None),
     ("ur5", "wrist_3_link", ("robotiq_85_left_finger_tip_link", "robotiq_85_right_finger_tip_link")),
@@ -95,18 +106,11 @@ def test_approach_chains_find_a_path_into_a_narrow_shelf():
     """MBM Fetch bookshelf_small/0001: the goal grasps an object inside a shelf. The roadmap with
     its defaults finds a path on the sphere model only with the approach chains (without them:
     none, the pocket of the goal is not reached)."""
-    from torchtraj.data.mbm import load_mbm_problems, stack_problems
-
-    robot = _robot("fetch")
-    probs = [p for p in load_mbm_problems("bookshelf_small", joint_names=robot.joint_names, robot="fetch",
-                                          dtype=torch.float64) if p.index == 1]
-    world, s, g = stack_problems(probs)
-    model = make_collision_model(robot, "spheres")
-    problem = Problem(robot, s, g, None, world, 12)
+    problem, model = _mbm_problem(_robot("fetch"), "bookshelf_small", lambda ps: [p for p in ps if p.index == 1])
     with_chains = rm.roadmap_paths(problem, model, seed=0, salt=2)
     without = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=rm.RoadmapSettings(approach_steps=0))
     assert bool(with_chains.found[0]) and not bool(without.found[0])
-    free = rm.free_states(model, world, with_chains.traj, -0.01, -0.02)
+    free = rm.free_states(model, problem.world, with_chains.traj, -0.01, -0.02)
     assert free.all()  # the waypoints of the path are free on the model
 
 
@@ -125,14 +129,7 @@ def test_approach_chains_only_for_the_problems_the_trees_miss():
     """The chains are the roadmap's last pass: a path the trees without them find (MBM Panda cage
     1..49, the first three; the trees find paths for two of them) is the very same with them
     (with the chains in the trees' pass, the Panda lost a valid problem and paid 1.8x the time)."""
-    from torchtraj.data.mbm import load_mbm_problems, stack_problems
-
-    robot = _robot("panda")
-    probs = [p for p in load_mbm_problems("cage", joint_names=robot.joint_names, robot="panda",
-                                          dtype=torch.float64) if p.index < 50][1:3]
-    world, s, g = stack_problems(probs)
-    model = make_collision_model(robot, "spheres")
-    problem = Problem(robot, s, g, None, world, 12)
+    problem, model = _mbm_problem(_robot("panda"), "cage", lambda ps: [p for p in ps if p.index < 50][1:3])
     plain = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=rm.RoadmapSettings(approach_steps=0))
     chains = rm.roadmap_paths(problem, model, seed=0, salt=2)
     assert plain.found.all()
@@ -143,14 +140,7 @@ def test_approach_gate_skips_the_chains_where_the_hand_cannot_back_out(monkeypat
     """MBM Panda cage/0001: the trees miss it and its goal chain collides for its first 7 steps
     (the chains found no path there): with the gate (`approach_gate`, default 3) the chains' pass
     does not run; without it (0) it runs, and finds the same nothing."""
-    from torchtraj.data.mbm import load_mbm_problems, stack_problems
-
-    robot = _robot("panda")
-    probs = [p for p in load_mbm_problems("cage", joint_names=robot.joint_names, robot="panda",
-                                          dtype=torch.float64) if p.index == 1]
-    world, s, g = stack_problems(probs)
-    model = make_collision_model(robot, "spheres")
-    problem = Problem(robot, s, g, None, world, 12)
+    problem, model = _mbm_problem(_robot("panda"), "cage", lambda ps: [p for p in ps if p.index == 1])
     passes, inner = [], rm._roadmap
 
     def spy(problem, model, seed, salt, cfg, chains=None):

@@ -80,19 +80,26 @@ def test_polish_budget_and_revert_to_kept_point():
     assert res.status[0] == Status.CONVERGED and res.valid[0]
 
 
-def test_only_model_feasible_candidates_are_checked():
-    robot = make_robot("panda")
+def _obstacle_problem(robot):
+    """The shared sphere-obstacle problem (10 waypoints) and its terms: joint velocity and sphere
+    collision rows at d_safe 0.02."""
     start, goal, world = sphere_obstacle_problem(robot)
     problem = Problem(robot, start, goal, None, world, 10)
     coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
-    terms = [JointVelocity(1.0, n=robot.n), coll]
+    return problem, [JointVelocity(1.0, n=robot.n), coll]
+
+
+def test_only_model_feasible_candidates_are_checked():
+    robot = make_robot("panda")
+    problem, terms = _obstacle_problem(robot)
     rec = _Recorder(lambda call, i: True)
     res = SCOSolver().solve(problem, terms, problem.straight_line(), check=rec)
     assert res.valid[0] and res.status[0] in (Status.FEASIBLE, Status.CONVERGED)
     # the straight line collides: the first check comes after some QPs, at a model-feasible point
     assert len(rec.calls) >= 1 and res.qp_solves[0] > 0
     first = rec.calls[0][1]
-    rows = coll.model.rows(first, world, 0.0, continuous=True, self_collision=False)
+    coll = terms[1]
+    rows = coll.model.rows(first, problem.world, 0.0, continuous=True, self_collision=False)
     assert len(rows) == 0 or rows.sd.min() >= -1e-3
 
 
@@ -464,10 +471,7 @@ def test_polish_rejects_on_an_obstacle_problem():
     QPs, each start keeps a valid point (the stopped polish is checked) and takes at most one
     rejected step after it passed."""
     robot = make_robot("panda")
-    start, goal, world = sphere_obstacle_problem(robot)
-    problem = Problem(robot, start, goal, None, world, 10)
-    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
-    terms = [JointVelocity(1.0, n=robot.n), coll]
+    problem, terms = _obstacle_problem(robot)
     init = problem.straight_line()
     full = SCOSolver(SCOSettings(polish_iters=30)).solve(problem, terms, init, check=_Recorder(lambda c, i: True))
     assert full.valid.all()
@@ -537,10 +541,7 @@ def test_retried_clipped_steps_save_qps_and_replay_in_unroll(retry):
     from torchtraj._backward.unroll import unrolled_traj
 
     robot = make_robot("panda")
-    start, goal, world = sphere_obstacle_problem(robot)
-    problem = Problem(robot, start, goal, None, world, 10)
-    coll = Collision(__import__("torchtraj").make_collision_model(robot, "spheres"), d_safe=0.02)
-    terms = [JointVelocity(1.0, n=robot.n), coll]
+    problem, terms = _obstacle_problem(robot)
     init = problem.straight_line()
     res = {r: SCOSolver(SCOSettings(retry_clipped=r, abandon_after=0)).solve(problem, terms, init) for r in (False, True)}
     clipped = [s for s in res[True].steps[0] if len(s) == 3]
