@@ -870,8 +870,7 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         chains = None
         if len(miss) and step_cfg.approach_steps and step_cfg.approach_gate:
             sub = problem.select(miss)
-            world = sub.world if sub.world is not None else World.empty(len(miss), dtype=sub.start.dtype, device=sub.start.device)
-            check = _StateChecker(model, world, step_cfg.d_obs, step_cfg.d_self)
+            check = _state_checker(sub, model, step_cfg)
             with torch.no_grad():
                 chains, gate = _backs_out(sub.robot, sub.start.detach(), sub.goal.detach(), step_cfg, check)
             r.checks[miss] += min(step_cfg.approach_gate, step_cfg.approach_steps)
@@ -884,6 +883,18 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
     return r
 
 
+def _state_checker(problem: Problem, model: CollisionModel, cfg: RoadmapSettings) -> _StateChecker:
+    """The yes/no state checks of ``cfg`` on the problems' own scenes (free space where the problem
+    has no world; a batch-1 world serves every problem)."""
+    B = problem.batch_size
+    world = problem.world
+    if world is None:
+        world = World.empty(B, dtype=problem.start.dtype, device=problem.start.device)
+    elif world.batch_size == 1 and B > 1:
+        world = world.expand(B)
+    return _StateChecker(model, world, cfg.d_obs, cfg.d_self)
+
+
 def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings,
              chains: Tensor | None = None) -> RoadmapResult:
     """`roadmap_paths` with the settings `cfg` in one pass (``chains``: the approach chains when
@@ -891,9 +902,6 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     B, n, T = problem.batch_size, problem.robot.n, problem.n_steps
     dev, dt = problem.start.device, problem.start.dtype
     start, goal = problem.start.detach(), problem.goal.detach()
-    world = problem.world if problem.world is not None else World.empty(B, dtype=dt, device=dev)
-    if world.batch_size == 1 and B > 1:
-        world = world.expand(B)
     robot = problem.robot
     lo, hi = robot.lower.detach().double().cpu().numpy(), robot.upper.detach().double().cpu().numpy()
     span = np.where(np.isfinite(hi - lo), hi - lo, _UNBOUNDED_RANGE)
@@ -911,7 +919,7 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         end = np.where(side, g0[b], s0[b]) + cfg.end_std * span * g.standard_normal((n_end, n))
         draws.append(np.clip(np.concatenate([uni, loc, end]), lo_b, lo_b + span))
     samples = torch.as_tensor(np.stack(draws)).to(start)  # (B, N, n)
-    check = _StateChecker(model, world, cfg.d_obs, cfg.d_self)
+    check = _state_checker(problem, model, cfg)
     with torch.no_grad():
         tree, tree_ok, parent, join, tree_checks = _grow_trees(check, robot, start, goal, cfg, problem_generators(problem, seed, salt + 2),
                                                          torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start), chains)
