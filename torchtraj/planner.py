@@ -762,12 +762,12 @@ class Planner(nn.Module):
         joint_goal = goal if isinstance(goal, Tensor) else None
         pose = goal if isinstance(goal, PoseTarget) else None
         problem = Problem(robot, start.detach(), None if joint_goal is None else joint_goal.detach(), pose, world, self.n_steps)
-        if world is not None and coll is not None and hasattr(coll.model, "_table"):
-            # the sphere model's obstacle table, built once on the call's world: every sub-batch
-            # (the start rows, the roadmap's, the SCO's running problems) selects its rows from it
-            # (`World.derived`; used where grad is off, each sub-batch built its own before)
+        if world is not None and coll is not None:
+            # what the backend shares across a world's sub-batches, built once on the call's world
+            # (`CollisionModel.prepare`; the sphere model's obstacle table): the start rows, the
+            # roadmap's and the SCO's running problems select from it (`World.derived`)
             with torch.no_grad():
-                coll.model._table(world)
+                coll.model.prepare(world)
         return robot, coll, world, problem, joint_goal, pose
 
     @staticmethod

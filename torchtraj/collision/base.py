@@ -164,6 +164,10 @@ class CollisionModel(nn.Module):
         """
         raise NotImplementedError
 
+    def prepare(self, world: World) -> None:
+        """Build once what every query on ``world`` and its sub-batches shares (called by the
+        planner on a call's world, under no_grad); nothing by default."""
+
     def check_inputs(self, traj: Tensor, world: World, d_max: float | None = None) -> World:
         """Check ``traj`` and ``world``; return the world expanded to the batch if it had B = 1."""
         if not isinstance(traj, Tensor):

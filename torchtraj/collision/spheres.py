@@ -535,6 +535,10 @@ class SphereCollisionModel(CollisionModel):
         out.batch, out.time = bt[0], bt[1]
         return out
 
+    def prepare(self, world: World) -> None:
+        """The world's obstacle table (`_table`), built once: its sub-batches select from it."""
+        self._table(world)
+
     def _table(self, world: World) -> ObstacleTable:
         """`ObstacleTable.from_world`, built once per world and handed on to its sub-batches
         (`World.derived`): the SCO linearizes sub-batches of one world again and again."""
