@@ -570,3 +570,24 @@ def test_retried_clipped_steps_save_qps_and_replay_in_unroll(retry):
         U.torch.index_put = orig
     torch.testing.assert_close(seen["x"][0], problem.free_part(out.traj)[0], atol=1e-5, rtol=0)
     assert replay.shape == out.traj.shape and x.shape[0] == 1
+
+
+def test_mu0_sets_each_problems_initial_penalty():
+    robot = make_robot("panda")
+    problem, terms = _obstacle_problem(robot)
+    init = problem.straight_line()
+    B = init.shape[0]
+    st = SCOSettings(abandon_after=0, max_iter=3)
+    plain = SCOSolver(st).solve(problem, terms, init)
+    same = SCOSolver(st).solve(problem, terms, init, mu0=torch.full((B,), st.initial_merit_coeff))
+    assert plain.status.equal(same.status) and plain.qp_solves.equal(same.qp_solves)
+    torch.testing.assert_close(plain.traj, same.traj, atol=0, rtol=0)
+    # problem 0 resumes at a 100x penalty, problem 1 at the default: only problem 0 changes
+    mu0 = torch.tensor([100.0 * st.initial_merit_coeff] + [st.initial_merit_coeff] * (B - 1))
+    high = SCOSolver(st).solve(problem, terms, init, mu0=mu0)
+    assert float(high.mu[0]) >= 100.0 * st.initial_merit_coeff
+    assert float(plain.mu[0]) < 100.0 * st.initial_merit_coeff
+    torch.testing.assert_close(high.traj[1:], plain.traj[1:], atol=0, rtol=0)
+    for bad in (torch.zeros(B), torch.full((B,), float("nan")), torch.ones(B + 1)):
+        with pytest.raises(ValueError, match="mu0"):
+            SCOSolver(st).solve(problem, terms, init, mu0=bad)

@@ -67,6 +67,7 @@ check that statuses, steps, QP counts and chosen seeds are identical and traject
 from __future__ import annotations
 
 import enum
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -629,7 +630,7 @@ class SCOSolver:
     def solve(self, problem: Problem, terms: list[Term], init: Tensor, status: Tensor | None = None,
               group: Tensor | None = None, check: Callable[[Tensor, Tensor], Tensor] | None = None,
               final: bool = True, refill: Callable[[list], dict] | None = None,
-              check_stopped: bool = False) -> SCOResult:
+              check_stopped: bool = False, mu0: Tensor | None = None) -> SCOResult:
         """Optimize every problem of the batch from `init (B, T, n)`.
 
         Args:
@@ -657,6 +658,9 @@ class SCOSolver:
                 model-feasible point (abandoned, limits), once, while its group is unsolved
                 (before a refill replaces it). For a check that is the whole acceptance test (the
                 planner's exact validator): the model's constraints are then only a means to it.
+            mu0: optional (B,) initial penalty coefficient of each problem (a continuation that
+                resumes at a known penalty); default `SCOSettings.initial_merit_coeff` for all.
+                Refilled starts begin at the same per-problem value.
         """
         st = self.settings
         t_all = time.perf_counter()
@@ -670,7 +674,13 @@ class SCOSolver:
         hi = np.tile(robot.upper.detach().double().cpu().numpy(), F)
         stat0 = [Status.RUNNING] * B if status is None else [Status(int(v)) for v in status.cpu().tolist()]
         grp = list(range(B)) if group is None else [int(v) for v in group.cpu().tolist()]
-        P = [_Start(status=stat0[b], s=st.trust_box_size, mu=st.initial_merit_coeff) for b in range(B)]
+        if mu0 is None:
+            mus0 = [st.initial_merit_coeff] * B
+        else:
+            mus0 = torch.as_tensor(mu0).detach().double().cpu().reshape(-1).tolist()
+            if len(mus0) != B or not all(math.isfinite(m) and m > 0 for m in mus0):
+                raise ValueError(f"mu0 must hold {B} finite positive penalty coefficients, got {mus0}")
+        P = [_Start(status=stat0[b], s=st.trust_box_size, mu=mus0[b]) for b in range(B)]
         inits = init.detach().clone()
         qp_all = [0] * B  # QPs of all initial trajectories of a problem (refills included)
         attempts = [0 if s0 == Status.WAITING else 1 for s0 in stat0]
@@ -834,7 +844,7 @@ class SCOSolver:
                         _tally(work, b, P[b])
                         qp_all[b] += P[b].qp_solves
                         attempts[b] += 1
-                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=st.initial_merit_coeff, cap=P[b].cap,
+                        P[b] = _Start(status=Status.RUNNING, s=st.trust_box_size, mu=mus0[b], cap=P[b].cap,
                                       refilled=stall[b], patient=not stall[b])
                     idx = torch.tensor(rows_new, device=X.device)
                     X[idx] = problem.free_part(inits[idx]).to(X)
