@@ -357,6 +357,71 @@ def test_start_and_goal_are_checked_by_one_state_validator(monkeypatch):
     assert res.valid_goal.equal(validate_mod.validate_states(robot, world, goal))
 
 
+def test_validate_in_worlds_by_index_with_a_prepared_checker_gives_the_sub_batch_verdicts():
+    """`validate(world, traj, world_index=, checker=)` checks trajectory b in world[world_index[b]]
+    with the fcl objects of a `StateValidator` of ``world``: the verdicts, first hits and pairs of
+    ``validate(world[world_index], traj)``; a checker of another world is refused."""
+    from torchtraj.collision.validate import StateValidator, validate
+
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    _, _, other = sphere_obstacle_problem(robot, offset=(0.0, 0.0, 0.5))
+    worlds = World.stack([world, other])  # (2,): the sphere on the path, then above it
+    line = start + torch.linspace(0, 1, 10, dtype=start.dtype)[:, None] * (goal - start)  # (10, n)
+    traj = torch.stack([line, line, line])  # (3, 10, n)
+    index = torch.tensor([1, 0, 1])
+    checker = StateValidator(robot, worlds)
+    got = validate(robot, worlds, traj, world_index=index, checker=checker)
+    want = validate(robot, worlds[index], traj)
+    assert got.valid.tolist() == want.valid.tolist() == [True, False, True]
+    assert got.first_time.equal(want.first_time) and got.first_s.equal(want.first_s)
+    assert got.first_pair == want.first_pair and got.reason == want.reason and got.checks.equal(want.checks)
+    with pytest.raises(ValueError, match="checker"):
+        validate(robot, worlds, traj, world_index=index, checker=StateValidator(robot, world))
+    with pytest.raises(ValueError, match="world_index"):
+        validate(robot, worlds, traj, world_index=torch.tensor([0, 2, 1]))
+
+
+def test_the_calls_exact_checks_reuse_one_state_validator(monkeypatch):
+    """A call prepares one `StateValidator` (its fcl objects): the start and goal check's, which
+    every exact check of the search reuses (building one took 13-22 ms at any batch size); the
+    plan is that of a validator prepared for each check."""
+    import importlib
+
+    import torchtraj.planner as plan_mod
+
+    validate_mod = importlib.import_module("torchtraj.collision.validate")
+    robot = make_robot("panda")
+    start, goal, world = sphere_obstacle_problem(robot)
+    _, _, other = sphere_obstacle_problem(robot, offset=(0.0, 0.05, 0.0))
+    start, goal, worlds = start.expand(2, -1), goal.expand(2, -1), World.stack([world, other])
+    planner = _planner(robot, d_safe=0.02, n_steps=12)
+    built, checks = [], []
+    orig_init, orig_validate = validate_mod.StateValidator.__init__, plan_mod.validate
+
+    def counted_init(self, *args, **kwargs):
+        built.append(1)
+        orig_init(self, *args, **kwargs)
+
+    def counted_validate(*args, **kwargs):
+        checks.append(1)
+        return orig_validate(*args, **kwargs)
+
+    monkeypatch.setattr(validate_mod.StateValidator, "__init__", counted_init)
+    monkeypatch.setattr(plan_mod, "validate", counted_validate)
+    res = planner(start, goal, worlds)
+    assert len(checks) >= 2 and len(built) == 1
+
+    def fresh_validate(robot, world, traj, world_index=None, checker=None, **kwargs):  # the sub-batch, prepared anew
+        return orig_validate(robot, world if world_index is None else world[world_index], traj, **kwargs)
+
+    monkeypatch.setattr(plan_mod, "validate", fresh_validate)
+    again = planner(start, goal, worlds)
+    assert len(built) > 2
+    assert again.traj.equal(res.traj) and again.success.equal(res.success) and bool(res.success.all())
+    assert again.validation.first_s.equal(res.validation.first_s)
+
+
 def test_the_first_seeds_select_no_identity_sub_batch(monkeypatch):
     """With two starts per problem, seed 1 of problems 0..B-1 is wanted for all of them in order:
     `Planner._seeds` hands the problem itself to the seeds (no `Problem.select`, no sub-batch

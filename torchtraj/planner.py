@@ -673,12 +673,12 @@ class Planner(nn.Module):
 
         return paths
 
-    def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list):
+    def _check_fn(self, robot: Robot, problem: Problem, cache: dict, attempt: list, checker: StateValidator, R: int):
         """The SCO's acceptance test: the exact validator (and the pose tolerance for pose goals).
         Verdicts are cached per (row, attempt) for `PlanResult.validation` (the last one of a row
-        is that of its final trajectory: `SCOSolver` checks a kept start's final point last)."""
-        world = problem.world if problem.world is not None else World.empty(problem.batch_size, dtype=problem.start.dtype,
-                                                                                device=problem.start.device)
+        is that of its final trajectory: `SCOSolver` checks a kept start's final point last).
+        `problem` holds the rows (R per problem of the call); `checker` is the call's validator
+        (`_endpoints`), whose fcl objects every check reuses: row i is checked in world i // R."""
 
         # the user's constraint terms are not the validator's to judge: a candidate must also
         # hold them within the SCO's constraint tolerance (a stopped start checked before a
@@ -687,7 +687,8 @@ class Planner(nn.Module):
         tol = self.settings.cnt_tolerance
 
         def check(idx: Tensor, traj: Tensor) -> Tensor:
-            v = validate(robot, world[idx], traj, resolution=self.validate_resolution)
+            v = validate(robot, checker.world, traj, resolution=self.validate_resolution,
+                         world_index=torch.div(idx, R, rounding_mode="floor"), checker=checker)
             ok = v.valid.to(traj.device)
             if problem.pose_goal is not None:
                 ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
@@ -773,8 +774,10 @@ class Planner(nn.Module):
     @staticmethod
     def _endpoints(robot: Robot, free_world: World, start: Tensor, joint_goal: Tensor | None, bad_goal) -> tuple:
         """Validity of start and goal (exact), before any optimization: ``(valid_start (B,),
-        valid_goal (B,), status0 (B,))``, status0 RUNNING or the INVALID_GOAL / INVALID_START verdict."""
-        check = StateValidator(robot, free_world)  # one validator (its fcl objects) for both
+        valid_goal (B,), status0 (B,), check)``, status0 RUNNING or the INVALID_GOAL / INVALID_START
+        verdict, `check` the call's `StateValidator` of ``free_world`` (the search's exact checks reuse
+        its fcl objects: building one took 13-22 ms, at any batch size)."""
+        check = StateValidator(robot, free_world)  # one validator (its fcl objects) for the whole call
         valid_start = check(start.detach())
         valid_goal = check(joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
         if bad_goal is not None:
@@ -782,7 +785,7 @@ class Planner(nn.Module):
         status0 = torch.full((start.shape[0],), int(Status.RUNNING))
         status0[~valid_goal.cpu()] = int(Status.INVALID_GOAL)
         status0[~valid_start.cpu()] = int(Status.INVALID_START)
-        return valid_start, valid_goal, status0
+        return valid_start, valid_goal, status0, check
 
     def _search_settings(self, racing: bool, coll) -> SCOSettings:
         """The SCO settings of a racing or a converging call (the planner's own, with the racing
@@ -898,7 +901,7 @@ class Planner(nn.Module):
         B, dev = start.shape[0], start.device
         t0 = time.perf_counter()
         free_world = world if world is not None else World.empty(B, dtype=start.dtype, device=start.device)
-        valid_start, valid_goal, status0 = self._endpoints(robot, free_world, start, joint_goal, bad_goal)
+        valid_start, valid_goal, status0, checker = self._endpoints(robot, free_world, start, joint_goal, bad_goal)
         t_val = time.perf_counter() - t0
         terms = list(self.smoothness) + ([coll] if coll is not None and world is not None else []) + list(self.terms)
         if pose is not None:
@@ -914,7 +917,7 @@ class Planner(nn.Module):
         # the search: rows of starts per problem, raced (or converged) with refills (`torchtraj.optim.search`)
         layout, big, inits, seed_paths = self._start_rows(robot, coll, problem, init, pose, racing, timings)
         cache = {}  # (row, attempt) -> (ValidationResult, index in it, verdict)
-        check_rows = self._check_fn(robot, big, cache, layout.attempt)
+        check_rows = self._check_fn(robot, big, cache, layout.attempt, checker, layout.R)
         found = run_search(solver, big, terms, inits, layout.statuses(status0), layout, check_rows, cache, racing,
                            seed_paths, timings, plannable=(valid_start & valid_goal).tolist())
         t_sco, t_val = found.t_sco, t_val + found.t_late
@@ -931,7 +934,7 @@ class Planner(nn.Module):
         if missing:  # starts never checked (invalid start or goal): validated here for the report
             t0 = time.perf_counter()
             m = torch.tensor(missing, device=dev)
-            v = validate(robot, free_world[m], traj[m], resolution=self.validate_resolution)
+            v = validate(robot, free_world, traj[m], resolution=self.validate_resolution, world_index=m, checker=checker)
             for j, b in enumerate(missing):
                 verdicts[b] = (v, j, False)
             t_val += time.perf_counter() - t0

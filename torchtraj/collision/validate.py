@@ -268,7 +268,8 @@ def validate_states(robot, world: World, q: Tensor, allowed=None, self_collision
 
 def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allowed=None,
              self_collision: bool = True, limit_tol: float = LIMIT_TOL,
-             max_checks_per_piece: int = 20000) -> ValidationResult:
+             max_checks_per_piece: int = 20000, world_index: Tensor | None = None,
+             checker: StateValidator | None = None) -> ValidationResult:
     """Exact check of trajectories: joint limits, collisions between waypoints too, self-collision.
 
     Args:
@@ -283,6 +284,11 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
             slack of the planner's start/goal checks too).
         max_checks_per_piece: segments are cut into pieces of at most 0.1 rad of total joint
             motion; a piece that needs more checks is capped and its problem reported invalid.
+        world_index: optional ``(B,)`` long: trajectory b is checked in ``world[world_index[b]]``
+            (``world`` then of any batch size; the same verdicts as ``world[world_index]``).
+        checker: optional `StateValidator` of ``world`` built with the same ``allowed`` and
+            ``self_collision`` (its ``check_limits`` is not read here): its fcl objects are reused
+            instead of prepared again (many calls against one world, e.g. a planner's candidates).
 
     Returns:
         `ValidationResult`.
@@ -295,15 +301,25 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
     if not isinstance(world, World):
         raise TypeError(f"world: expected a torchtraj.World, received {type(world).__name__}")
     B, T, n = traj.shape
-    if world.batch_size not in (1, B):
+    if world_index is not None:
+        wi = torch.as_tensor(world_index).detach().to("cpu", torch.long).numpy()
+        if wi.shape != (B,) or (len(wi) and (wi.min() < 0 or wi.max() >= world.batch_size)):
+            raise ValueError(f"world_index: expected shape ({B},) with values in [0, {world.batch_size}), "
+                             f"received {tuple(wi.shape)} {wi.tolist()}")
+    elif world.batch_size not in (1, B):
         raise ValueError(f"world: expected batch_size 1 or {B} (traj's B), received {world.batch_size}")
-    checker = StateValidator(robot, world, allowed, self_collision, check_limits=False)
+    else:
+        wi = np.arange(B) if world.batch_size > 1 else np.zeros(B, dtype=np.int64)
+    if checker is None:
+        checker = StateValidator(robot, world, allowed, self_collision, check_limits=False)
+    elif not isinstance(checker, StateValidator) or checker.world is not world:
+        raise ValueError("checker: expected a StateValidator built on this world")
     q = traj.detach()
     lim = robot.within_limits(q, tol=limit_tol).cpu()  # (B, T)
     in_limits = lim.all(1)
     prob, seg, frac, too_long, piece, box_lo, box_hi, step_shape, step_self = _schedule(
         robot, checker.hulls, q, float(resolution), int(max_checks_per_piece), self_pairs=checker.self_pairs)
-    wprob = prob if world.batch_size > 1 else np.zeros(len(prob), dtype=np.int64)  # (M,) world of each check
+    wprob = wi[prob]  # (M,) world of each check
     pw = np.zeros(len(box_lo), dtype=np.int64)  # (Np,) world of each piece
     pw[piece] = wprob
     pair_mask, self_mask = _piece_candidates(checker, box_lo, box_hi, pw)  # (Np, S, K), (Np, P)
@@ -336,7 +352,7 @@ def validate(robot, world: World, traj: Tensor, resolution: float = 0.005, allow
         free[b] = False
         first_time[b] = int(seg[m])
         first_s[b] = float(seg[m] + frac[m])
-        wb = b if world.batch_size > 1 else 0
+        wb = int(wi[b])
         pairs[b] = (names[li], world.names[wb][other] if other >= 0 else names[-1 - other])
         reasons[b] = f"collision {pairs[b][0]} / {pairs[b][1]} at t = {first_s[b].item():.3f}"
     for b in range(B):
