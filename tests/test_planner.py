@@ -459,3 +459,23 @@ def test_the_kept_starts_clipped_retries_reach_the_result(retry):
     assert (retries >= 0).all()
     if not retry:
         assert (retries == 0).all()
+
+
+@pytest.mark.parametrize("hold", [(), (2,)])
+def test_a_held_seed_waits_until_the_problems_other_rows_stopped(hold):
+    """`StartRows.refill` gives a stopped row its problem's next seed at once, except a held seed
+    (the planner's roadmap seed, `ROADMAP_HOLD`): that one waits while another row of the problem
+    still runs (is not offered), and then goes to the first stopped row, the next seed to the other."""
+    from torchtraj.optim.search import StartRows
+
+    layout = StartRows.layout(2, 2, 8, 2, True, hold=hold)
+    seeds = lambda rows, js: torch.tensor(js, dtype=torch.float64)[:, None, None].expand(len(rows), 3, 2)  # noqa: E731
+    timings = {"seeds": 0.0}
+    first = layout.refill([0, 3], seeds, timings)  # row 0 of problem 0 and row 1 of problem 1 stopped
+    if hold:
+        assert first == {} and layout.used == [2, 2] and layout.seed_of == [0, 1, 0, 1]
+        later = layout.refill([0, 1, 3], seeds, timings)  # problem 0's other row stopped too
+        assert sorted(later) == [0, 1] and layout.seed_of == [2, 3, 0, 1] and layout.used == [4, 2]
+        assert float(later[0][0][0, 0]) == 2 and float(later[1][0][0, 0]) == 3
+    else:
+        assert sorted(first) == [0, 3] and layout.seed_of == [2, 1, 0, 2] and layout.used == [3, 3]

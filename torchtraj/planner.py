@@ -81,6 +81,9 @@ SEARCH_MODES = ("auto", "race", "converge")
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
+# the roadmap's seed is given only once the problem's other starts stopped too (`StartRows.hold`):
+# a stopped start's row waits while its sibling may still pass (a refill is per stopped row)
+ROADMAP_HOLD = True
 # RoadmapSettings fields of the roadmap's first attempt (at ROADMAP_SEED; {}: its defaults).
 # tree_kids=16 (measured, --half first --per-family 10, all 7 families): the same 69/70 valid but
 # 14 paths found in 18 attempts against 16, no cheaper roadmap (670 against 654 ms per problem,
@@ -839,7 +842,8 @@ class Planner(nn.Module):
         # first refill fills all at once (`REFILL_WIDTH`)
         # the roadmap's seeds keep the halving rule only (REFILL_STALL_AFTER)
         patient = {ROADMAP_SEED, ROADMAP_RETRY[0]} if ROADMAP_SEED >= 0 else set()
-        layout = StartRows.layout(B, K, max_starts, REFILL_WIDTH, racing, patient)
+        hold = {ROADMAP_SEED} if ROADMAP_HOLD and ROADMAP_SEED >= 0 else set()
+        layout = StartRows.layout(B, K, max_starts, REFILL_WIDTH, racing, patient, hold)
         R = layout.R
         big = problem.select(layout.problem_of(dev))
         # seeds of a pose goal run to its collision-free IK solutions in turn (seed j of a problem

@@ -43,6 +43,8 @@ class StartRows:
         attempt: (B*R,) how many times each row was refilled (a row's verdicts are cached per attempt).
         used: (B,) seeds used per problem.
         patient: seed indices whose starts keep the halving rule only (no stall stop).
+        hold: seed indices a problem is given only once none of its other rows runs (a costly
+            seed, e.g. the roadmap's path, is not paid for while a start may still pass).
     """
 
     B: int
@@ -53,14 +55,15 @@ class StartRows:
     attempt: list
     used: list
     patient: frozenset = frozenset()
+    hold: frozenset = frozenset()
 
     @classmethod
-    def layout(cls, B: int, K: int, max_starts: int, width: int, racing: bool, patient=()) -> StartRows:
+    def layout(cls, B: int, K: int, max_starts: int, width: int, racing: bool, patient=(), hold=()) -> StartRows:
         """R = min(max(K, width), max_starts) rows per problem for a racing call, else K: a
         problem's width is its own, whatever its batch-mates do."""
         R = min(max(K, width), max_starts) if racing else K
         return cls(B=B, K=K, R=R, max_starts=max_starts, seed_of=[k if k < K else -1 for k in range(R)] * B,
-                   attempt=[0] * (B * R), used=[K] * B, patient=frozenset(patient))
+                   attempt=[0] * (B * R), used=[K] * B, patient=frozenset(patient), hold=frozenset(hold))
 
     def problem_of(self, device=None) -> Tensor:
         """(B*R,) long: the problem of each row."""
@@ -95,8 +98,13 @@ class StartRows:
         """
         R, seed_of, used = self.R, self.seed_of, self.used
         need = {i // R for i in rows if seed_of[i] >= 0}  # problems with a stopped start
+        if self.hold:  # a held seed waits while another row of its problem runs (a row not offered)
+            offered = set(rows)
+            busy = {b for b in need if any(r not in offered and seed_of[r] >= 0 for r in range(b * R, (b + 1) * R))}
         give = []
         for i in rows:  # the j-th seed of a problem is drawn with salt j: independent of the batch
+            if self.hold and used[i // R] in self.hold and i // R in busy:
+                continue
             if (seed_of[i] >= 0 or i // R in need) and used[i // R] < self.max_starts:
                 used[i // R] += 1
                 seed_of[i] = used[i // R] - 1
