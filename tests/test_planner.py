@@ -384,7 +384,7 @@ def test_validate_in_worlds_by_index_with_a_prepared_checker_gives_the_sub_batch
 
 def test_the_calls_exact_checks_reuse_one_state_validator(monkeypatch):
     """A call prepares one `StateValidator` (its fcl objects): the start and goal check's, which
-    every exact check of the search reuses (building one took 13-22 ms at any batch size); the
+    every exact check of the search reuses (each check used to build its own); the
     plan is that of a validator prepared for each check."""
     import importlib
 

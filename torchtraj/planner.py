@@ -76,13 +76,19 @@ SEED_LENGTH_WEIGHT = 0.1
 PLANNING_STARTS = (2, 8)
 SEARCH_MODES = ("auto", "race", "converge")
 # which seed of a problem is the roadmap's path (`torchtraj.optim.roadmap`): with the racing
-# defaults the first refill, i.e. once both first starts (straight line, best via point) stopped
-# without a valid point, so that the problems the SCO solves from its cheap seeds never pay for
+# defaults the first refill once both first starts (straight line, best via point) stopped
+# without a valid point (`ROADMAP_HOLD`), so that the problems the SCO solves from its cheap seeds never pay for
 # the roadmap. Measured on the 350 MBM dev problems (benchmarks/mbm.py --without-roadmap): 112
 # problems reached it, it found a path for 55, and 54 of them became valid from it. -1: never.
 ROADMAP_SEED = 2
-# the roadmap's seed is given only once the problem's other starts stopped too (`StartRows.hold`):
-# a stopped start's row waits while its sibling may still pass (a refill is per stopped row)
+# the roadmap's seed is given only once the problem's other starts stopped too (`StartRows.hold`;
+# False: as soon as its first start stops). A refill is per stopped row, so without it the first of
+# the two first starts to stop without a valid point got the roadmap while its sibling still ran and
+# often passed a few QPs later. Measured (benchmarks.mbm --per-family 10 --solo-per-family 2, all 7
+# families, side by side with False): the same successes (70/70 and 14/14 solo on both halves),
+# start indices and paths (to 4e-6 rad); roadmap attempts 18 -> 15 (numbers 1..49) and 19 -> 18
+# (51..99), QPs per problem 10.99 -> 10.86 and 11.24 -> 11.20; the problems that need the roadmap
+# get it a few SCO steps later: steps per call bookshelf_small 19 -> 22 (1..49), cage 16 -> 17 (51..99)
 ROADMAP_HOLD = True
 # RoadmapSettings fields of the roadmap's first attempt (at ROADMAP_SEED; {}: its defaults).
 # tree_kids=16 (measured, --half first --per-family 10, all 7 families): the same 69/70 valid but
@@ -779,7 +785,7 @@ class Planner(nn.Module):
         """Validity of start and goal (exact), before any optimization: ``(valid_start (B,),
         valid_goal (B,), status0 (B,), check)``, status0 RUNNING or the INVALID_GOAL / INVALID_START
         verdict, `check` the call's `StateValidator` of ``free_world`` (the search's exact checks reuse
-        its fcl objects: building one took 13-22 ms, at any batch size)."""
+        its fcl objects: a build took about 2.3 ms of CPU, and each made its obstacles' fcl objects again)."""
         check = StateValidator(robot, free_world)  # one validator (its fcl objects) for the whole call
         valid_start = check(start.detach())
         valid_goal = check(joint_goal.detach()) if joint_goal is not None else torch.ones_like(valid_start)
