@@ -143,9 +143,9 @@ def test_approach_gate_skips_the_chains_where_the_hand_cannot_back_out(monkeypat
     problem, model = _mbm_problem(_robot("panda"), "cage", lambda ps: [p for p in ps if p.index == 1])
     passes, inner = [], rm._roadmap
 
-    def spy(problem, model, seed, salt, cfg, chains=None):
+    def spy(problem, model, seed, salt, cfg, *rest):
         passes.append(cfg.approach_steps)
-        return inner(problem, model, seed, salt, cfg, chains)
+        return inner(problem, model, seed, salt, cfg, *rest)
 
     monkeypatch.setattr(rm, "_roadmap", spy)
     gated = rm.roadmap_paths(problem, model, seed=0, salt=2)
@@ -156,3 +156,22 @@ def test_approach_gate_skips_the_chains_where_the_hand_cannot_back_out(monkeypat
     assert always.found.equal(gated.found) and always.traj.equal(gated.traj)
     with pytest.raises(ValueError, match="approach_gate"):
         rm.RoadmapSettings(approach_gate=-1)
+
+
+def test_later_passes_reuse_the_verdicts_of_the_samples(monkeypatch):
+    """The trees' pass runs on the problems the plain pass missed (MBM Panda cage 1..49, the second
+    and third) with the same samples: their node and edge verdicts come from the plain pass
+    (`_Known`) instead of new checks. The paths are the very same as with every verdict checked
+    anew, with fewer configurations checked."""
+    problem, model = _mbm_problem(_robot("panda"), "cage", lambda ps: [p for p in ps if p.index < 50][1:3])
+    cfg = rm.RoadmapSettings(approach_steps=0)
+    reused = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=cfg)
+    inner = rm._roadmap
+
+    def anew(problem, model, seed, salt, cfg, chains=None, known=None):  # every pass checks all again
+        return inner(problem, model, seed, salt, cfg, chains)
+
+    monkeypatch.setattr(rm, "_roadmap", anew)
+    checked = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=cfg)
+    assert reused.found.all() and reused.found.equal(checked.found) and reused.traj.equal(checked.traj)
+    assert (reused.checks < checked.checks).all()

@@ -864,7 +864,8 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
         passes.append(dataclasses.replace(cfg, approach_steps=0))
     if cfg.approach_steps:
         passes.append(cfg)
-    r = _roadmap(problem, model, seed, salt, passes[0])
+    known = [_Known() for _ in range(problem.batch_size)]  # each problem's verdicts, shared by its passes
+    r = _roadmap(problem, model, seed, salt, passes[0], None, known)
     for step_cfg in passes[1:]:
         miss = (~r.found).nonzero().flatten()
         chains = None
@@ -877,7 +878,7 @@ def roadmap_paths(problem: Problem, model: CollisionModel, seed: int = 0, salt: 
             miss, chains = miss[gate], chains[gate]
         if not len(miss):
             break
-        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg, chains)
+        r2 = _roadmap(problem.select(miss), model, seed, salt, step_cfg, chains, [known[int(i)] for i in miss])
         r.traj[miss], r.found[miss] = r2.traj, r2.found
         r.checks[miss] += r2.checks
     return r
@@ -896,9 +897,14 @@ def _state_checker(problem: Problem, model: CollisionModel, cfg: RoadmapSettings
 
 
 def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg: RoadmapSettings,
-             chains: Tensor | None = None) -> RoadmapResult:
+             chains: Tensor | None = None, known: list | None = None) -> RoadmapResult:
     """`roadmap_paths` with the settings `cfg` in one pass (``chains``: the approach chains when
-    computed before, `_grow_trees`)."""
+    computed before, `_grow_trees`).
+
+    ``known``: one `_Known` per problem, the verdicts of its earlier passes, read and filled in
+    here (None: none kept). A pass of the same ``seed``, ``salt`` and `samples` draws the same
+    samples: their node verdicts and those of the edges among them and the two ends are reused
+    instead of checked again, so every path is the one of checking them anew."""
     B, n, T = problem.batch_size, problem.robot.n, problem.n_steps
     dev, dt = problem.start.device, problem.start.dtype
     start, goal = problem.start.detach(), problem.goal.detach()
@@ -924,9 +930,17 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         tree, tree_ok, parent, join, tree_checks = _grow_trees(check, robot, start, goal, cfg, problem_generators(problem, seed, salt + 2),
                                                          torch.as_tensor(lo_b).to(start), torch.as_tensor(span).to(start), chains)
         nodes = torch.cat([start[:, None], goal[:, None], tree, samples], 1)  # (B, 2 + C + N, n)
-        checks = torch.full((B,), N, dtype=torch.long) + tree_checks
-        own = torch.arange(B, device=dev).repeat_interleave(N)
-        node_ok = check(samples.reshape(B * N, n), own).reshape(B, N)  # (B, N)
+        known = known if known is not None else [_Known() for _ in range(B)]
+        if all(k.samples is not None and k.samples.shape[0] == N for k in known):
+            node_ok = torch.as_tensor(np.stack([k.samples for k in known]), device=dev)  # (B, N) an earlier pass's
+            checks = tree_checks.clone()
+        else:
+            own = torch.arange(B, device=dev).repeat_interleave(N)
+            node_ok = check(samples.reshape(B * N, n), own).reshape(B, N)  # (B, N)
+            checks = torch.full((B,), N, dtype=torch.long) + tree_checks
+            for k, row in zip(known, node_ok.cpu().numpy()):
+                k.samples, k.edges = row, {}
+        C = tree.shape[1]
         node_ok = torch.cat([torch.ones(B, 2, dtype=torch.bool, device=dev), tree_ok, node_ok], 1)  # (B, V)
         V = nodes.shape[1]
         # the distances among each problem's free nodes only (every edge joins two of them; the
@@ -1022,13 +1036,8 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
             todo += [(b, e) for e in sorted(unchecked)]
             still.append(b)
         if todo and rnd < cfg.rounds:
-            owner = torch.tensor([b for b, _ in todo], device=dev)
-            ia = torch.tensor([e[0] for _, e in todo], device=dev)
-            ib = torch.tensor([e[1] for _, e in todo], device=dev)
-            with torch.no_grad():
-                ok, cnt = _edges_free(check, nodes[owner, ia], nodes[owner, ib], owner, cfg)
-            checks.index_add_(0, owner.cpu(), cnt.cpu())
-            for (b, e), f in zip(todo, ok.tolist()):
+            verdicts = _check_edges(check, nodes, todo, known, C, cfg, checks)
+            for (b, e), f in zip(todo, verdicts):
                 if f:
                     state_e[b][eid[b][e]] = 1
                 else:
@@ -1044,6 +1053,52 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     traj = torch.as_tensor(np.stack(out)).to(start)
     traj[:, 0], traj[:, -1] = start, goal  # exactly the problem's ends
     return RoadmapResult(traj=traj, found=torch.as_tensor(found, device=dev), checks=checks.to(dev))
+
+
+@dataclass
+class _Known:
+    """A problem's verdicts from its earlier roadmap passes (`_roadmap`): ``samples`` ``(N,)`` bool
+    (its samples free; None: no pass yet), ``edges`` {(i, j): bool} the edges checked among the
+    ends (0, 1) and the samples (sample s as 2 + s), i < j.
+
+    Why: the trees' pass and the chains' pass run on the problems the passes before them missed,
+    with the same samples, and checked the samples again. On the planner's roadmap calls of MBM
+    Panda box, cage, table_under_pick, bookshelf_small (1..49, 10 each) the same paths (bitwise)
+    with 128,789 configurations checked instead of 133,358: the samples' node checks 10,496 ->
+    6,144, the lazy searches' edges 35,479 -> 35,262 (the trees' nodes change the graph, so few of
+    the plain pass's sample edges are asked again)."""
+
+    samples: np.ndarray | None = None
+    edges: dict = dataclasses.field(default_factory=dict)
+
+
+def _check_edges(check: _StateChecker, nodes: Tensor, todo: list, known: list, C: int, cfg: RoadmapSettings,
+                 checks: Tensor) -> list:
+    """The verdicts (bools) of the edges ``todo`` [(problem b, (i, j))] between ``nodes (B, V, n)``:
+    those among the ends and samples (node 2 + C + s is sample s, C tree slots) from ``known`` where
+    an earlier pass checked them, the others in one batched check (counted into ``checks (B,)``
+    and kept in ``known``)."""
+    def key(i: int, j: int):  # the edge's key among the ends and samples, or None (a tree node)
+        if (1 < i < 2 + C) or (1 < j < 2 + C):
+            return None
+        return (i if i < 2 else i - C, j if j < 2 else j - C)
+
+    keys = [key(*e) for _, e in todo]
+    out = [None if k is None else known[b].edges.get(k) for (b, _), k in zip(todo, keys)]
+    new = [x for x, v in enumerate(out) if v is None]
+    if new:
+        dev = nodes.device
+        owner = torch.tensor([todo[x][0] for x in new], device=dev)
+        ia = torch.tensor([todo[x][1][0] for x in new], device=dev)
+        ib = torch.tensor([todo[x][1][1] for x in new], device=dev)
+        with torch.no_grad():
+            ok, cnt = _edges_free(check, nodes[owner, ia], nodes[owner, ib], owner, cfg)
+        checks.index_add_(0, owner.cpu(), cnt.cpu())
+        for x, f in zip(new, ok.tolist()):
+            out[x] = f
+            if keys[x] is not None:
+                known[todo[x][0]].edges[keys[x]] = f
+    return out
 
 
 def _walk(pred: np.ndarray, source: int, target: int, off: int) -> list:
