@@ -175,3 +175,34 @@ def test_later_passes_reuse_the_verdicts_of_the_samples(monkeypatch):
     checked = rm.roadmap_paths(problem, model, seed=0, salt=2, settings=cfg)
     assert reused.found.all() and reused.found.equal(checked.found) and reused.traj.equal(checked.traj)
     assert (reused.checks < checked.checks).all()
+
+
+def test_candidate_edges_are_the_k_nn_graph_and_the_trees_edges_in_first_appearance_order():
+    """`_candidate_edges` (numpy) gives the edges, states and order of the per-edge dict it replaced:
+    k-NN pairs (i < j) as they come, start -> goal, then each kept tree slot's edge to its parent
+    (none where it is its own parent) and to its join node (a root, or a kept slot), marked free."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    C, N = 40, 60
+    V = 2 + C + N
+    tree_ok = rng.random(C) < 0.5
+    parent = rng.integers(0, 2 + C, C)
+    parent[:5] = np.arange(2, 7)  # slots 0..4 are their own parents (a chain's node past a collision)
+    join = np.where(rng.random(C) < 0.3, rng.integers(0, 2 + C, C), -1)
+    free = np.concatenate([[0, 1], 2 + np.flatnonzero(tree_ok), 2 + C + np.flatnonzero(rng.random(N) < 0.6)])
+    nn = np.stack([rng.choice(np.delete(np.arange(len(free)), i), 5, replace=False) for i in range(len(free))])
+    ref = {}
+    for i, c in zip(np.repeat(free, 5).tolist(), free[nn].reshape(-1).tolist()):
+        ref[(min(i, c), max(i, c))] = 0
+    ref[(0, 1)] = 0
+    for c in np.nonzero(tree_ok)[0]:
+        a, p = int(c) + 2, int(parent[c])
+        if p != a:
+            ref[(min(a, p), max(a, p))] = 1
+        j = int(join[c])
+        if j >= 0 and (j < 2 or tree_ok[j - 2]):
+            ref[(min(a, j), max(a, j))] = 1
+    ij, state = rm._candidate_edges(free, nn, tree_ok, parent, join, V)
+    assert [tuple(e) for e in ij.tolist()] == list(ref) and state.tolist() == list(ref.values())
+    assert state.sum() > 0 and (state == 0).sum() > 0

@@ -952,10 +952,9 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
         for b in range(B):
             x = nodes[b, torch.as_tensor(free_i[b], device=dev)]  # (F, n)
             d = torch.cdist(x, x)  # (F, F)
-            dist_np.append(d.cpu().numpy())
+            dist_np.append(d.cpu().numpy())  # (on the CPU the same memory: its diagonal, never an edge, is set below)
             kk = min(cfg.k, x.shape[0] - 1)
             if kk > 0:
-                d = d.clone()
                 d.fill_diagonal_(float("inf"))
                 nn_np.append(d.topk(kk, dim=1, largest=False)[1].cpu().numpy())  # (F, kk) local indices
             else:
@@ -965,34 +964,17 @@ def _roadmap(problem: Problem, model: CollisionModel, seed: int, salt: int, cfg:
     local = np.full((B, V), -1, dtype=np.int64)
     for b in range(B):
         local[b, free_i[b]] = np.arange(len(free_i[b]))
-    # candidate edges: symmetric k-NN graph plus start-goal, as per-problem dicts (i < j) -> state
-    # (0 unchecked, 1 free); colliding edges are deleted
-    edges = []
-    for b in range(B):
-        e = {}
-        fi = free_i[b]
-        for i, c in zip(np.repeat(fi, nn_np[b].shape[1]).tolist(), fi[nn_np[b]].reshape(-1).tolist()):
-            e[(min(i, c), max(i, c))] = 0
-        e[(0, 1)] = 0
-        for c in np.nonzero(tree_ok_np[b])[0]:  # the trees' edges were checked while growing them
-            a, p = int(c) + 2, int(par_np[b, c])
-            if p != a:  # an approach chain's free node past its chain's first collision: no tree edge
-                e[(min(a, p), max(a, p))] = 1
-            j = int(join_np[b, c])
-            if j >= 0 and (j < 2 or tree_ok_np[b, j - 2]):
-                e[(min(a, j), max(a, j))] = 1
-        edges.append(e)
-    # the candidate edges of each problem as arrays, in the dicts' order: ends (E, 2), length,
+    # the candidate edges of each problem as arrays (`_candidate_edges`): ends (E, 2), length,
     # state (0 unchecked, 1 free) and alive (False: found colliding, out of the graph), and the
     # index of each edge (i < j) for the lookups along paths
     ends_e, len_e, state_e, alive_e, eid = [], [], [], [], []
-    for b, e in enumerate(edges):
-        ij = np.array(list(e.keys()), dtype=np.int64).reshape(-1, 2)
+    for b in range(B):
+        ij, st = _candidate_edges(free_i[b], nn_np[b], tree_ok_np[b], par_np[b], join_np[b], V)
         ends_e.append(ij)
         len_e.append(np.maximum(dist_np[b][local[b, ij[:, 0]], local[b, ij[:, 1]]], 1e-12))
-        state_e.append(np.array(list(e.values()), dtype=np.int8))
+        state_e.append(st)
         alive_e.append(np.ones(len(ij), dtype=bool))
-        eid.append({k: i for i, k in enumerate(e)})
+        eid.append(dict(zip(zip(ij[:, 0].tolist(), ij[:, 1].tolist()), range(len(ij)))))
     found = np.zeros(B, dtype=bool)
     paths: list = [None] * B
     active = list(range(B))
@@ -1099,6 +1081,28 @@ def _check_edges(check: _StateChecker, nodes: Tensor, todo: list, known: list, C
             if keys[x] is not None:
                 known[todo[x][0]].edges[keys[x]] = f
     return out
+
+
+def _candidate_edges(free: np.ndarray, nn: np.ndarray, tree_ok: np.ndarray, parent: np.ndarray, join: np.ndarray,
+                     V: int) -> tuple[np.ndarray, np.ndarray]:
+    """A problem's candidate edges: the symmetric k-NN graph of its free nodes ``free (F,)`` (``nn
+    (F, k)``: local indices of each one's nearest), start -> goal, and its trees' edges (`_grow_trees`:
+    the kept slots ``tree_ok (C,)`` to their ``parent (C,)`` and their ``join (C,)`` node), as ``(E, 2)``
+    node pairs i < j, each once, in the order of their first appearance in that list, and ``(E,)``
+    int8 state: 1 (free) for the trees' edges (checked while growing them), else 0 (unchecked)."""
+    a, c = np.repeat(free, nn.shape[1]), free[nn].reshape(-1)  # the k-NN edges
+    kept = np.flatnonzero(tree_ok)
+    node, par, j = kept + 2, parent[kept], join[kept]
+    # an approach chain's free node past its chain's first collision is its own parent: no tree edge
+    has_par = par != node
+    has_join = (j >= 0) & ((j < 2) | tree_ok[np.maximum(j - 2, 0)])
+    tree = np.stack([np.where(has_par, np.minimum(node, par) * V + np.maximum(node, par), -1),
+                     np.where(has_join, np.minimum(node, j) * V + np.maximum(node, j), -1)], 1).reshape(-1)
+    tree = tree[tree >= 0]  # each slot's edge to its parent, then its join
+    keys = np.concatenate([np.minimum(a, c) * V + np.maximum(a, c), [1], tree]).astype(np.int64)  # (0, 1): key 1
+    uniq, first = np.unique(keys, return_index=True)
+    keys = uniq[np.argsort(first, kind="stable")]  # each edge once, in the order it first appears
+    return np.stack([keys // V, keys % V], 1), np.isin(keys, tree).astype(np.int8)
 
 
 def _walk(pred: np.ndarray, source: int, target: int, off: int) -> list:
