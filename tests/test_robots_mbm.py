@@ -113,6 +113,39 @@ def test_validate_states_accepts_limit_goals(fetch, mbm64):
     assert validate(fetch, w, traj, self_collision=False).in_limits.all()
 
 
+def _colliding_self_pairs(robot, q):
+    """The self pairs of ``robot`` that make ``q (n,)`` invalid in free space, one at a time."""
+    names = robot.link_names
+    pairs = [(names[a], names[b]) for a, b in robot.self_collision_pairs.tolist()]
+    empty = World.empty(1, dtype=torch.float64)
+    return {frozenset(pq) for k, pq in enumerate(pairs)
+            if not validate_states(robot, empty, q[None], allowed=pairs[:k] + pairs[k + 1:])[0]}
+
+
+def test_fetch_invalid_problems_are_self_collisions_of_the_mbm_model(fetch, mbm64):
+    """The Fetch's invalid bundled problems of 1..5 collide with the MBM model's own geometry (not
+    a limit tolerance, a hull or the scene): the goal of bookshelf_tall/0003 puts the upper arm
+    into the URDF's 0.2 m head sphere, the start of table_under_pick/0005 the shoulder into the
+    torso's padding sphere (`torso_lift_link_collision_2`, which the SRDF exempts against the
+    torso only). Both are valid with self-collision off and invalid in an empty scene."""
+    probs = {(p.family, p.index): p for p in mbm64("fetch")}
+    cases = {("bookshelf_tall", 3, "goal"): {frozenset(("head_pan_link", "upperarm_roll_link"))},
+             ("table_under_pick", 5, "start"): {frozenset(("torso_lift_link_collision_2", "shoulder_lift_link")),
+                                                frozenset(("torso_lift_link_collision_2", "upperarm_roll_link"))}}
+    for (family, index, end), expected in cases.items():
+        p = probs[(family, index)]
+        q = getattr(p, end)
+        w = p.world.to(torch.float64)
+        assert not validate_states(fetch, w, q[None])[0]
+        assert validate_states(fetch, w, q[None], self_collision=False)[0]
+        assert _colliding_self_pairs(fetch, q) == expected
+    # the other problems of 1..5 are valid at both ends
+    for (family, index), p in probs.items():
+        if index <= 5 and (family, index) not in {(f, i) for f, i, _ in cases}:
+            w = p.world.to(torch.float64)
+            assert validate_states(fetch, w, p.start[None])[0] and validate_states(fetch, w, p.goal[None])[0], p.name
+
+
 @pytest.mark.parametrize("name", ["ur5", "fetch"])
 def test_srdf_disabled_pairs_are_never_checked(name, ur5, fetch):
     """Every SRDF disable_collisions pair between links the URDF has is absent from the robot's
