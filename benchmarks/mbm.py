@@ -262,12 +262,11 @@ def _machine() -> dict:
 
 
 def _components_table(rows: list) -> dict:
-    """Median over the batched calls of each component's share (ms per problem)."""
-    comps = {}
-    for r in rows:
-        for k, v in r.get("components_s", {}).items():
-            comps.setdefault(k, []).append(1000 * v)
-    return {k: float(np.mean(v)) for k, v in comps.items()}
+    """Mean over all batched problems of each component's share (ms per problem); a component a
+    call did not use (e.g. the roadmap of a family whose seeds never ask for it) counts 0 there, so
+    the components add up to the mean total."""
+    keys = list(dict.fromkeys(k for r in rows for k in r.get("components_s", {})))
+    return {k: float(np.mean([1000 * r.get("components_s", {}).get(k, 0.0) for r in rows])) for k in keys}
 
 
 def _work_table(rows: list) -> dict:

@@ -19,6 +19,16 @@ from benchmarks.baselines.ompl_rrtconnect import densify  # noqa: E402
 
 
 # ---------------------------------------------------------------------------- helpers (no extra)
+def test_components_table_counts_an_unused_component_as_zero():
+    """The per-component table of benchmarks/mbm.py is a mean over all batched problems: a component
+    one call did not use (the roadmap of a family that never asks for it) counts 0 there."""
+    from benchmarks.mbm import _components_table
+
+    rows = [{"components_s": {"qp": 0.002, "roadmap": 0.006}}, {"components_s": {"qp": 0.004}}]
+    table = _components_table(rows)
+    assert table == pytest.approx({"qp": 3.0, "roadmap": 3.0})
+
+
 @pytest.mark.parametrize("path, expected", [
     (np.zeros((0, 2)), 0.0),
     (np.array([[0.0, 0.0]]), 0.0),
