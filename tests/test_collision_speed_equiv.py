@@ -245,3 +245,74 @@ def test_group_layout_covers_every_sphere_once_and_balls_enclose_them():
                 continue
             reach = (centers[s, g][valid[s, g]] - model.group_center[s, g]).norm(dim=-1) + radius[s, g][valid[s, g]]
             assert float(reach.max()) <= float(model.group_radius[s, g]) + 1e-12
+
+
+def _run_kept(rows, k, tie):
+    """(R,) bool: the continuous rows `Collision._segment_rows` keeps of each run of k sub-segments of a
+    (problem, link, other) pair, those with sd <= the run's smallest + tie."""
+    key = ((rows.batch * 1000 + torch.div(rows.time, k, rounding_mode="floor")) * 100 + rows.link) * 100 + rows.other
+    _, g = torch.unique(key, return_inverse=True)
+    best = torch.full((int(g.max()) + 1,), float("inf"), dtype=rows.sd.dtype).scatter_reduce(0, g, rows.sd, "amin")
+    return rows.sd <= best[g] + tie
+
+
+@pytest.mark.parametrize("tie", [0.0, 0.005])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_runs_leave_out_only_rows_the_term_drops(dtype, tie):
+    """``rows(run=k, run_tie=tie)`` (continuous) is ``rows()`` less some of the rows above their run's
+    smallest + tie: every row the term keeps is there, bitwise, in the same order, and fewer rows are
+    made (the change: the model measures the sub-segment rows `_segment_rows` would drop; fails
+    before it, where `rows` has no ``run``)."""
+    robot, world, trajs = _inputs(dtype)
+    model = make_collision_model(robot, "spheres")
+    made = full_made = 0
+    left = [0, 0]  # obstacle and self rows left out
+    for name in ("line", "wiggle"):
+        q = _fine(trajs[name])
+        full = model.rows(q, world, 0.05, continuous=True, d_self_max=0.02)
+        part = model.rows(q, world, 0.05, continuous=True, d_self_max=0.02, run=4, run_tie=tie)
+        kept = _run_kept(full, 4, tie)
+        # part is a subsequence of full holding every kept row
+        key = lambda r: ((r.batch * 1000 + r.time) * 100 + r.link) * 100 + r.other  # noqa: E731
+        index = {int(v): i for i, v in enumerate(key(full))}
+        assert len(index) == full.num_rows
+        at = torch.tensor([index[int(v)] for v in key(part)], dtype=torch.long)
+        assert bool((at[1:] > at[:-1]).all()), name  # the same order
+        sub = full.select(at)
+        for f in ("batch", "time", "link", "other") + FIELDS:
+            assert torch.equal(getattr(part, f), getattr(sub, f)), (name, f)
+        mine = torch.zeros(full.num_rows, dtype=torch.bool)
+        mine[at] = True
+        assert bool(mine[kept].all()), name  # every row the term keeps
+        made, full_made = made + part.num_rows, full_made + full.num_rows
+        for i, side in enumerate((full.other >= 0, full.other < 0)):
+            left[i] += int((side & ~mine).sum())
+    if tie == 0:  # (the planner's default) both kinds of rows are left out
+        assert made < 0.8 * full_made and min(left) > 5, (made, full_made, left)
+    with pytest.raises(ValueError, match="run"):
+        model.rows(_fine(trajs["line"]), world, 0.05, continuous=True, run=0)
+    with pytest.raises(ValueError, match="run_tie"):
+        model.rows(_fine(trajs["line"]), world, 0.05, continuous=True, run=4, run_tie=-1.0)
+
+
+@pytest.mark.parametrize("tie", [0.0, 0.005])
+def test_linearize_with_runs_equals_linearize_without(tie):
+    """`Collision.linearize` (defaults) asking the model for runs gives bitwise the linearization of
+    asking for every sub-segment row."""
+    robot, world, trajs = _inputs(torch.float64)
+    model = make_collision_model(robot, "spheres")
+
+    class _Problem:
+        def __init__(self):
+            self.world, self.robot, self.fixed_end = world, robot, True
+
+    runs, every = Collision(model, d_self=-0.02, tie=tie), Collision(model, d_self=-0.02, tie=tie)
+    every._runs = False
+    assert runs._runs
+    for name in ("line", "wiggle"):
+        a, b = runs.linearize(trajs[name], _Problem()), every.linearize(trajs[name], _Problem())
+        assert len(a) == len(b) > 100, name
+        for f in ("batch", "time", "key", "end_index", "value", "jac", "margin"):
+            assert torch.equal(getattr(a, f), getattr(b, f)), (name, f)
+        for f in ("batch", "time", "link", "other") + FIELDS:
+            assert torch.equal(getattr(a.continuous, f), getattr(b.continuous, f)), (name, f)

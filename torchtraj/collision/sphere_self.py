@@ -25,7 +25,7 @@ from torchtraj.collision.shapes import segment_closest_to_origin, sum3
 __all__ = ["self_collision_rows", "self_pair_floor"]
 
 
-def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
+def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None, runs=None):
     """Self-collision rows of a `SphereCollisionModel` (see its module doc); values detached.
 
     Args:
@@ -36,6 +36,8 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
         B, T: batch and waypoints; d_max: keep rows with sd < d_max; continuous: swept rows.
         floor: optional ``(P,)`` certified distances of the pairs at any configuration
             (`self_pair_floor`), used for continuous rows (see below).
+        runs: optional ``(run, run_tie)`` (`SphereCollisionModel.rows`): rows above their run's
+            smallest (+ run_tie) are left out.
 
     Returns:
         `CollisionRows` or None when no pair is near.
@@ -150,7 +152,10 @@ def self_collision_rows(model, kin, pairs, B, T, d_max, continuous, floor=None):
     pos = torch.arange(sd.shape[0], device=sd.device)
     first = torch.full((N,), sd.shape[0], dtype=torch.long, device=sd.device).scatter_reduce(
         0, ni, torch.where(sd == best[ni], pos, sd.shape[0]), "amin")  # (N,) the argmin pair
-    row = (best < d_max).nonzero().squeeze(1)
+    take = best < d_max
+    if runs is not None:  # only the rows the caller keeps (and some more) get normals and Jacobians
+        take = take & (best <= model._run_min(best, b * pairs.shape[0] + p, t, T, B * pairs.shape[0], runs))
+    row = take.nonzero().squeeze(1)
     if row.shape[0] == 0:
         return None
     j = first[row]  # (R,) indices into Q

@@ -427,9 +427,22 @@ class SphereCollisionModel(CollisionModel):
 
     # ------------------------------------------------------------------ rows
     def rows(self, traj: Tensor, world: World, d_max: float, continuous: bool = False,
-             self_collision: bool = True, d_self_max: float | None = None) -> CollisionRows:
-        """See `CollisionModel.rows`; values are detached."""
+             self_collision: bool = True, d_self_max: float | None = None, run: int = 1,
+             run_tie: float = 0.0) -> CollisionRows:
+        """See `CollisionModel.rows`; values are detached.
+
+        Args:
+            run, run_tie: continuous rows: the caller keeps, of the segments ``t`` of one run (the
+                same ``t // run``) of a (problem, link, other) pair, only the rows with ``sd <=
+                min + run_tie`` (the run's smallest); the others may be left out (``run = 1``:
+                every row). The rows returned are those of ``run = 1`` less some of the others,
+                with the same values in the same order (`_run_min`).
+        """
         world = self.check_inputs(traj, world, d_max)
+        if not (isinstance(run, int) and run >= 1):
+            raise ValueError(f"run: expected an int >= 1, received {run!r}")
+        if not float(run_tie) >= 0:
+            raise ValueError(f"run_tie: expected a number >= 0, received {run_tie!r}")
         B, T, n = traj.shape
         d_max = float(d_max)
         if d_self_max is None:
@@ -441,16 +454,17 @@ class SphereCollisionModel(CollisionModel):
             return CollisionRows.empty(n, traj.dtype, traj.device, True)
         if not continuous and T <= self._MEMO_WAYPOINTS:
             return self._memo_rows(traj, world, d_max, self_collision, d_self_max)
-        return self._rows(traj, world, d_max, continuous, self_collision, d_self_max)
+        runs = (run, float(run_tie)) if continuous and run > 1 else None
+        return self._rows(traj, world, d_max, continuous, self_collision, d_self_max, runs)
 
-    def _rows(self, traj, world, d_max, continuous, self_collision, d_self_max) -> CollisionRows:
+    def _rows(self, traj, world, d_max, continuous, self_collision, d_self_max, runs=None) -> CollisionRows:
         B, T, n = traj.shape
         with torch.no_grad():
             q = traj.detach().reshape(B * T, n)  # (BT, n)
             kin = self.sphere_kinematics(q, jacobian=True)
             parts = []
             if world.num_slots > 0:
-                parts.append(self._obstacle_rows(kin, world, B, T, d_max, continuous))
+                parts.append(self._obstacle_rows(kin, world, B, T, d_max, continuous, runs))
             if self_collision and self.self_pairs.shape[0] > 0:
                 if continuous:  # the floors hold at configurations, not along chords: a bound per segment
                     pairs = self.self_pairs
@@ -459,7 +473,7 @@ class SphereCollisionModel(CollisionModel):
                 else:
                     pairs, floor = self.active_self_pairs(d_self_max), None
                 if pairs.shape[0] > 0:
-                    parts.append(self_collision_rows(self, kin, pairs, B, T, d_self_max, continuous, floor))
+                    parts.append(self_collision_rows(self, kin, pairs, B, T, d_self_max, continuous, floor, runs))
         parts = [p for p in parts if p is not None]
         if not parts:
             return CollisionRows.empty(n, traj.dtype, traj.device, continuous)
@@ -555,6 +569,17 @@ class SphereCollisionModel(CollisionModel):
         pos = mark.cumsum(0) - 1  # (size,) index in u of each marked value
         return u, pos.index_select(0, flat).reshape(key.shape)
 
+    @classmethod
+    def _run_min(cls, value: Tensor, pair: Tensor, t: Tensor, T: int, size: int, runs) -> Tensor:
+        """``(N,)`` the smallest ``value`` of each entry's run (its pair ``pair (N,)``, long in
+        ``[0, size)``, and ``t // run`` of its segment ``t (N,)`` of ``T - 1``), plus ``run_tie`` and
+        a margin far above round-off: an entry whose own smallest value is above it makes no row the
+        caller keeps (`rows`; ``runs = (run, run_tie)``)."""
+        run, tie = runs
+        key = torch.div(t, run, rounding_mode="floor") * size + pair  # (N,)
+        best = value.new_full(((T - 2) // run * size + size,), float("inf")).scatter_reduce(0, key, value, "amin")
+        return best.index_select(0, key) + (tie + cls._CULL_MARGIN)
+
     @staticmethod
     def _best_first_bound(W, lg, jg, gn, N, ca, ce, r, slot_g, lim) -> Tensor:
         """``(N,)`` upper bound of each candidate's smallest sphere sd (``inf`` where no sphere's
@@ -577,7 +602,7 @@ class SphereCollisionModel(CollisionModel):
         sd1, _ = W.sd(pts, slot_g.index_select(0, g1), normal=False)  # (C, E)
         return ub.index_copy(0, ci, sd1.amin(1) - r.reshape(-1).index_select(0, f1))
 
-    def _obstacle_rows(self, kin: SphereKinematics, world: World, B, T, d_max, continuous):
+    def _obstacle_rows(self, kin: SphereKinematics, world: World, B, T, d_max, continuous, runs=None):
         c, ball = kin.centers, kin.balls
         Lc = self.link_ids.shape[0]
         K = world.num_slots
@@ -681,6 +706,13 @@ class SphereCollisionModel(CollisionModel):
         # it: only the others are measured below (the same rows as measuring all of them)
         lg, jg = lor.min(1)  # (Ng,) each kept group's lowest bound and its sphere
         ub = self._best_first_bound(W, lg, jg, gn, N, ca, ce if continuous else None, r, slot_g, lim)  # (N,)
+        pair = None
+        if runs is not None:
+            # a sphere whose bound is above its run's smallest upper bound (+ run_tie) can only make
+            # a row the caller drops (`rows`): the run's smallest row, and every row within run_tie
+            # of it, keep their spheres (their bounds are below their values)
+            pair = b * (Lc * K) + l * K + k  # (N,) the (problem, link, obstacle) pair
+            ub = torch.minimum(ub, self._run_min(ub, pair, t, T, B * Lc * K, runs))
         keep3 = (lor < lim) & (lor < ub.index_select(0, gn).unsqueeze(1) + self._CULL_MARGIN)
         ig = keep3.reshape(-1).nonzero().squeeze(1)  # (Nc,) in Ng*Mg
         if ig.shape[0] == 0:
@@ -712,6 +744,8 @@ class SphereCollisionModel(CollisionModel):
             # (the rows' values, spheres and points are those of searching every dip)
             grp = torch.div(i, M, rounding_mode="floor")  # (Nc,) the candidate of each measured sphere
             ub = r_i.new_full((N,), float("inf")).scatter_reduce(0, grp, sd_c - r_i, "amin")  # (N,)
+            if runs is not None:  # as above: a dip above its run's smallest end value is not the run's
+                ub = torch.minimum(ub, self._run_min(ub, pair, t, T, B * Lc * K, runs))
             near = dip & (lb < d_max) & (lb < ub.index_select(0, grp) + self._CULL_MARGIN)
             s_c = later.to(sa.dtype)
             n_c = torch.where(later.unsqueeze(-1), ne, na)
@@ -722,7 +756,10 @@ class SphereCollisionModel(CollisionModel):
                 sd_c, s_c, n_c = sd_c.index_copy(0, j, sd_j), s_c.index_copy(0, j, s_j), n_c.index_copy(0, j, n_j)
         sd = r_i.new_full((N * M,), float("inf")).index_copy(0, i, sd_c - r_i).reshape(N, M)  # (N, M)
         best, m = sd.min(1)  # (N,)
-        row = (best < d_max).nonzero().squeeze(1)  # (R,)
+        take = best < d_max
+        if runs is not None:  # the rows the caller keeps (and some more): no normals, no Jacobians for the others
+            take = take & (best <= self._run_min(best, pair, t, T, B * Lc * K, runs))
+        row = take.nonzero().squeeze(1)  # (R,)
         if row.shape[0] == 0:
             return None
         pos = torch.full((N * M,), -1, dtype=torch.long, device=i.device).index_copy(

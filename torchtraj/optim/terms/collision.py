@@ -58,13 +58,18 @@ class Collision(Term):
         # whether the model takes self pairs' own cut-off (`CollisionModel.rows(d_self_max=...)`);
         # a model that does not gets the larger of the two cut-offs and its rows are filtered here
         try:
-            self._own_self_cutoff = "d_self_max" in inspect.signature(model.rows).parameters
+            params = inspect.signature(model.rows).parameters
         except (TypeError, ValueError):
-            self._own_self_cutoff = False
+            params = {}
+        self._own_self_cutoff = "d_self_max" in params
+        # whether the model may leave out the sub-segment rows that `_segment_rows` drops
+        # (`SphereCollisionModel.rows(run=, run_tie=)`)
+        self._runs = "run" in params and "run_tie" in params
 
-    def _rows(self, traj: Tensor, world, continuous: bool):
+    def _rows(self, traj: Tensor, world, continuous: bool, run: int = 1):
         """The model's rows within each pair's own "margin + d_check": obstacle pairs below
-        ``d_safe + d_check``, self pairs below ``d_self + d_check``.
+        ``d_safe + d_check``, self pairs below ``d_self + d_check``; with ``run`` (continuous rows,
+        a model that takes it), the model may leave out the rows that `_segment_rows` drops.
 
         A row is a hinge ``margin - sd <= 0``; d_check is how far beyond its margin a pair is kept
         in the linearized problem. One cut-off ``max(d_safe, d_self) + d_check`` for both (the
@@ -73,12 +78,14 @@ class Collision(Term):
         measuring them (about 40% of the self rows on perturbed MotionBenchMaker trajectories).
         """
         d_obst, d_selfm = self.d_safe + self.d_check, self.d_self + self.d_check
+        runs = {"run": run, "run_tie": self.tie} if continuous and run > 1 and self._runs else {}
         if not self.self_collision or d_obst == d_selfm:
-            return self.model.rows(traj, world, d_obst, continuous=continuous, self_collision=self.self_collision)
+            return self.model.rows(traj, world, d_obst, continuous=continuous, self_collision=self.self_collision,
+                                   **runs)
         if self._own_self_cutoff:
             return self.model.rows(traj, world, d_obst, continuous=continuous, self_collision=True,
-                                   d_self_max=d_selfm)
-        part = self.model.rows(traj, world, max(d_obst, d_selfm), continuous=continuous, self_collision=True)
+                                   d_self_max=d_selfm, **runs)
+        part = self.model.rows(traj, world, max(d_obst, d_selfm), continuous=continuous, self_collision=True, **runs)
         cut = torch.where(part.other < 0, d_selfm, d_obst)  # (R,)
         keep = torch.nonzero(part.sd < cut).flatten()
         return part if keep.shape[0] == len(part) else part.select(keep)
@@ -116,7 +123,9 @@ class Collision(Term):
         """
         k = self.substeps
         fine = self._fine(traj)
-        part = self._rows(fine, world, continuous=True)
+        # the model may leave out the rows dropped below (the closest sub-segment of each pair and
+        # those within `tie` of it are kept): the same rows in the same order, fewer measured
+        part = self._rows(fine, world, continuous=True, run=k)
         if k == 1 or len(part) == 0:
             return part, part.time, part.jac
         j = part.time  # fine segment index (R,)
