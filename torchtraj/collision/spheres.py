@@ -17,7 +17,10 @@ spheres by a sphere-level bound that needs no distance evaluation (`tangent_boun
 tangent plane of the obstacle's convex sd at the group ball's centre; for self pairs a
 separating axis, in `sphere_self`), so the cost
 follows the spheres that are near; self pairs that no configuration within the joint
-limits brings near are dropped once per robot (`sphere_self.self_pair_floor`).
+limits brings near are dropped once per robot (`sphere_self.self_pair_floor`). A caller that
+keeps only the closest rows of each run of sub-segments (`rows(run=, run_tie=)`: the collision
+term's substeps) gets the others left out where bounds show them above their run's smallest: fewer
+dips searched, and no normals or Jacobians for them.
 
 Cost model: eager PyTorch pays per tensor operation (a few µs of dispatch each), so one
 linearization is written as a fixed, small number of large operations whatever the batch,
