@@ -31,6 +31,12 @@ Measured (first half, 10 problems each, float32; box 143, table_under_pick 53, c
 StateCheck calls): 334 -> 264, 349 -> 269, 312 -> 246 aten ops per StateCheck with the rows' sphere
 centres (`sphere_kinematics`) and two bound levels fewer, every verdict bitwise equal; CPU per call
 (best of 5, alternating with the base, load 5) 0.95-0.98x on box, 0.91-0.92x on cage.
+Measured (first half, 10 problems each, float32; box 22, cage 48, table_under_pick 23 linearizations):
+continuous rows made per linearization 959 -> 392, 1545 -> 601, 1544 -> 649 with the runs of
+sub-segment rows (`SphereCollisionModel.rows(run=)`: the rows `Collision._segment_rows` drops left
+out), aten ops 1530 -> 1566, 1433 -> 1469, 1697 -> 1731, every output bitwise equal; CPU per call
+(best of 3, alternating with the base, load 3-7) 0.95-1.04x over all calls, 0.89-0.95x on the
+calls of B >= 10 problems (box, table_under_pick).
 """
 from __future__ import annotations
 
