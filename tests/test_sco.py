@@ -202,6 +202,44 @@ def test_stall_rule(violations, hopeless):
     assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0))._hopeless(p) is False
 
 
+@pytest.mark.parametrize("weights, retry_weight, hopeless", [
+    ([1.0] * 5, 0.5, True),  # 4 QPs without halving: abandoned (abandon_after=4)
+    ([1.0, 0.5, 0.5, 1.0, 1.0], 0.5, False),  # two of them refused retries: 3 QPs' worth, not yet
+    ([1.0, 0.5, 0.5, 1.0, 1.0, 1.0], 0.5, True),  # one QP more: 4
+    ([1.0, 1.0, 1.0, 1.0, 1.0], 1.0, True),  # retry_weight 1: every iteration counts 1
+])
+def test_refused_retries_count_retry_weight_in_the_abandonment_window(weights, retry_weight, hopeless):
+    """abandon_after counts iterations, a refused clipped retry as retry_weight of one (the weights
+    a solve records; entries without one count 1)."""
+    from torchtraj.optim.sco import _Start
+
+    v = [1.0] + [0.9] * (len(weights) - 1)  # never halved after the first iteration
+    p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=v, weights=list(weights))
+    st = SCOSettings(abandon_after=4, retry_weight=retry_weight)
+    assert SCOSolver(st)._hopeless(p) is hopeless
+    assert SCOSolver(st)._hopeless(_Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=v)) is True
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="retry_weight"):
+            SCOSettings(retry_weight=bad)
+
+
+def test_a_refused_retry_extends_the_abandonment_window():
+    """The stalled impossible equality with abandon_after=20 and the clipped retries: its window
+    holds one refused retry, which counts half (retry_weight 0.5, the default), so the start runs
+    one iteration longer than with retry_weight 1 (every iteration counting 1, the rule before)."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    init = problem.straight_line().clone()
+    init[:, 1, 0] = 1.0
+    res = {w: SCOSolver(SCOSettings(abandon_after=20, retry_weight=w)).solve(
+        problem, terms, init, check=_Recorder(lambda call, i: False)) for w in (0.5, 1.0)}
+    assert all(r.status[0] == Status.ABANDONED and r.retries[0] > 0 for r in res.values())
+    iterations = {w: int(r.qp_solves[0] + r.retries[0]) for w, r in res.items()}
+    assert iterations[0.5] == iterations[1.0] + 1
+    assert SCOSettings().retry_weight == 0.5
+
+
 @pytest.mark.parametrize("refilled, stall_after, refill_stall_after, hopeless", [
     (True, 0, 5, True),  # a refilled start: the stall rule of refills
     (False, 0, 5, False),  # a first start: only the halving rule (not met within 6 QPs)

@@ -42,10 +42,11 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   `Status.CANCELLED` as soon as one of them passes the check (or, with `race_grace`, once they
   have not passed it within that many more QPs).
 - Abandonment: a start that has not passed the check and whose constraint violation has not
-  halved within its last `abandon_after` iterations (QPs and clipped retries) stops as `Status.ABANDONED` (measured on MBM: half
-  of all QPs went to starts that never became feasible); so does one whose violation made no
-  progress at all (no new lowest value, by `STALL_GAIN`) within its last `stall_after` QPs (off by default),
-  or that would raise its penalty for the `abandon_raises`-th time (off by default).
+  halved within its last `abandon_after` iterations (a refused clipped retry counting
+  `retry_weight` of one) stops as `Status.ABANDONED` (measured on MBM: half of all QPs went to
+  starts that never became feasible); so does one whose violation made no progress at all (no new
+  lowest value, by `STALL_GAIN`) within its last `stall_after` iterations (off by default), or
+  that would raise its penalty for the `abandon_raises`-th time (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
@@ -132,8 +133,9 @@ class SCOSettings:
             polishes to convergence, within max_iter). `Planner` uses 10 for None with
             ``backward="none"`` (the adjoint is exact at a KKT point only).
         abandon_after: a start that has not passed `check` stops (`Status.ABANDONED`) when its
-            constraint violation has not halved within its last `abandon_after` iterations (QPs,
-            and the clipped retries of `retry_clipped`); 0: never (and then no stall rule either).
+            constraint violation has not halved within its last `abandon_after` iterations (QPs
+            and the clipped retries of `retry_clipped`, a refused retry counting `retry_weight`
+            of one); 0: never (and then no stall rule either).
         stall_after: ... and also when its violation has made no progress at all within its last
             `stall_after` QPs (its lowest value not lowered by `STALL_GAIN` of itself); 0: off.
         refill_stall_after: the same stall rule for the starts a `solve` refill gave (the later
@@ -165,6 +167,12 @@ class SCOSettings:
             step (then in the current box). The clipped step is feasible for the smaller box's ℓ1 QP
             and, the QPs being nearly bang-bang, close to its solution; False: TrajOpt's loop (a QP
             after every rejection).
+        retry_weight: what a refused clipped retry counts for in the windows of `abandon_after`
+            and of the stall rules, a QP or an accepted retry (a step) counting 1. A refused retry
+            costs a convexification where a QP iteration costs a QP and a convexification (about
+            half the work), and the refused retries of one rejection follow each other down the
+            shrinking boxes where TrajOpt's loop solves one QP per box; 1: every iteration counts
+            1 (the rule of `retry_clipped` before this setting).
         check_violation: a searching start's point is a candidate for `check` when the model's
             largest constraint violation there is at most this (None: cnt_tolerance, a point the
             model calls feasible); after a failed check, its next candidate must have at most
@@ -226,6 +234,14 @@ class SCOSettings:
     # QPs 15.1 -> 11.2, convexifications 17.6 -> 17.8, median path 4.537 -> 4.542 (mean 4.652 -> 4.627);
     # proxsuite iterations 0.82-0.84x, its CPU time 0.8x (the QPs saved were the cheaper re-solves).
     retry_clipped: bool = True
+    # 0.5 by default (the work of a refused retry, a convexification, against a QP iteration's QP and
+    # convexification). Counting every iteration 1 (1.0) lost Fetch box/0001 (its starts ABANDONED; the
+    # start that passes needs 17 QPs of slow progress). Measured with the planner's defaults on MBM, all
+    # 7 families x 10, side by side with 1.0: 1..49 70 -> 70 valid, QPs per problem 10.99 -> 11.26
+    # (failed attempts 5.07 -> 5.31), median path 4.736 -> 4.736 rad; 51..99 70 -> 70, 11.24 -> 11.54
+    # (5.57 -> 5.89), 4.542 -> 4.542; Fetch box 2/3 -> 3/3. Every clipped retry at 0.5 (accepted ones
+    # too): 1..49 11.59 QPs; counting QPs only (the retries 0): 12.3 QPs.
+    retry_weight: float = 0.5
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -256,6 +272,8 @@ class SCOSettings:
         for name in ("initial_merit_coeff", "trust_box_size", "min_trust_box_size", "cnt_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SCOSettings.{name}: expected > 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.retry_weight) and self.retry_weight > 0):
+            raise ValueError(f"SCOSettings.retry_weight: expected a finite number > 0, got {self.retry_weight}")
         if self.polish_rejects is not None and int(self.polish_rejects) < 1:
             raise ValueError(f"SCOSettings.polish_rejects: expected None or >= 1, got {self.polish_rejects}")
         if self.polish_shrink_ratio is not None and not 0 < self.polish_shrink_ratio < 1:
@@ -328,6 +346,18 @@ class SCOResult:
 WORK_KEYS = tuple(f"{w}_{p}" for w in ("qps", "lins", "checks", "steps") for p in ("search", "polish", "failed"))
 
 
+def _window(weights: list, k: float) -> int:
+    """Start index of the shortest suffix of ``weights`` whose sum reaches ``k`` (the last `k`
+    iterations of an abandonment window, `SCOSettings.retry_weight`); 0 where none leaves an earlier
+    entry to compare with (with weights of 1: ``len(weights) - k`` once ``len(weights) > k``)."""
+    acc = 0.0
+    for i in range(len(weights) - 1, 0, -1):
+        acc += weights[i]
+        if acc >= k:
+            return i
+    return 0
+
+
 def _tally(work: dict, b: int, p: "_Start") -> None:
     """Add start p's counts (one initial trajectory of row b) to `work` (lists per key)."""
     total = (p.qp_solves, p.lins, p.checks, len(p.steps))
@@ -354,7 +384,8 @@ class _Start:
     cap: int = 0  # inequality rows of its QP slot (grows in steps of 16, never shrinks)
     history: list = field(default_factory=list)  # merit after each accepted step
     steps: list = field(default_factory=list)  # (s, mu) of each accepted step
-    violations: list = field(default_factory=list)  # violation at the current point after each QP
+    violations: list = field(default_factory=list)  # violation at the current point after each iteration
+    weights: list = field(default_factory=list)  # each iteration's weight in the abandonment windows
     checked: bool = False  # the current point has been given to `check`
     checks: int = 0
     # the point that passed `check` (None while searching): (x (F, n), merit, len(steps), lin)
@@ -564,8 +595,8 @@ class SCOSolver:
 
     def _hopeless(self, p: _Start) -> bool:
         """Not passed `check`, and the violation has not halved within the last `abandon_after`
-        iterations (QPs and clipped retries), or has not been lowered at all (by `STALL_GAIN`) within
-        the last `stall_after`."""
+        iterations (a refused clipped retry counting `retry_weight` of one), or has not been lowered at all (by
+        `STALL_GAIN`) within the last `stall_after`."""
         k, j = self.settings.abandon_after, self.settings.stall_after
         r = self.settings.refill_stall_after
         if p.refilled and r:
@@ -573,11 +604,14 @@ class SCOSolver:
         v = p.violations
         if k <= 0 or p.kept is not None:
             return False
-        if len(v) > k and min(v[-k:]) > 0.5 * min(v[:-k]):
+        w = p.weights + [1.0] * (len(v) - len(p.weights))  # entries without a weight: QPs
+        i = _window(w, k)
+        if i and min(v[i:]) > 0.5 * min(v[:i]):
             return True
         # no progress at all: a rejected step leaves the point (and its violation) as it was, an
         # accepted one that lowers the violation by less than STALL_GAIN is noise, not a direction
-        return 0 < j < len(v) and min(v[-j:]) > (1.0 - STALL_GAIN) * min(v[:-j])
+        i = _window(w, j) if j > 0 else 0
+        return bool(i) and min(v[i:]) > (1.0 - STALL_GAIN) * min(v[:i])
 
     # ------------------------------------------------------------------ at the solution
     def _at_solution(self, problem, terms, X, mus, trust, final_of, caps, timings, solver):
@@ -797,6 +831,7 @@ class SCOSolver:
                 steps.append(dx)
                 approx.append(improve)
                 boxes.append(None)
+            weight = {}  # an iteration's weight in the abandonment windows: 1, a refused retry less
             if cand:
                 idx = torch.tensor(cand)
                 step = torch.tensor(np.stack(steps)).reshape(len(cand), F, n).to(X)
@@ -813,12 +848,15 @@ class SCOSolver:
                         self._accept(p, new_lins[k], new_merit, boxes[k])
                     else:  # rejected: a smaller box, and (retry_clipped) the same step clipped to it next
                         box, raises = p.s if boxes[k] is None else boxes[k], p.increases
+                        if boxes[k] is not None:  # a refused clipped retry (`SCOSettings.retry_weight`)
+                            weight[b] = st.retry_weight
                         self._shrink(p)
                         if st.retry_clipped and p.running and p.increases == raises:  # the inner loop goes on
                             self._offer_retry(p, steps[k], box, Xn[b], lo, hi)
             for b in act:
                 p = P[b]
                 p.violations.append(p.lin.violation())
+                p.weights.append(weight.get(b, 1.0))
                 if p.running and self._hopeless(p):
                     self._finish(p, Status.ABANDONED)
                 elif p.grace is not None and p.kept is None:
