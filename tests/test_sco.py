@@ -198,8 +198,9 @@ def test_stall_rule(violations, hopeless):
     from torchtraj.optim.sco import _Start
 
     p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=list(violations))
-    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=5))._hopeless(p) is hopeless
-    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0))._hopeless(p) is False
+    # stuck_after=0: the stall rule alone (flat traces from the first iteration are also stuck)
+    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=5, stuck_after=0))._hopeless(p) is hopeless
+    assert SCOSolver(SCOSettings(abandon_after=10, stall_after=0, stuck_after=0))._hopeless(p) is False
 
 
 @pytest.mark.parametrize("weights, retry_weight, hopeless", [
@@ -240,6 +241,47 @@ def test_a_refused_retry_extends_the_abandonment_window():
     assert SCOSettings().retry_weight == 0.5
 
 
+@pytest.mark.parametrize("violations, weights, patient, stuck_after, hopeless", [
+    ([0.1, 0.1, 0.1, 0.1], None, False, 4, True),  # 4 iterations at its first violation: stuck
+    ([0.1, 0.1005, 0.0995, 0.1], None, False, 4, True),  # within STALL_GAIN (1%), up or down
+    ([0.1, 0.1, 0.1], None, False, 4, False),  # not yet 4 iterations
+    ([0.1, 0.1, 0.1, 0.1], [1.0, 0.5, 0.5, 1.0], False, 4, False),  # two refused retries: 3 iterations' worth
+    ([0.1, 0.1, 0.102, 0.1], None, False, 4, False),  # moved (2% up): not stuck
+    ([0.1, 0.09, 0.1, 0.1], None, False, 4, False),  # moved (10% down) once
+    ([0.1, 0.1, 0.1, 0.1], None, True, 4, False),  # a patient start (the roadmap's): exempt
+    ([0.0, 0.0, 0.0, 0.0], None, False, 4, False),  # model-feasible (refused by the check): not this rule
+    ([0.1, 0.1, 0.1, 0.1], None, False, 0, False),  # off
+])
+def test_stuck_rule(violations, weights, patient, stuck_after, hopeless):
+    """stuck_after: a start whose violation has not changed at all in its first stuck_after
+    iterations stops (the halving rule, abandon_after=10, would not yet)."""
+    from torchtraj.optim.sco import _Start
+
+    p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=list(violations), weights=list(weights or []),
+               patient=patient)
+    assert SCOSolver(SCOSettings(abandon_after=10, stuck_after=stuck_after))._hopeless(p) is hopeless
+    assert SCOSolver(SCOSettings(abandon_after=0, stuck_after=stuck_after))._hopeless(p) is False
+    with pytest.raises(ValueError, match="stuck_after"):
+        SCOSettings(stuck_after=-1)
+
+
+def test_a_start_that_never_moves_is_abandoned_after_stuck_after_iterations():
+    """The impossible equality h = q² + 1 from q = 0.05: its violation stays within 1% of 1.0025
+    whatever the steps; with stuck_after=4 (the default) the start stops after 4 iterations, where
+    the halving rule alone (abandon_after=20) runs it for 20 more."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
+    init = problem.straight_line().clone()
+    init[:, 1, 0] = 0.05
+    res = {m: SCOSolver(SCOSettings(abandon_after=20, stuck_after=m)).solve(
+        problem, terms, init, check=_Recorder(lambda call, i: False)) for m in (0, 4)}
+    assert all(r.status[0] == Status.ABANDONED for r in res.values())
+    iterations = {m: int(r.qp_solves[0] + r.retries[0]) for m, r in res.items()}
+    assert iterations[4] == 4 and iterations[0] > 20
+    assert SCOSettings().stuck_after == 4
+
+
 @pytest.mark.parametrize("refilled, stall_after, refill_stall_after, hopeless", [
     (True, 0, 5, True),  # a refilled start: the stall rule of refills
     (False, 0, 5, False),  # a first start: only the halving rule (not met within 6 QPs)
@@ -252,7 +294,8 @@ def test_refill_stall_rule(refilled, stall_after, refill_stall_after, hopeless):
     from torchtraj.optim.sco import _Start
 
     p = _Start(status=Status.RUNNING, s=0.1, mu=10.0, violations=[1.0] * 6, refilled=refilled)
-    st = SCOSettings(abandon_after=10, stall_after=stall_after, refill_stall_after=refill_stall_after)
+    # stuck_after=0: the stall rules alone (a flat trace from the first iteration is also stuck)
+    st = SCOSettings(abandon_after=10, stall_after=stall_after, refill_stall_after=refill_stall_after, stuck_after=0)
     assert SCOSolver(st)._hopeless(p) is hopeless
 
 

@@ -45,8 +45,10 @@ Three additions to TrajOpt's loop, all off when `solve` gets no `check` (and `ab
   halved within its last `abandon_after` iterations (a refused clipped retry counting
   `retry_weight` of one) stops as `Status.ABANDONED` (measured on MBM: half of all QPs went to
   starts that never became feasible); so does one whose violation made no progress at all (no new
-  lowest value, by `STALL_GAIN`) within its last `stall_after` iterations (off by default), or
-  that would raise its penalty for the `abandon_raises`-th time (off by default).
+  lowest value, by `STALL_GAIN`) within its last `stall_after` iterations (off by default), one
+  whose violation has not changed at all in its first `stuck_after` iterations (it never moved off
+  its initial trajectory), or one that would raise its penalty for the `abandon_raises`-th time
+  (off by default).
 
 Two refinements of the first: `check_violation` also makes points the model calls nearly
 feasible candidates (for a check that is the whole acceptance test behind a conservative model;
@@ -167,6 +169,11 @@ class SCOSettings:
             step (then in the current box). The clipped step is feasible for the smaller box's ℓ1 QP
             and, the QPs being nearly bang-bang, close to its solution; False: TrajOpt's loop (a QP
             after every rejection).
+        stuck_after: a start that has not passed `check` also stops (`Status.ABANDONED`) after
+            this many iterations (counted as in `abandon_after`) in which its violation has not
+            changed at all, by `STALL_GAIN` of its value after its first iteration, up or down:
+            it never moved off a violated initial trajectory. Exempt: patient starts (as for
+            `abandon_raises`), model-feasible ones; 0: off (and with abandon_after=0).
         retry_weight: what a refused clipped retry counts for in the windows of `abandon_after`
             and of the stall rules, a QP or an accepted retry (a step) counting 1. A refused retry
             costs a convexification where a QP iteration costs a QP and a convexification (about
@@ -242,6 +249,16 @@ class SCOSettings:
     # (5.57 -> 5.89), 4.542 -> 4.542; Fetch box 2/3 -> 3/3. Every clipped retry at 0.5 (accepted ones
     # too): 1..49 11.59 QPs; counting QPs only (the retries 0): 12.3 QPs.
     retry_weight: float = 0.5
+    # 4 by default. Many starts that never pass never move: on MBM (the planner's defaults, all 7
+    # families x 10, numbers 1..49) 28 starts were ABANDONED after 7.9 QPs each on average, 13 of them
+    # with a violation unchanged to 1% from their first QP on (the trust box collapsing at the initial
+    # trajectory), while every start that passed `check` after more than one QP had changed its
+    # violation within its first 3. Side by side with 0 (off): 1..49 70 -> 70 valid, QPs per problem
+    # 11.26 -> 9.84 (failed attempts 5.31 -> 3.77), convexifications 17.5 -> 15.1, median path 4.736 ->
+    # 4.736 rad (69 of 70 paths the same); 51..99 70 -> 70, 11.54 -> 9.43 (5.89 -> 3.94), 4.542 ->
+    # 4.542; roadmap calls 18 -> 19 and 19 -> 22 (pairs that stop sooner reach the roadmap seed more
+    # often); Fetch box 3/3, 36.0 -> 28.0 QPs per problem.
+    stuck_after: int = 4
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
     # warm_start="primal_dual": `update()` + previous result keeps the final proximal parameters
@@ -262,7 +279,7 @@ class SCOSettings:
 
     def __post_init__(self):
         for name in ("max_iter", "max_merit_increases", "polish_iters", "abandon_after", "stall_after",
-                     "refill_stall_after", "polish_rejects", "abandon_raises", "race_grace"):
+                     "refill_stall_after", "polish_rejects", "abandon_raises", "race_grace", "stuck_after"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 0:
                 raise ValueError(f"SCOSettings.{name}: expected >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.polish_tol) and self.polish_tol >= 0):
@@ -595,8 +612,9 @@ class SCOSolver:
 
     def _hopeless(self, p: _Start) -> bool:
         """Not passed `check`, and the violation has not halved within the last `abandon_after`
-        iterations (a refused clipped retry counting `retry_weight` of one), or has not been lowered at all (by
-        `STALL_GAIN`) within the last `stall_after`."""
+        iterations (a refused clipped retry counting `retry_weight` of one), or has not been lowered
+        at all (by `STALL_GAIN`) within the last `stall_after`, or has not changed at all within the
+        first `stuck_after` (`_stuck`)."""
         k, j = self.settings.abandon_after, self.settings.stall_after
         r = self.settings.refill_stall_after
         if p.refilled and r:
@@ -611,7 +629,18 @@ class SCOSolver:
         # no progress at all: a rejected step leaves the point (and its violation) as it was, an
         # accepted one that lowers the violation by less than STALL_GAIN is noise, not a direction
         i = _window(w, j) if j > 0 else 0
-        return bool(i) and min(v[i:]) > (1.0 - STALL_GAIN) * min(v[:i])
+        if i and min(v[i:]) > (1.0 - STALL_GAIN) * min(v[:i]):
+            return True
+        return self._stuck(p, w)
+
+    def _stuck(self, p: _Start, w: list) -> bool:
+        """A start (not a patient one) whose violation has not changed at all (by `STALL_GAIN` of
+        its first value, up or down) in its first `SCOSettings.stuck_after` iterations: its point
+        never moved off a violated initial trajectory (`retry_weight` counting as in the windows)."""
+        m, v = self.settings.stuck_after, p.violations
+        if not m or not v or p.patient or v[0] <= self.settings.cnt_tolerance or sum(w) < m:
+            return False
+        return max(abs(x - v[0]) for x in v) <= STALL_GAIN * v[0]
 
     # ------------------------------------------------------------------ at the solution
     def _at_solution(self, problem, terms, X, mus, trust, final_of, caps, timings, solver):
