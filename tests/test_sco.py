@@ -154,8 +154,9 @@ def test_hopeless_start_is_abandoned(retry):
     problem = _problem(robot, batch=1)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
     never = _Recorder(lambda call, i: False)
-    res = SCOSolver(SCOSettings(abandon_after=5, retry_clipped=retry)).solve(problem, terms, problem.straight_line(),
-                                                                            check=never)
+    # stuck_after=0: the halving rule alone (this start's violation stays within 1% of 1.0066: also stuck)
+    res = SCOSolver(SCOSettings(abandon_after=5, retry_clipped=retry, stuck_after=0)).solve(
+        problem, terms, problem.straight_line(), check=never)
     assert res.status[0] == Status.ABANDONED and not res.valid[0]
     iterations = int(res.qp_solves[0] + res.retries[0])
     assert 5 < iterations <= 12 and len(never.calls) == 0  # never model-feasible: never checked
