@@ -247,7 +247,7 @@ class SCOSettings:
     # 7 families x 10, side by side with 1.0: 1..49 70 -> 70 valid, QPs per problem 10.99 -> 11.26
     # (failed attempts 5.07 -> 5.31), median path 4.736 -> 4.736 rad; 51..99 70 -> 70, 11.24 -> 11.54
     # (5.57 -> 5.89), 4.542 -> 4.542; Fetch box 2/3 -> 3/3. Every clipped retry at 0.5 (accepted ones
-    # too): 1..49 11.59 QPs; counting QPs only (the retries 0): 12.3 QPs.
+    # too): 1..49 11.59 QPs; counting QPs only (the retries 0, last session, on main): 12.3 QPs.
     retry_weight: float = 0.5
     # 4 by default. Many starts that never pass never move: on MBM (the planner's defaults, all 7
     # families x 10, numbers 1..49) 28 starts were ABANDONED after 7.9 QPs each on average, 13 of them
@@ -257,7 +257,9 @@ class SCOSettings:
     # 11.26 -> 9.84 (failed attempts 5.31 -> 3.77), convexifications 17.5 -> 15.1, median path 4.736 ->
     # 4.736 rad (69 of 70 paths the same); 51..99 70 -> 70, 11.54 -> 9.43 (5.89 -> 3.94), 4.542 ->
     # 4.542; roadmap calls 18 -> 19 and 19 -> 22 (pairs that stop sooner reach the roadmap seed more
-    # often); Fetch box 3/3, 36.0 -> 28.0 QPs per problem.
+    # often); Fetch box 3/3, 36.0 -> 28.0 QPs per problem. User CPU of one run each, 51..99, load ~3.5:
+    # main 00ff7be 44.5 s, 4: 43.2 s, 6: 44.4 s, 0: 54.2 s. stuck_after=6: 1..49 10.27 QPs, 18 roadmap
+    # calls; 51..99 10.13 QPs, 20 roadmap calls, the same successes.
     stuck_after: int = 4
     # eps_*_inf: the ℓ1 QPs are feasible by construction; proxsuite's default 1e-4 gave false
     # primal-infeasibility verdicts on them (measured), so the detection is made strict.
