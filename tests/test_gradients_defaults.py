@@ -66,7 +66,7 @@ def test_default_call_ends_at_a_kkt_point():
     """`Planner(robot)` at its defaults, differentiated, on bookshelf_thin problem 0: TrajOpt's
     loop stops with |∇ₓLag| 0.07 and the polish alone cannot finish it (``newton_polish=True``:
     APPROXIMATE, the status before this change); the SCO continued with the tolerances of a KKT
-    point and a row per piece of each collision pair (`Planner._kink_terms`: without them the
+    point and a row per piece of each collision pair (`continuation.kink_terms`: without them the
     continued solve stalls at a kink of a continuous row), then polished, ends at a KKT point to
     round-off: status OK, and the problem still a success."""
     from torchtraj.planner import KKT_TOL

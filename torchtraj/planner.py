@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differentiable_traj, gradient_report
-from torchtraj._backward.gradcheck import fd_settings
-from torchtraj._backward.polish import polish as newton_polish_solution
+from torchtraj._backward.adjoint import AdjointSettings, GradientReport
+from torchtraj._backward.continuation import KKT_TOL, REFINE_TRUST, Judge, differentiate, to_kkt_points  # noqa: F401
 from torchtraj.collision.base import CollisionModel, make_collision_model
 from torchtraj.collision.validate import StateValidator, ValidationResult, validate
 from torchtraj.collision.world import World
@@ -149,14 +148,10 @@ ABANDON_RAISES = 0
 # bookshelf_tall/0015 5.02 -> 3.41 rad), SCO steps per call bookshelf_tall 9 -> 11. Without the
 # cost condition: 20.1 QPs per problem, box 15 -> 19 steps per call
 RACE_GRACE = 0
-# largest KKT residual (|∇ₓLag|, |c_A|) of a converged point whose gradient is exact (OK); above
-# it, GradientStatus.APPROXIMATE (polished points: 1e-15 to 1e-13 measured; TrajOpt's own stopping
-# points at the default tolerances 1e-3 to 4)
-KKT_TOL = 1e-9
+# KKT_TOL (the largest KKT residual of a point whose gradient is OK) and REFINE_TRUST (the first
+# trust box of newton_polish="refine"'s continuation) live with the continuation
+# (`torchtraj._backward.continuation`)
 NEWTON_POLISH = (True, False, "refine")
-# first trust box of the SCO continued by newton_polish="refine" (`Planner._refine`): ten times
-# TrajOpt's smallest (min_trust_box_size 1e-4), from a point TrajOpt's tolerances call converged
-REFINE_TRUST = 1e-3
 
 
 def _finite(name: str, value) -> float:
@@ -260,14 +255,6 @@ def _rows(problem: Problem, rows: list) -> Problem:
     if rows == list(range(problem.batch_size)):
         return problem
     return problem.select(torch.tensor(rows, dtype=torch.long, device=problem.start.device))
-
-
-def _polishable(sco: SCOResult, settings: SCOSettings) -> Tensor:
-    """(B,) bool: the kept solutions the Newton polish may try to finish: converged ones, and
-    feasible ones the iteration limit stopped (a KKT point may lie a few Newton steps away; such
-    a point is kept only if the polish reaches KKT_TOL, and it is never continued by `_refine`)."""
-    limited = (sco.status == int(Status.ITERATION_LIMIT)) & (sco.violation.to(sco.status.device) <= settings.cnt_tolerance)
-    return (sco.status == int(Status.CONVERGED)) | limited
 
 
 def _gather_validation(verdicts: list) -> ValidationResult:
@@ -426,8 +413,8 @@ class Planner(nn.Module):
             KKT point to `KKT_TOL` then gets `GradientStatus.APPROXIMATE` (the adjoint at the
             SCO's point: not the exact derivative of the solution map). Before the polish the
             rows are rebuilt with one row per sub-segment piece of each collision pair
-            (`_kink_terms`; TrajOpt's loop can stop at a kink of a pair's min over its pieces,
-            where no KKT point of one row exists). "refine" (default): such a problem's SCO also
+            (`torchtraj._backward.continuation.kink_terms`; TrajOpt's loop can stop at a kink of
+            a pair's min over its pieces, where no KKT point of one row exists). "refine" (default): such a problem's SCO also
             goes on from its point with the tolerances of a KKT point (`fd_settings`, a row per
             piece, a first trust box `REFINE_TRUST`, at most 200 more iterations) and is polished
             again; the continued point replaces the SCO's only where the exact validator passes
@@ -939,144 +926,23 @@ class Planner(nn.Module):
         sco = dataclasses.replace(sco, valid=success.clone())
         gradient, report, polished, kkt_res = None, None, None, None
         # ends at a KKT point: every adjoint-differentiated call, and a converging one without a
-        # graph when newton_polish asks (racing calls without a graph and unrolled ones: never)
+        # graph when newton_polish asks (racing calls without a graph and unrolled ones: never):
+        # the continuation, the polish and their exact checks (`torchtraj._backward.continuation`)
         if (wants_grad and self.backward == "adjoint") or (not racing and not wants_grad and self.newton_polish):
-            # a converging call ends at a KKT point: the kept solutions Newton-polished on their
-            # active sets (what the adjoint differentiates, and what a warm-started re-solve of a
-            # perturbed problem must reach); unrolled gradients replay the SCO's own iterates
-            t0 = time.perf_counter()
-            if racing and coll is not None and hasattr(coll.model, "exact_sweep"):
-                # the continuation, the polish and the backward differentiate the swept closest
-                # points exactly (the race used the bisection)
-                coll.model.exact_sweep = True
-
-            def accept(idx: Tensor, traj: Tensor) -> Tensor:
-                # a continued point replaces the SCO's where the exact validator passes it
-                # (or the SCO's point did not pass either): a differentiated call never
-                # loses a success to the refinement
-                v = validate(robot, free_world[idx], traj, resolution=self.validate_resolution)
-                ok = v.valid.to(dev)
-                if pose is not None:
-                    ok = ok & problem.pose_goal.select(idx).reached(robot, traj[:, -1])
-                take = ok | ~success[idx]
-                for j, b in enumerate(idx.tolist()):
-                    if bool(take[j]):
-                        verdicts[b] = (v, j, bool(ok[j]))
-                return take
-
-            if racing:
-                # the race's kept valid points stopped before convergence (the first valid point,
-                # then a bounded polish: Status.FEASIBLE): TrajOpt's converging loop goes on from
-                # each (its own settings, no abandonment, no first-valid stop), so the polish
-                # below starts from a converged point; a continued point replaces the race's only
-                # where the exact validator passes it (`accept`), else the race's valid point is
-                # kept and its gradient says NOT_CONVERGED. Measured on MBM cage (numbers 1..49):
-                # the converging call from the straight line ended at the penalty limit where the
-                # race found a valid point
-                go = (sco.status.to(dev) == int(Status.FEASIBLE)) & success
-                if bool(go.any()):
-                    sco, _ = self._refine(problem, terms, sco, go, timings, accept,
-                                          settings=dataclasses.replace(self.settings, abandon_after=0))
-                    merit, violation = sco.merit, sco.violation
-            # the rows of every piece of a collision pair (`_kink_terms`): a pair's distance is the
-            # min over its sub-segments, and TrajOpt's loop can stop at a kink of that min (two
-            # pieces equally close: measured on box, a row whose other sub-segment comes closer by
-            # 3e-7 under a 1e-6 move); with one row per pair there is no KKT point there, with one
-            # row per piece it is a regular one (same feasible set)
-            kink_terms = self._kink_terms(terms)
-            if kink_terms is not terms:
-                rows_k, mult_k, _, _, t_fin = solver.at_solution(problem, kink_terms, sco.traj, sco.mu, sco.trust)
-                for key in ("terms", "qp_build", "qp"):
-                    timings[key] += t_fin[key]
-                sco = dataclasses.replace(sco, rows=rows_k, multipliers=mult_k)
-            polished_sco, polished, kkt_res = self._polish(problem, terms, sco, polish=self.newton_polish)
-            refined = torch.zeros_like(polished)
-            if self.newton_polish == "refine":
-                # a converged point the polish cannot take to a KKT point (TrajOpt's loop stopped
-                # far from stationary, or with the wrong active set): the SCO goes on from there
-                # with the tolerances of a KKT point, then the polish again (the whole batch's
-                # final rows and multipliers are rebuilt, so each problem's outcome is its own)
-                final_res = torch.where(polished, kkt_res[1], kkt_res[0])
-                fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
-                if bool(fail.any()):
-                    sco, refined = self._refine(problem, terms, sco, fail, timings, accept)
-                    merit, violation = sco.merit, sco.violation
-                    # the boundary tolerance of the continued solve's points is that of its own
-                    # settings (cnt_tolerance 1e-9: 1e-6), not TrajOpt's 1e-4 (measured on box:
-                    # with 1e-4 a row 5e-5 inside its boundary, with a multiplier the tiny final
-                    # trust box distorts, was held active and Newton diverged from 4.5e-5)
-                    polished_sco, polished, kkt_res = self._polish(problem, terms, sco,
-                                                                   settings=fd_settings(self.settings))
-            timings["polish"] = time.perf_counter() - t0
-            if bool((polished | refined).any()):
-                # the exact validator judges the polished points (they moved by the SCO's distance
-                # from stationarity; the refined ones were judged by `accept`); a polished one that
-                # fails where the SCO's point passed is dropped
-                t0 = time.perf_counter()
-                idx = torch.nonzero(polished).flatten()
-                if idx.numel():
-                    v = validate(robot, free_world[idx], polished_sco.traj[idx], resolution=self.validate_resolution)
-                    ok = v.valid.to(dev)
-                    if pose is not None:
-                        ok = ok & problem.pose_goal.select(idx).reached(robot, polished_sco.traj[idx, -1])
-                    for j, b in enumerate(idx.tolist()):
-                        if bool(ok[j]) or not bool(success[b]):
-                            verdicts[b] = (v, j, bool(ok[j]))
-                        else:
-                            polished[b] = False
-                t_val += time.perf_counter() - t0
-                kkt_res = torch.where(polished, kkt_res[1], kkt_res[0])
-                keep = polished.to(sco.traj.device)
-                traj_p = torch.where(keep[:, None, None], polished_sco.traj, sco.traj)
-                mult_p = [torch.where(keep.to(m.device)[r.batch.to(m.device)], mp, m) if len(r) else m
-                          for r, mp, m in zip(sco.rows, polished_sco.multipliers, sco.multipliers)]
-                rows_p = [dataclasses.replace(r, value=torch.where(keep.to(r.value.device)[r.batch.to(r.value.device)],
-                                                                   rp.value, r.value)) if len(r) else r
-                          for r, rp in zip(sco.rows, polished_sco.rows)]
-                success = torch.tensor([v is not None and v[2] for v in verdicts], dtype=torch.bool, device=dev)
-                success &= valid_start.to(dev) & valid_goal.to(dev)
+            judge = Judge(robot, free_world, self.validate_resolution, problem, pose is not None)
+            kkt = to_kkt_points(problem, terms, sco, solver, verdicts, success, valid_start & valid_goal, judge,
+                                settings=self.settings, adjoint=self.adjoint_settings,
+                                newton_polish=self.newton_polish, racing=racing, coll=coll, timings=timings)
+            sco, verdicts, success, polished, kkt_res = kkt.sco, kkt.verdicts, kkt.success, kkt.polished, kkt.kkt_res
+            merit, violation, t_val = sco.merit, sco.violation, t_val + kkt.t_val
+            if kkt.changed:
                 validation = _gather_validation(verdicts)
-                sco = dataclasses.replace(sco, traj=traj_p, multipliers=mult_p, rows=rows_p, valid=success.clone())
-            else:
-                kkt_res = kkt_res[0]
         out_traj = sco.traj
         if wants_grad:
             # the problem built from the inputs themselves (not detached): what gradients flow to
             theta = Problem(robot, start, joint_goal, pose, world, self.n_steps)
-            # the backward's status map predates FEASIBLE / ABANDONED / CANCELLED: they are passed
-            # to it as ITERATION_LIMIT, so that they get GradientStatus.NOT_CONVERGED (a stopped,
-            # not converged point), never OK; PlanResult.status keeps the true values
-            stopped = torch.isin(sco.status, torch.tensor([int(Status.FEASIBLE), int(Status.ABANDONED),
-                                                           int(Status.CANCELLED)], device=sco.status.device))
-            approximate = kkt_point = None
-            if polished is not None:
-                # the polished points that are KKT points to KKT_TOL: their rows are classified
-                # with the tolerance of such a point, not the SCO's (`differentiable_traj`)
-                kkt_point = polished.to(sco.status.device) & (kkt_res.to(sco.status.device) <= KKT_TOL)
-            if polished is not None:
-                # a converged point that is not a KKT point to KKT_TOL (TrajOpt's tolerances
-                # stopped it first and the polish did not take it to one: its active set keeps
-                # changing, or Newton does not converge from there) is differentiated where it
-                # stopped, and its status says the gradient is approximate (measured on box: the
-                # SCO stopped with |∇ₓLag| 0.2, the optimum of its true active set 0.18 rad away);
-                # so is every such point of a call without the polish (newton_polish=False: its
-                # residual is measured, table_under_pick 2.8e-3), which said OK before
-                approximate = (sco.status == int(Status.CONVERGED)) & (kkt_res.to(sco.status.device) > KKT_TOL)
-            status_b = torch.where(stopped, torch.full_like(sco.status, int(Status.ITERATION_LIMIT)), sco.status)
-            if kkt_point is not None:
-                # a feasible iteration-limited point the polish took to a KKT point (to KKT_TOL) is
-                # differentiated as converged: the implicit function theorem needs the KKT point,
-                # not the SCO's own stop (measured on a pose goal: TrajOpt's l1 loop crawls along
-                # the redundant arm's self-motion, merit -2e-9 per iteration, 200 iterations; the
-                # polish finishes it); PlanResult.status keeps ITERATION_LIMIT
-                status_b = torch.where(kkt_point & (status_b == int(Status.ITERATION_LIMIT)),
-                                       torch.full_like(status_b, int(Status.CONVERGED)), status_b)
-            sco_b = dataclasses.replace(sco, status=status_b)
-            # the backward fills `report`; the returned status tensor is never rewritten
-            report = gradient_report()
-            out_traj, gradient = differentiable_traj(theta, terms, sco_b, torch.arange(B, device=dev), self.settings,
-                                                     mode=self.backward, adjoint=self.adjoint_settings, report=report,
-                                                     approximate=approximate, kkt_point=kkt_point)
+            out_traj, gradient, report = differentiate(theta, terms, sco, polished, kkt_res, self.settings,
+                                                       self.backward, self.adjoint_settings)
         total = time.perf_counter() - t_all
         timings.update({"total": total, "sco": t_sco, "validate": t_val + timings["check"]})
         return PlanResult(
@@ -1100,119 +966,6 @@ class Planner(nn.Module):
             sco=sco,
             timings=timings,
         )
-
-    def _polish(self, problem: Problem, terms: list, sco: SCOResult, polish: bool = True,
-                settings: SCOSettings | None = None):
-        """The kept solutions Newton-polished on their active sets (converged ones, and feasible
-        iteration-limited ones: `_polishable`).
-
-        Returns (sco with the polished trajectories and multipliers, polished (B,) bool: where
-        the polish kept the active set, the joint limits and lowered the KKT residual, and the
-        KKT residuals (before, after) (2, B), 0 for problems not converged).
-
-        Tolerances: those of the backward (`AdjointSettings.active_tol`, default
-        ``max(cnt_tolerance, 1e-6)``, and ``multiplier_tol``), so the polish solves exactly the
-        system whose implicit derivative the adjoint takes. 4 Newton steps (quadratic
-        convergence: from the SCO's stopping point, about 1e-3 to 1e-7 from stationary, to
-        round-off). With ``polish=False`` only the residual is measured (no step). ``settings``:
-        the SCO settings the points were solved with (default the planner's)."""
-        adj = self.adjoint_settings or AdjointSettings()
-        settings = settings or self.settings
-        tol = adj.active_tol if adj.active_tol is not None else max(settings.cnt_tolerance, 1e-6)
-        dev = sco.traj.device
-        # and the valid points a race stopped before convergence (Status.FEASIBLE), kept only
-        # where the polish reaches KKT_TOL, like the iteration-limited ones
-        feasible = (sco.status == int(Status.FEASIBLE)) & sco.valid.to(sco.status.device)
-        use = (_polishable(sco, self.settings) | feasible).to(dev)
-        zeros = torch.zeros(2, use.shape[0], dtype=sco.traj.dtype, device=dev)
-        if not bool(use.any()):
-            return sco, torch.zeros_like(use), zeros
-        out = newton_polish_solution(problem, terms, sco.traj, sco.rows, sco.multipliers, use, active_tol=tol,
-                                     multiplier_tol=adj.multiplier_tol, iterations=4 if polish else 0)
-        res0, res1 = out.residual0.to(dev), out.residual.to(dev)
-        keep = use & out.consistent.to(dev) & torch.isfinite(res1) & (res1 <= res0) if polish else torch.zeros_like(use)
-        # an iteration-limited point is replaced only by a KKT point (the polish finished it);
-        # one Newton cannot finish stays where the SCO stopped (NOT_CONVERGED)
-        keep &= (sco.status.to(dev) == int(Status.CONVERGED)) | (res1 <= KKT_TOL)
-        residual = torch.stack([torch.where(use, res0, zeros[0]), torch.where(use, res1, zeros[0])])
-        return dataclasses.replace(sco, traj=out.traj.to(sco.traj), multipliers=out.multipliers, rows=out.rows), keep, residual
-
-    def _refine(self, problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, accept=None,
-                settings: SCOSettings | None = None):
-        """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
-        KKT point (`torchtraj._backward.gradcheck.fd_settings`: max_iter 200, model improvement
-        1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12) and a row for every
-        piece of a collision pair (`_kink_terms`), from TrajOpt's initial penalty and a trust box
-        of ten times TrajOpt's smallest (`REFINE_TRUST`: the point is converged by TrajOpt's
-        tolerances, the box grows back by ``trust_expand_ratio`` per accepted step; measured on
-        box, problem 0: from 0.1 the continued point was one the polish could not finish, from
-        1e-3 it polished to 2e-15); the final rows and multipliers of the whole batch at the new
-        trajectories. ``accept(idx (k,), traj (k, T, n)) -> (k,) bool`` decides which converged
-        continued points replace the SCO's (default all). ``settings``: the continued solve's
-        SCO settings instead (then with the given terms as they are; a differentiated racing
-        call continues its valid points with TrajOpt's own settings first). A continuation that
-        converged marks its row CONVERGED. Returns (sco, refined (B,) bool: rows whose continued
-        solve converged and was accepted)."""
-        dev = sco.traj.device
-        idx = torch.nonzero(rows).flatten()
-        if settings is None:
-            settings = dataclasses.replace(fd_settings(self.settings), abandon_after=0, trust_box_size=REFINE_TRUST)
-            terms = self._kink_terms(terms)
-        solver = SCOSolver(settings)
-        sub = problem.select(idx)
-        res = solver.solve(sub, terms, sco.traj[idx], final=False)
-        for key in ("terms", "qp_build", "qp"):
-            timings[key] += res.timings[key]
-        # an iteration-limited continuation is kept too when it is feasible: the polish decides
-        # whether it is a KKT point (measured on bookshelf_small, problem 0: 200 iterations
-        # without TrajOpt's stop, then polished from 2.5e-3 to 2e-14)
-        ok = ((res.status.to(dev) == int(Status.CONVERGED)) | (res.status.to(dev) == int(Status.ITERATION_LIMIT))) \
-            & (res.violation.to(dev) <= self.settings.cnt_tolerance)
-        if accept is not None and bool(ok.any()):
-            ok[ok.clone()] = accept(idx[ok], res.traj[ok].to(sco.traj))
-        refined = torch.zeros_like(rows)
-        refined[idx[ok]] = True
-        traj, mu, trust, status = sco.traj.clone(), sco.mu.clone(), sco.trust.clone(), sco.status.clone()
-        traj[idx[ok]], mu[idx[ok]], trust[idx[ok]] = res.traj[ok].to(traj), res.mu[ok].to(mu), res.trust[ok].to(trust)
-        # a continuation that converged is a converged point (the race's FEASIBLE ones too)
-        conv = ok & (res.status.to(dev) == int(Status.CONVERGED))
-        status[idx[conv]] = int(Status.CONVERGED)
-        iterations = sco.iterations.clone()
-        iterations[idx[ok]] += res.iterations.to(iterations)[ok]
-        qp_solves = sco.qp_solves.clone()
-        qp_solves[idx] += res.qp_solves.to(qp_solves)
-        # the final rows and QP multipliers of the batch, the QP at the tight tolerance (a loose
-        # QP's row multipliers are off by its eps), in a box of REFINE_TRUST at least: the
-        # continued solve ends on a box of 1e-9, whose bounds then take up the stationarity
-        # residual in place of the rows' multipliers (measured on box: the polish from there
-        # diverged or converged from run to run, by round-off in those multipliers)
-        final_rows, multipliers, merit, violation, t_fin = solver.at_solution(problem, terms, traj, mu,
-                                                                              trust.clamp_min(REFINE_TRUST))
-        for key in ("terms", "qp_build", "qp"):
-            timings[key] += t_fin[key]
-        return dataclasses.replace(sco, traj=traj, mu=mu, trust=trust, status=status, rows=final_rows,
-                                   multipliers=multipliers, merit=merit, violation=violation, iterations=iterations,
-                                   qp_solves=qp_solves), refined
-
-    @staticmethod
-    def _kink_terms(terms: list) -> list:
-        """``terms`` with each `Collision` term replaced by a copy that keeps a row for every
-        sub-segment of a pair within ``d_check`` of its closest one (``tie = d_check``: the pieces
-        that the pair rule itself would keep), or ``terms`` itself when it has none to change.
-
-        A continuous row is the min of its pair's swept distance over the sub-segments; where two
-        of them are equally close that min has a kink, a point TrajOpt's loop can stop at and no
-        KKT point of one smooth row. Each piece as its own row describes the same feasible set
-        and makes it a regular KKT point. The copy shares everything else (model, parameters):
-        its rows are the original term's rows (`Collision.row_values` reads them alike)."""
-        out, changed = [], False
-        for t in terms:
-            if isinstance(t, Collision) and t.continuous and t.tie < t.d_check:
-                t = copy.copy(t)
-                t.tie = t.d_check
-                changed = True
-            out.append(t)
-        return out if changed else terms
 
     @staticmethod
     def _needs_grad(start, goal, world, terms) -> bool:
