@@ -80,6 +80,67 @@ def test_default_call_ends_at_a_kkt_point():
     assert int(res.gradient[0]) == GradientStatus.OK
 
 
+def test_continuation_penalty_is_a_margin_above_the_multipliers():
+    """`continuation_penalties`: PENALTY_MARGIN times each problem's largest |λ| / coeff of its
+    constraint rows (costs and exact-penalty rows aside), capped at TrajOpt's initial penalty, and
+    the cap where no row has a multiplier."""
+    import types
+
+    from torchtraj._backward.continuation import PENALTY_MARGIN, continuation_penalties
+    from torchtraj.optim.terms.base import Rows
+
+    def rows(batch):
+        R = len(batch)
+        return Rows(batch=torch.tensor(batch), value=torch.zeros(R, dtype=torch.float64),
+                    time=torch.zeros(R, 1, dtype=torch.long), jac=torch.zeros(R, 1, 7, dtype=torch.float64),
+                    key=torch.arange(R))
+
+    terms = [types.SimpleNamespace(constraint=True, coeff=20.0), types.SimpleNamespace(constraint=False, coeff=1.0),
+             types.SimpleNamespace(constraint=True, coeff=1.0)]
+    sco = types.SimpleNamespace(traj=torch.zeros(4, 12, 7, dtype=torch.float64),
+                                rows=[rows([0, 0, 1, 2]), rows([3]), rows([2])],
+                                multipliers=[torch.tensor([0.02, -0.06, 400.0, 0.0], dtype=torch.float64),
+                                             torch.tensor([5.0], dtype=torch.float64),
+                                             torch.tensor([0.01], dtype=torch.float64)])
+    mu0 = continuation_penalties(terms, sco, 10.0)
+    expected = [PENALTY_MARGIN * 0.06 / 20, 10.0, PENALTY_MARGIN * 0.01, 10.0]
+    assert torch.allclose(mu0, torch.tensor(expected, dtype=torch.float64), rtol=1e-12), mu0
+
+
+def test_continuation_from_a_low_penalty_ends_at_a_kkt_point():
+    """`Planner(robot)` at its defaults, differentiated, on table_under_pick problem number 3:
+    continued from TrajOpt's initial penalty (mu 10 against multipliers |λ| / coeff of about 1e-2)
+    the point polished only to a KKT residual of 4e-2 (APPROXIMATE, not polished: the status of
+    00ff7be); continued first from `continuation_penalties` (3 max |λ| / coeff), it polishes to
+    1e-14: OK, and the problem still a success (measured B = 1, load 7)."""
+    from torchtraj.planner import KKT_TOL
+
+    start, goal, world = mbm_case("table_under_pick", 1)
+    pl = torchtraj.Planner(default_planner().robot)
+    res = pl(start.clone().requires_grad_(True), goal, world)
+    assert int(res.status[0]) == torchtraj.Status.CONVERGED and bool(res.success[0])
+    assert bool(res.polished[0]) and float(res.kkt_residual[0]) <= KKT_TOL
+    assert int(res.gradient[0]) == GradientStatus.OK
+
+
+@pytest.mark.slow
+def test_gradient_after_the_low_penalty_continuation_matches_finite_differences():
+    """The KKT point the low-penalty continuation reaches (table_under_pick problem number 3, the
+    test above) has an exact gradient: the default call's own gradient (what a user's
+    ``loss.backward()`` gets) of start and obstacle position against central differences of
+    re-solves (`check_gradients(tight=True)`) at step 1e-5, to 1e-6 relative. Measured: relative
+    errors 1.2e-8 (start) and 7.8e-8 (obstacle position) at 1e-5; the differences at 1e-4 are off by
+    1.3e-6 and 7.8e-6 (their O(eps²) truncation: the checker calls that NOT SMOOTH at 1e-6)."""
+    pl = torchtraj.Planner(default_planner().robot, learn_weights=True)
+    start, goal, world = mbm_case("table_under_pick", 1)
+    rep = check_gradients(pl, start, goal, world, inputs=["start", "world.position"], loss=_loss(pl.n_steps),
+                          eps=1e-4, directions=1, rtol=RTOL, tight=True)
+    assert int(rep.gradient[0]) == GradientStatus.OK
+    for name, a in rep.analytic.items():
+        fine = rep.numeric_fine[name]
+        assert float((a - fine).abs().max()) <= RTOL * float(fine.abs().max()), rep.summary()
+
+
 def test_rows_of_a_polished_point_use_the_tight_tolerance():
     """At a KKT point to round-off a row 60 µm inside its boundary with a zero multiplier is
     inactive, not weakly active: `classify_rows` with a per-problem tolerance."""

@@ -8,7 +8,9 @@ its kept solutions to two steps here:
    with the planner's settings), the rows rebuilt with one row per sub-segment piece of each
    collision pair (`kink_terms`), the Newton polish on the active sets (`polish_points`), and with
    ``newton_polish="refine"`` the SCO continued with the tolerances of a KKT point where the polish
-   could not finish (`refine`), then polished again; every continued or polished point the exact
+   could not finish (`refine`), then polished again: first from a penalty a few times the point's
+   multipliers (`continuation_penalties`), and from TrajOpt's initial penalty where that one's
+   polish does not reach a KKT point (`_low_penalty_first`); every continued or polished point the exact
    validator judges (`Judge`) replaces the SCO's only where it passes (or the SCO's failed too).
    In: the call's problem, terms, kept `SCOResult`, the search's solver, the per-problem verdicts
    and successes. Out (`KKTPoints`): the new `SCOResult`, verdicts, successes, which points were
@@ -50,6 +52,9 @@ KKT_TOL = 1e-9
 # first trust box of the SCO continued by newton_polish="refine" (`refine`): ten times
 # TrajOpt's smallest (min_trust_box_size 1e-4), from a point TrajOpt's tolerances call converged
 REFINE_TRUST = 1e-3
+# the continuation's first penalty is this many times a problem's largest |λ| / coeff
+# (`continuation_penalties`), at most TrajOpt's initial penalty
+PENALTY_MARGIN = 3.0
 
 
 @dataclass
@@ -171,7 +176,7 @@ def polish_points(problem: Problem, terms: list, sco: SCOResult, planner_setting
 
 
 def refine(problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings: dict, planner_settings: SCOSettings,
-           accept=None, settings: SCOSettings | None = None):
+           accept=None, settings: SCOSettings | None = None, mu0: Tensor | None = None):
     """The SCO continued from the trajectories of ``rows (B,) bool`` with the tolerances of a
     KKT point (`torchtraj._backward.gradcheck.fd_settings` of ``planner_settings``: max_iter 200,
     model improvement 1e-14, trust box 1e-9, constraint tolerance 1e-9, QP eps_abs 1e-12) and a
@@ -185,8 +190,9 @@ def refine(problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings:
     SCO settings instead (then with the given terms as they are; a differentiated racing
     call continues its valid points with TrajOpt's own settings first). A continuation that
     converged marks its row CONVERGED. ``timings``: the SCO's seconds ("terms", "qp_build",
-    "qp") are added to it. Returns (sco, refined (B,) bool: rows whose continued solve
-    converged and was accepted)."""
+    "qp") are added to it. ``mu0``: optional (B,) first penalty of each problem's continued
+    solve (default the settings' ``initial_merit_coeff``). Returns (sco, refined (B,) bool: rows
+    whose continued solve converged and was accepted)."""
     dev = sco.traj.device
     idx = torch.nonzero(rows).flatten()
     if settings is None:
@@ -194,7 +200,7 @@ def refine(problem: Problem, terms: list, sco: SCOResult, rows: Tensor, timings:
         terms = kink_terms(terms)
     solver = SCOSolver(settings)
     sub = problem.select(idx)
-    res = solver.solve(sub, terms, sco.traj[idx], final=False)
+    res = solver.solve(sub, terms, sco.traj[idx], final=False, mu0=None if mu0 is None else mu0[idx.cpu()])
     for key in ("terms", "qp_build", "qp"):
         timings[key] += res.timings[key]
     # an iteration-limited continuation is kept too when it is feasible: the polish decides
@@ -307,13 +313,8 @@ def to_kkt_points(problem: Problem, terms: list, sco: SCOResult, solver: SCOSolv
         final_res = torch.where(polished, kkt_res[1], kkt_res[0])
         fail = (sco.status.to(dev) == int(Status.CONVERGED)) & (final_res > KKT_TOL)
         if bool(fail.any()):
-            sco, refined = refine(problem, terms, sco, fail, timings, settings, accept)
-            # the boundary tolerance of the continued solve's points is that of its own
-            # settings (cnt_tolerance 1e-9: 1e-6), not TrajOpt's 1e-4 (measured on box:
-            # with 1e-4 a row 5e-5 inside its boundary, with a multiplier the tiny final
-            # trust box distorts, was held active and Newton diverged from 4.5e-5)
-            polished_sco, polished, kkt_res = polish_points(problem, terms, sco, settings, adjoint,
-                                                            settings=fd_settings(settings))
+            sco, refined, polished_sco, polished, kkt_res = _low_penalty_first(problem, terms, sco, fail, verdicts,
+                                                                               timings, settings, adjoint, accept)
     timings["polish"] = time.perf_counter() - t0
     if not bool((polished | refined).any()):
         return KKTPoints(sco=sco, verdicts=verdicts, success=success, polished=polished, kkt_res=kkt_res[0],
@@ -338,6 +339,63 @@ def to_kkt_points(problem: Problem, terms: list, sco: SCOResult, solver: SCOSolv
     sco = dataclasses.replace(sco, valid=success.clone())
     return KKTPoints(sco=sco, verdicts=verdicts, success=success, polished=polished, kkt_res=kkt_res, changed=True,
                      t_val=t_val)
+
+
+def continuation_penalties(terms: list, sco: SCOResult, cap: float) -> Tensor:
+    """(B,) the first ℓ1 penalty of each problem's continuation (`refine`) from the multipliers
+    of its final rows (``sco.rows`` / ``sco.multipliers`` of ``terms``): `PENALTY_MARGIN` times
+    its largest ``|λ| / coeff`` of a constraint row, at most ``cap`` (TrajOpt's initial penalty),
+    ``cap`` where none is nonzero. Exact-penalty theory: the ℓ1 merit's minimizers are the KKT
+    points where ``coeff · mu > |λ|`` for every row, so a penalty a few times the multipliers
+    keeps the KKT point a minimizer while the merit's kinks along the active rows stay shallow
+    (with TrajOpt's 10 against multipliers of 1e-3 to 1e-1 the continued steps that slide along
+    a curved active row are rejected: the ℓ1 Maratos crawl)."""
+    lam = torch.zeros(sco.traj.shape[0], dtype=torch.float64)  # (B,) largest |λ| / coeff
+    for t, r, m in zip(terms, sco.rows, sco.multipliers):
+        if t.constraint and len(m):
+            lam.scatter_reduce_(0, r.batch.cpu(), m.detach().abs().cpu().double() / t.coeff, reduce="amax")
+    return torch.where(lam > 0, (PENALTY_MARGIN * lam).clamp_max(cap), torch.full_like(lam, cap))
+
+
+def _refine_polish(problem, terms, sco, rows, timings, settings, adjoint, accept, mu0=None):
+    """`refine` of ``rows`` (B,) bool, then `polish_points` of the batch: (sco, refined,
+    polished sco, polished, residuals (2, B))."""
+    sco, refined = refine(problem, terms, sco, rows, timings, settings, accept, mu0=mu0)
+    # the boundary tolerance of the continued solve's points is that of its own
+    # settings (cnt_tolerance 1e-9: 1e-6), not TrajOpt's 1e-4 (measured on box:
+    # with 1e-4 a row 5e-5 inside its boundary, with a multiplier the tiny final
+    # trust box distorts, was held active and Newton diverged from 4.5e-5)
+    polished_sco, polished, kkt_res = polish_points(problem, terms, sco, settings, adjoint,
+                                                    settings=fd_settings(settings))
+    return sco, refined, polished_sco, polished, kkt_res
+
+
+def _low_penalty_first(problem, terms, sco, fail, verdicts, timings, settings, adjoint, accept):
+    """The continuation of the problems ``fail (B,) bool`` (`refine`, then the polish), first from
+    the penalty of their multipliers (`continuation_penalties`), then again from TrajOpt's
+    initial penalty for those whose low-penalty point the polish did not finish to a KKT point
+    (from the SCO's own point: their trajectories, penalties, trust boxes, statuses, accepted
+    steps and verdicts are restored; the QPs of both count). Returns what `_refine_polish` does."""
+    cap = fd_settings(settings).initial_merit_coeff
+    mu0 = continuation_penalties(kink_terms(terms), sco, cap)  # (B,)
+    low = fail & (mu0 < cap).to(fail.device)
+    if not bool(low.any()):
+        return _refine_polish(problem, terms, sco, fail, timings, settings, adjoint, accept)
+    saved, before = list(verdicts), sco
+    sco, refined, polished_sco, polished, kkt_res = _refine_polish(problem, terms, sco, fail, timings, settings,
+                                                                   adjoint, accept, mu0=mu0)
+    redo = low & ~(polished & (kkt_res[1] <= KKT_TOL))
+    if not bool(redo.any()):
+        return sco, refined, polished_sco, polished, kkt_res
+    back = redo.to(sco.traj.device)
+    for b in torch.nonzero(redo).flatten().tolist():
+        verdicts[b] = saved[b]
+    sco = dataclasses.replace(sco, traj=torch.where(back[:, None, None], before.traj, sco.traj),
+                              **{k: torch.where(back.to(getattr(sco, k).device), getattr(before, k), getattr(sco, k))
+                                 for k in ("mu", "trust", "status", "iterations")})
+    sco, refined_redo, polished_sco, polished, kkt_res = _refine_polish(problem, terms, sco, redo, timings, settings,
+                                                                        adjoint, accept)
+    return sco, (refined & ~redo) | refined_redo, polished_sco, polished, kkt_res
 
 
 def _merge_polished(sco: SCOResult, polished_sco: SCOResult, polished: Tensor) -> SCOResult:
