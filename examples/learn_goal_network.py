@@ -25,7 +25,10 @@ Two settings make it train in a few minutes (`make_planner`, ``lr``):
   converge onto one shared point). The
   tight continuation (``newton_polish="refine"``) runs 133 more iterations and ends at the same
   residual. That cost 98% of a differentiated call (measured: 150 s forward for 8 solves against
-  1.9 s; 35 s for one; every gradient status APPROXIMATE either way). The gradient
+  1.9 s; 35 s for one; every gradient status APPROXIMATE either way). Continued from a penalty
+  of 3 max |λ| / coeff first (the default since, `torchtraj._backward.continuation`), two targets
+  of the scene (``sample_targets`` from seed 0) still end APPROXIMATE (residuals 0.097 and 0.059;
+  64 s forward for the two under load 7). The gradient
   at the SCO's point (also APPROXIMATE: KKT residual 0.06 to 0.1) agrees with central differences
   of warm-started re-solves (eps 1e-4) along the gradient to 1e-4 to 2e-3 relative: enough for
   gradient descent.
