@@ -426,7 +426,12 @@ class Planner(nn.Module):
             a pair's min over its pieces, where no KKT point of one row exists). "refine" (default): such a problem's SCO also
             goes on from its point with the tolerances of a KKT point (`fd_settings`, a row per
             piece, a first trust box `REFINE_TRUST`, at most 200 more iterations) and is polished
-            again; the continued point replaces the SCO's only where the exact validator passes
+            again. The continuation starts at a low ℓ1 penalty, 3·max|λ|/coeff of the problem's
+            rows capped at TrajOpt's 10 (exact-penalty theory asks coeff·mu > ‖λ‖∞; a high one
+            rejects the steps that slide along curved rows), and is redone from the SCO's point
+            at the default penalty only where that point's polish misses `KKT_TOL`
+            (`torchtraj._backward.continuation.continuation_penalties`; measured, 3 problems
+            per family both halves: OK 10 -> 14 and 8 -> 13, no status or success lost). The continued point replaces the SCO's only where the exact validator passes
             it (or the SCO's point failed too). Measured on problem 0 of box, bookshelf_small,
             bookshelf_thin (APPROXIMATE with True): OK with KKT residuals 1e-15 to 4e-14 on
             bookshelf_small and bookshelf_thin; on box the polish from the continued point
@@ -905,9 +910,9 @@ class Planner(nn.Module):
             terms.append(self.pose_goal)
         wants_grad = self.backward != "none" and torch.is_grad_enabled() and self._needs_grad(start, goal, world, terms)
         # a differentiated call plans like a plain one (the race: same successes) and then goes on
-        # from its kept valid point to a KKT point (TrajOpt's converging loop, then the polish and
-        # `_refine`: the polish block below), except for unrolled gradients, which replay one
-        # start's own iterations
+        # from its kept valid point to a KKT point (TrajOpt's converging loop, the Newton polish and
+        # the refine continuation: `torchtraj._backward.continuation.to_kkt_points` below), except
+        # for unrolled gradients, which replay one start's own iterations
         racing = self.search == "race" or (self.search == "auto" and not (wants_grad and self.backward == "unroll"))
         solver = SCOSolver(self._search_settings(racing, coll))
 
@@ -942,14 +947,15 @@ class Planner(nn.Module):
         # graph when newton_polish asks (racing calls without a graph and unrolled ones: never):
         # the continuation, the polish and their exact checks (`torchtraj._backward.continuation`)
         if (wants_grad and self.backward == "adjoint") or (not racing and not wants_grad and self.newton_polish):
-            judge = Judge(robot, free_world, self.validate_resolution, problem, pose is not None)
+            judge = Judge(robot, free_world, self.validate_resolution, problem, pose is not None, checker)
             kkt = to_kkt_points(problem, terms, sco, solver, verdicts, success, valid_start & valid_goal, judge,
                                 settings=self.settings, adjoint=self.adjoint_settings,
                                 newton_polish=self.newton_polish, racing=racing, coll=coll, timings=timings)
             sco, verdicts, success, polished, kkt_res = kkt.sco, kkt.verdicts, kkt.success, kkt.polished, kkt.kkt_res
             merit, violation, t_val = sco.merit, sco.violation, t_val + kkt.t_val
-            if kkt.changed:
-                validation = _gather_validation(verdicts)
+            # regathered whatever changed: the race continuation's `accept` replaces verdicts
+            # even where nothing is polished afterwards (`KKTPoints.changed` False)
+            validation = _gather_validation(verdicts)
         out_traj = sco.traj
         if wants_grad:
             # the problem built from the inputs themselves (not detached): what gradients flow to

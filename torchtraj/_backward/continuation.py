@@ -28,6 +28,7 @@ import copy
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import Tensor
@@ -35,7 +36,7 @@ from torch import Tensor
 from torchtraj._backward.adjoint import AdjointSettings, GradientReport, differentiable_traj, gradient_report
 from torchtraj._backward.gradcheck import fd_settings
 from torchtraj._backward.polish import polish as newton_polish_solution
-from torchtraj.collision.validate import ValidationResult, validate
+from torchtraj.collision.validate import StateValidator, ValidationResult, validate
 from torchtraj.collision.world import World
 from torchtraj.kinematics.robot import Robot
 from torchtraj.optim.problem import Problem
@@ -69,6 +70,8 @@ class Judge:
         resolution: the validator's largest link-point motion between checks (m).
         problem: the call's `Problem` (its ``pose_goal`` is checked when ``pose``).
         pose: whether the call has a pose goal.
+        checker: optional `StateValidator` of ``world`` (the call's, built once for its start and
+            goal check) that the validator reuses instead of building its own.
     """
 
     robot: Robot
@@ -76,11 +79,12 @@ class Judge:
     resolution: float
     problem: Problem
     pose: bool
+    checker: Optional[StateValidator] = None
 
     def __call__(self, idx: Tensor, traj: Tensor) -> tuple[ValidationResult, Tensor]:
         """The verdict of trajectories ``traj (k, T, n)`` of problems ``idx (k,)``: the
         `ValidationResult` and ok (k,) bool on the problems' device."""
-        v = validate(self.robot, self.world[idx], traj, resolution=self.resolution)
+        v = validate(self.robot, self.world, traj, resolution=self.resolution, world_index=idx, checker=self.checker)
         ok = v.valid.to(self.problem.start.device)
         if self.pose:
             ok = ok & self.problem.pose_goal.select(idx).reached(self.robot, traj[:, -1])
