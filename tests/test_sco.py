@@ -225,17 +225,23 @@ def test_refused_retries_count_retry_weight_in_the_abandonment_window(weights, r
             SCOSettings(retry_weight=bad)
 
 
-def test_a_refused_retry_extends_the_abandonment_window():
-    """The stalled impossible equality with abandon_after=20 and the clipped retries: its window
-    holds one refused retry, which counts half (retry_weight 0.5, the default), so the start runs
-    one iteration longer than with retry_weight 1 (every iteration counting 1, the rule before)."""
+def _impossible_runs(q0: float, key: str, values: tuple) -> dict:
+    """The impossible equality (`_impossible`) from joint 0 of waypoint 1 at q0, one start never
+    valid, solved with abandon_after=20 and each value of the SCOSettings field `key`."""
     robot = make_robot("panda")
     problem = _problem(robot, batch=1)
     terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
     init = problem.straight_line().clone()
-    init[:, 1, 0] = 1.0
-    res = {w: SCOSolver(SCOSettings(abandon_after=20, retry_weight=w)).solve(
-        problem, terms, init, check=_Recorder(lambda call, i: False)) for w in (0.5, 1.0)}
+    init[:, 1, 0] = q0
+    return {v: SCOSolver(SCOSettings(abandon_after=20, **{key: v})).solve(
+        problem, terms, init, check=_Recorder(lambda call, i: False)) for v in values}
+
+
+def test_a_refused_retry_extends_the_abandonment_window():
+    """The stalled impossible equality with abandon_after=20 and the clipped retries: its window
+    holds one refused retry, which counts half (retry_weight 0.5, the default), so the start runs
+    one iteration longer than with retry_weight 1 (every iteration counting 1, the rule before)."""
+    res = _impossible_runs(1.0, "retry_weight", (0.5, 1.0))
     assert all(r.status[0] == Status.ABANDONED and r.retries[0] > 0 for r in res.values())
     iterations = {w: int(r.qp_solves[0] + r.retries[0]) for w, r in res.items()}
     assert iterations[0.5] == iterations[1.0] + 1
@@ -270,13 +276,7 @@ def test_a_start_that_never_moves_is_abandoned_after_stuck_after_iterations():
     """The impossible equality h = q² + 1 from q = 0.05: its violation stays within 1% of 1.0025
     whatever the steps; with stuck_after=4 (the default) the start stops after 4 iterations, where
     the halving rule alone (abandon_after=20) runs it for 20 more."""
-    robot = make_robot("panda")
-    problem = _problem(robot, batch=1)
-    terms = [JointVelocity(1.0, n=robot.n), _impossible(robot)]
-    init = problem.straight_line().clone()
-    init[:, 1, 0] = 0.05
-    res = {m: SCOSolver(SCOSettings(abandon_after=20, stuck_after=m)).solve(
-        problem, terms, init, check=_Recorder(lambda call, i: False)) for m in (0, 4)}
+    res = _impossible_runs(0.05, "stuck_after", (0, 4))
     assert all(r.status[0] == Status.ABANDONED for r in res.values())
     iterations = {m: int(r.qp_solves[0] + r.retries[0]) for m, r in res.items()}
     assert iterations[4] == 4 and iterations[0] > 20
