@@ -673,3 +673,17 @@ def test_mu0_sets_each_problems_initial_penalty():
     for bad in (torch.zeros(B), torch.full((B,), float("nan")), torch.ones(B + 1)):
         with pytest.raises(ValueError, match="mu0"):
             SCOSolver(st).solve(problem, terms, init, mu0=bad)
+
+
+def test_a_violated_row_at_a_stationary_point_of_its_constraint_is_not_dropped():
+    """h = q² + 1 = 0 from q = 0, where ∂h/∂q = 0: the row is violated (h = 1) with a zero Jacobian
+    on a free waypoint. Dropped as a constant, the loop called the point CONVERGED at violation 0;
+    kept, the violation is seen and the start never converges."""
+    robot = make_robot("panda")
+    problem = _problem(robot, batch=1)
+    init = problem.straight_line().clone()
+    init[:, 1, 0] = 0.0
+    res = SCOSolver(SCOSettings(abandon_after=20)).solve(problem, [JointVelocity(1.0, n=robot.n), _impossible(robot)],
+                                                         init)
+    assert res.status[0] != Status.CONVERGED
+    assert float(res.violation[0]) >= 1.0 - 1e-9
