@@ -481,20 +481,20 @@ class SCOSolver:
                 dense.index_put_((torch.arange(R)[:, None].expand_as(tt), tt), rows.jac.detach().double().cpu(), accumulate=True)
             dense = dense[:, times].reshape(R, N).numpy()
             batch = rows.batch.cpu().numpy()
+            value = rows.value.detach().double().cpu().numpy()
             # rows on fixed waypoints only (e.g. a collision row at the start) are constants: left out;
             # a violated constraint row that reaches a free waypoint stays even where its Jacobian is
             # zero there (a stationary point of the constraint: h = q² + 1 at q = 0), so the merit and
             # the violation see it and the loop cannot call the point feasible
             keep = np.any(dense != 0, axis=1)
             if term.kind != "cost" and R:
-                val = rows.value.detach().double().cpu().numpy()
-                violated = (val > _STUCK_ROW_TOL) if term.kind == "ineq" else (np.abs(val) > _STUCK_ROW_TOL)
+                violated = (value > _STUCK_ROW_TOL) if term.kind == "ineq" else (np.abs(value) > _STUCK_ROW_TOL)
                 free_time = np.isin(rows.time.cpu().numpy(), np.asarray(times)).any(axis=1)
                 keep |= violated & free_time
             keep = np.flatnonzero(keep)
             keep = keep[np.argsort(batch[keep], kind="stable")]  # grouped by problem, row order kept
             per_b = np.split(keep, np.cumsum(np.bincount(batch[keep], minlength=B))[:-1])
-            blocks[term.kind].append((ti, dense, per_b, rows.value.detach().double().cpu().numpy()))
+            blocks[term.kind].append((ti, dense, per_b, value))
         lins = []
         empty = np.zeros((0, N))
         for b in range(B):
